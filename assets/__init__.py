@@ -1,0 +1,1 @@
+"""Data-only package: URDF parts and light robot visuals (installed as ``cmaskill_sim.assets``)."""

@@ -1,0 +1,1 @@
+"""The `cmaskill` command line: a thin Typer layer over the library."""
