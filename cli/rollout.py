@@ -1,0 +1,43 @@
+"""`cmaskill rollout`: closed-loop evaluation of the expert or a trained policy in the simulator."""
+
+from __future__ import annotations
+
+import typer
+
+from cli.app import app
+
+
+@app.command()
+def rollout(
+    policy: str = typer.Option("expert", help="'expert', or a trained run / checkpoint path."),
+    episodes: int = typer.Option(10, help="Number of episodes; episode i uses env seed SEED + i."),
+    seed: int = typer.Option(0, help="Env seed of the first episode."),
+    randomness: str = typer.Option("low", help="Initial-state randomness: low or med."),
+    workers: int = typer.Option(1, help="Worker processes (results do not depend on it)."),
+    no_cameras: bool = typer.Option(False, "--no-cameras", help="Camera-free env (fast; no video)."),
+    image_size: int = typer.Option(None, help="Camera image side in pixels (default: the env's)."),
+    video: str = typer.Option(None, help="Write one MP4 per episode into this folder."),
+    json_path: str = typer.Option(None, "--json", help="Write the full JSON result to this file."),
+    hierarchical: bool = typer.Option(False, "--hierarchical", help="Run a skills run hierarchically."),
+    device: str = typer.Option("cpu", help="Torch device for learned policies: cpu, cuda or auto."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Run episodes, print a summary table, optionally write JSON and videos."""
+    from cmaskill.rollout import RolloutConfig, format_summary, policy_spec_from_arg, run_rollout
+
+    config = RolloutConfig(
+        policy=policy_spec_from_arg(policy, hierarchical=hierarchical, device=device),
+        episodes=episodes,
+        seed=seed,
+        randomness=randomness,
+        workers=workers,
+        cameras=not no_cameras,
+        image_size=image_size,
+        video_dir=video,
+        json_path=json_path,
+        progress=progress,
+    )
+    result = run_rollout(config)
+    typer.echo(format_summary(result))
+    if json_path:
+        typer.echo(f"wrote {json_path}")

@@ -1,0 +1,576 @@
+"""Closed-loop evaluation in the simulator, shared by the scripted expert and learned policies.
+
+``evaluate(spec, episodes, seed, randomness, workers)`` runs episode ``i`` at env seed ``seed + i`` in
+whichever worker process picks it up, and returns a JSON-able dict (success rate with a Wilson 95 %
+interval, furthest stage reached, per-episode records, settings, throughput).
+
+Policies are described by a picklable ``PolicySpec`` and built *inside* each worker by the factory
+registered for ``spec.kind`` (see ``register_policy_kind``). A factory is named by an import string
+("module:function") rather than a function object so that worker processes started with "spawn" or
+"forkserver" resolve it by importing the module. Later issues add kinds ("checkpoint",
+"hierarchical") by registering them; the runner loop itself does not change.
+
+The policy protocol: ``reset()`` (or ``reset(seed=...)`` if the policy accepts a seed),
+``select_action(obs) -> (10,) array``, and optionally the attributes ``primitive`` (str or None, the
+label of the action just selected), ``last_attention`` ({modality: weight} or None) and the method
+``episode_stats() -> dict`` (extra JSON-able numbers for the episode record).
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from cmaskill_sim import names
+from cmaskill_sim.errors import UserError
+
+DEFAULT_ENV_FACTORY = "cmaskill_sim.env:OneLegEnv"
+# A runaway guard only: the env truncates at its own max_steps (700 by default).
+_HARD_STEP_CAP = 100_000
+
+
+class Policy(Protocol):
+    """What the runner needs from a policy (see the module docstring for the optional parts)."""
+
+    def reset(self) -> None: ...
+
+    def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray: ...
+
+
+# ---- policy specs and the kind registry -------------------------------------------------------------
+
+
+@dataclass
+class PolicySpec:
+    """Picklable description of the policy to evaluate; turned into a policy by ``make_policy``.
+
+    kind: a registered kind ("expert" now; "checkpoint", "hierarchical" once their issues land).
+    path: checkpoint folder or file for learned kinds (None for the expert).
+    device: torch device for learned kinds ("cpu", "cuda", "auto").
+    options: kind-specific JSON-able settings (expert: ``noise``).
+    """
+
+    kind: str = "expert"
+    path: str | None = None
+    device: str = "cpu"
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.kind, str) or not self.kind:
+            raise UserError(f"PolicySpec.kind must be a non-empty string, got {self.kind!r}")
+        if self.path is not None:
+            self.path = str(self.path)
+        try:
+            json.dumps(self.options)
+        except TypeError as exc:
+            raise UserError(f"PolicySpec.options must be JSON-able, got {self.options!r}") from exc
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class PolicyKind:
+    """How to build a policy of one kind: import strings "module:function".
+
+    make: ``f(spec: PolicySpec) -> Policy`` (called once per worker).
+    env_kwargs: optional ``g(spec) -> dict`` of env constructor kwargs the policy needs (e.g. the
+        cameras and image size a checkpoint was trained with); the user's overrides win over them.
+    """
+
+    make: str
+    env_kwargs: str | None = None
+
+
+_POLICY_KINDS: dict[str, PolicyKind] = {
+    "expert": PolicyKind(make="cmaskill.rollout:make_expert_policy"),
+}
+# Kinds that later issues provide; named here so the error says what is missing.
+_PLANNED_KINDS = ("checkpoint", "hierarchical")
+
+
+def register_policy_kind(kind: str, make: str, env_kwargs: str | None = None) -> None:
+    """Register (or replace) the factory for ``kind``; ``make``/``env_kwargs`` are "module:function"."""
+    for target in (make, env_kwargs):
+        if target is not None and ":" not in target:
+            raise ValueError(f"policy factory must be 'module:function', got {target!r}")
+    _POLICY_KINDS[kind] = PolicyKind(make=make, env_kwargs=env_kwargs)
+
+
+def policy_kinds() -> tuple[str, ...]:
+    """The registered kinds."""
+    return tuple(_POLICY_KINDS)
+
+
+def _resolve(target: str) -> Callable[..., Any]:
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def _policy_kind(spec: PolicySpec) -> PolicyKind:
+    kind = _POLICY_KINDS.get(spec.kind)
+    if kind is None:
+        if spec.kind in _PLANNED_KINDS:
+            raise UserError(
+                f"policy kind {spec.kind!r} is not available in this build yet; use --policy expert"
+            )
+        raise UserError(f"unknown policy kind {spec.kind!r}; known: {', '.join(_POLICY_KINDS)}")
+    return kind
+
+
+def make_policy(spec: PolicySpec) -> Policy:
+    """Build the policy described by ``spec`` (inside the calling process)."""
+    return _resolve(_policy_kind(spec).make)(spec)
+
+
+def policy_spec_from_arg(policy: str, hierarchical: bool = False, device: str = "cpu") -> PolicySpec:
+    """The CLI's ``--policy`` value as a spec: "expert", or a path to a run/checkpoint (learned kinds)."""
+    if policy == "expert":
+        if hierarchical:
+            raise UserError("--hierarchical needs --policy PATH (a trained skills run), not 'expert'")
+        return PolicySpec(kind="expert", device=device)
+    if not Path(policy).exists():
+        raise UserError(f"--policy {policy!r}: neither 'expert' nor an existing checkpoint path")
+    return PolicySpec(kind="hierarchical" if hierarchical else "checkpoint", path=policy, device=device)
+
+
+class ExpertPolicy:
+    """The scripted expert behind the policy protocol: a fresh, seeded ``ScriptedExpert`` per episode.
+
+    The expert needs the first observation to plan, so it is (re)built at the first ``select_action``
+    after ``reset``.
+    """
+
+    def __init__(self, noise: float | None = None) -> None:
+        self.noise = noise
+        self.primitive: str | None = None
+        self.last_attention = None
+        self._seed = 0
+        self._expert = None
+
+    def reset(self, seed: int | None = None) -> None:
+        self._seed = 0 if seed is None else int(seed)
+        self._expert = None
+        self.primitive = None
+
+    def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        if self._expert is None:
+            from cmaskill_sim.expert import ScriptedExpert
+
+            kwargs = {} if self.noise is None else {"noise": self.noise}
+            self._expert = ScriptedExpert(seed=self._seed, **kwargs)
+            self._expert.reset(obs)
+        action = self._expert.act(obs)
+        self.primitive = self._expert.primitive
+        return action
+
+    def episode_stats(self) -> dict[str, Any]:
+        stats = getattr(self._expert, "episode_stats", None)
+        return stats() if callable(stats) else {}
+
+
+def make_expert_policy(spec: PolicySpec) -> ExpertPolicy:
+    """Factory for kind "expert" (option ``noise``: action noise of the scripted expert)."""
+    noise = spec.options.get("noise")
+    return ExpertPolicy(noise=None if noise is None else float(noise))
+
+
+# ---- statistics -------------------------------------------------------------------------------------
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (default 95 %); (0, 1) when ``n`` is 0."""
+    if n <= 0:
+        return (0.0, 1.0)
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must lie in [0, {n}], got {successes}")
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    # clamp the rounding error at the ends (k = 0 gives exactly 0 in exact arithmetic)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def primitives_in_order(visited: list[str]) -> bool:
+    """True when the collapsed primitive sequence ``visited`` is exactly names.PRIMITIVES in order."""
+    return list(visited) == list(names.PRIMITIVES)
+
+
+# ---- the episode loop -------------------------------------------------------------------------------
+
+
+@dataclass
+class _Job:
+    """Everything a worker needs; picklable."""
+
+    spec: PolicySpec
+    kind: PolicyKind  # resolved in the parent: kinds registered at run time reach spawned workers
+    seed: int
+    env_factory: str
+    env_kwargs: dict[str, Any]
+    video_dir: str | None
+    threads: int
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(job: _Job, subprocess: bool = True) -> None:
+    # one torch thread per worker process: the workers already use the cores
+    if subprocess and job.threads > 0:
+        os.environ.setdefault("OMP_NUM_THREADS", str(job.threads))
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(job.threads)
+    _WORKER["job"] = job
+    _WORKER["env"] = _resolve(job.env_factory)(**job.env_kwargs)
+    _WORKER["policy"] = _resolve(job.kind.make)(job.spec)
+
+
+def _reset_policy(policy: Policy, seed: int) -> None:
+    try:
+        accepts_seed = "seed" in inspect.signature(policy.reset).parameters
+    except (TypeError, ValueError):
+        accepts_seed = False
+    if accepts_seed:
+        policy.reset(seed=seed)
+    else:
+        policy.reset()
+
+
+def _seed_global_rngs(seed: int) -> None:
+    # learned policies sample noise from torch's global generator: seed it per episode so the result
+    # of episode i does not depend on which worker ran which episodes before it
+    if "torch" in sys.modules:
+        sys.modules["torch"].manual_seed(seed)
+
+
+def _attention_weights(policy: Policy) -> dict[str, float] | None:
+    weights = getattr(policy, "last_attention", None)
+    if weights is None:
+        return None
+    if isinstance(weights, Mapping):
+        return {str(k): float(v) for k, v in weights.items()}
+    return None
+
+
+def _run_episode(index: int) -> dict[str, Any]:
+    job: _Job = _WORKER["job"]
+    env = _WORKER["env"]
+    policy: Policy = _WORKER["policy"]
+    seed = job.seed + index
+    t_start = time.perf_counter()
+
+    _seed_global_rngs(seed)
+    obs, info = env.reset(seed=seed)
+    _reset_policy(policy, seed)
+
+    writer = None
+    if job.video_dir is not None:
+        from cmaskill.video import VideoWriter, camera_images
+
+        writer = VideoWriter(Path(job.video_dir) / f"episode_{index:03d}_seed{seed}.mp4")
+        writer.add(camera_images(obs), f"seed {seed}  step 0  reset")
+
+    visited: list[str] = []
+    primitive_steps: dict[str, int] = {}
+    policy_s = 0.0
+    steps = 0
+    success = bool(info.get("success", False))
+    stage = str(info.get("stage", names.STAGES[0]))
+    try:
+        while steps < _HARD_STEP_CAP:
+            t0 = time.perf_counter()
+            action = policy.select_action(obs)
+            policy_s += time.perf_counter() - t0
+            primitive = getattr(policy, "primitive", None)
+            if primitive is not None:
+                primitive = str(primitive)
+                primitive_steps[primitive] = primitive_steps.get(primitive, 0) + 1
+                if not visited or visited[-1] != primitive:
+                    visited.append(primitive)
+            obs, _reward, terminated, truncated, info = env.step(action)
+            steps += 1
+            success = success or bool(info.get("success", False))
+            stage = str(info.get("stage", stage))
+            if writer is not None:
+                text = f"seed {seed}  step {steps}  {primitive or ''}  [{stage}]"
+                writer.add(camera_images(obs), text, _attention_weights(policy))
+            if terminated or truncated:
+                break
+    finally:
+        if writer is not None:
+            writer.close()
+
+    record: dict[str, Any] = {
+        "index": index,
+        "seed": seed,
+        "success": success,
+        "steps": steps,
+        "stage": stage,
+        "primitives_visited": visited,
+        "primitive_steps": primitive_steps,
+        "screw_turns": float(info.get("screw_turns", 0.0)),
+        "policy_ms_per_step": 1000.0 * policy_s / max(steps, 1),
+        "wall_s": time.perf_counter() - t_start,
+    }
+    stats = getattr(policy, "episode_stats", None)
+    if callable(stats):
+        record["policy_stats"] = stats()
+    return record
+
+
+def _close_worker() -> None:
+    env = _WORKER.pop("env", None)
+    if env is not None:
+        env.close()
+    _WORKER.clear()
+
+
+# ---- evaluate ---------------------------------------------------------------------------------------
+
+
+def _mp_context() -> mp.context.BaseContext:
+    # never fork: PyBullet clients and torch threads do not survive a fork reliably
+    methods = mp.get_all_start_methods()
+    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+
+
+def env_kwargs_for(
+    spec: PolicySpec, randomness: str, env_overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """Env constructor kwargs: what the policy kind needs, then ``randomness``, then the overrides."""
+    kwargs: dict[str, Any] = {}
+    kind = _policy_kind(spec)
+    if kind.env_kwargs is not None:
+        kwargs.update(_resolve(kind.env_kwargs)(spec))
+    kwargs["randomness"] = randomness
+    kwargs.update(dict(env_overrides or {}))
+    return kwargs
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Aggregate per-episode records (sorted by index) into the result's headline numbers."""
+    n = len(records)
+    successes = sum(1 for r in records if r["success"])
+    lo, hi = wilson_interval(successes, n)
+    stage_reached = {stage: 0 for stage in names.STAGES}
+    for r in records:
+        stage_reached[r["stage"]] = stage_reached.get(r["stage"], 0) + 1
+    succ = [r for r in records if r["success"]]
+    return {
+        "episodes": n,
+        "successes": successes,
+        "success_rate": successes / n if n else 0.0,
+        "success_ci95": [lo, hi],
+        "mean_steps": float(np.mean([r["steps"] for r in records])) if n else 0.0,
+        "mean_steps_success": float(np.mean([r["steps"] for r in succ])) if succ else None,
+        "max_steps_success": max((r["steps"] for r in succ), default=None),
+        "stage_reached": stage_reached,
+        "primitives_in_order_success": sum(1 for r in succ if primitives_in_order(r["primitives_visited"])),
+        "policy_ms_per_step": float(np.mean([r["policy_ms_per_step"] for r in records])) if n else 0.0,
+        "seeds": [r["seed"] for r in records],
+    }
+
+
+def evaluate(
+    policy_spec: PolicySpec,
+    episodes: int,
+    seed: int,
+    randomness: str = "low",
+    workers: int = 1,
+    env_overrides: Mapping[str, Any] | None = None,
+    video_dir: str | Path | None = None,
+    progress: bool = True,
+    env_factory: str = DEFAULT_ENV_FACTORY,
+    threads_per_worker: int = 1,
+) -> dict[str, Any]:
+    """Run ``episodes`` closed-loop episodes (episode i at env seed ``seed + i``) and return the results.
+
+    ``workers`` > 1 runs episodes in that many processes ("forkserver"/"spawn"); the per-episode results
+    do not depend on the worker count. ``env_overrides`` are extra env kwargs (e.g. ``cameras=()``,
+    ``image_size``); ``video_dir`` writes one MP4 per episode (needs cameras). ``env_factory`` is the
+    env class or function as "module:function" (tests use small fakes).
+    """
+    if not isinstance(episodes, int) or episodes < 1:
+        raise UserError(f"episodes must be a positive integer, got {episodes!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise UserError(f"workers must be a positive integer, got {workers!r}")
+    if randomness not in names.RANDOMNESS_LEVELS:
+        raise UserError(f"randomness must be one of {', '.join(names.RANDOMNESS_LEVELS)}, got {randomness!r}")
+    if not isinstance(seed, int) or seed < 0:
+        raise UserError(f"seed must be a non-negative integer, got {seed!r}")
+    env_kwargs = env_kwargs_for(policy_spec, randomness, env_overrides)
+    if video_dir is not None:
+        if tuple(env_kwargs.get("cameras", names.CAMERAS)) == ():
+            raise UserError("--video needs camera images: drop --no-cameras")
+        Path(video_dir).mkdir(parents=True, exist_ok=True)
+    job = _Job(
+        spec=policy_spec,
+        kind=_policy_kind(policy_spec),
+        seed=seed,
+        env_factory=env_factory,
+        env_kwargs=env_kwargs,
+        video_dir=None if video_dir is None else str(video_dir),
+        threads=threads_per_worker,
+    )
+    workers = min(workers, episodes)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, unit="ep", disable=not progress, desc=f"rollout {policy_spec.kind}")
+    records: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+
+    def _collect(record: dict[str, Any]) -> None:
+        records.append(record)
+        bar.update(1)
+        done_ok = sum(1 for r in records if r["success"])
+        bar.set_postfix(success=f"{done_ok}/{len(records)}")
+
+    try:
+        if workers == 1:
+            saved = dict(_WORKER)
+            _init_worker(job, subprocess=False)
+            try:
+                for i in range(episodes):
+                    _collect(_run_episode(i))
+            finally:
+                _close_worker()
+                _WORKER.update(saved)
+        else:
+            with _mp_context().Pool(workers, initializer=_init_worker, initargs=(job,)) as pool:
+                for record in pool.imap_unordered(_run_episode, range(episodes), chunksize=1):
+                    _collect(record)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+
+    records.sort(key=lambda r: r["index"])
+    result = summarize(records)
+    result["episodes_per_min"] = 60.0 * episodes / wall if wall > 0 else None
+    result["wall_s"] = wall
+    result["settings"] = {
+        "policy": policy_spec.to_dict(),
+        "seed": seed,
+        "randomness": randomness,
+        "workers": workers,
+        "env_factory": env_factory,
+        "env_kwargs": _jsonable(env_kwargs),
+        "video_dir": job.video_dir,
+    }
+    result["per_episode"] = records
+    return result
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+# ---- the CLI's library function ---------------------------------------------------------------------
+
+
+@dataclass
+class RolloutConfig:
+    """Settings of one ``cmaskill rollout`` run (JSON-able; validated on construction).
+
+    policy: the policy to run. episodes, seed: episode i uses env seed seed + i. randomness: "low"/"med".
+    workers: processes. cameras: False = camera-free env (fast; no video). image_size: camera side in
+    pixels (None = env default). video_dir: write MP4s there. json_path: write the result there.
+    """
+
+    policy: PolicySpec = field(default_factory=PolicySpec)
+    episodes: int = 10
+    seed: int = 0
+    randomness: str = "low"
+    workers: int = 1
+    cameras: bool = True
+    image_size: int | None = None
+    video_dir: str | None = None
+    json_path: str | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.episodes, int) or self.episodes < 1:
+            raise UserError(f"episodes must be a positive integer, got {self.episodes!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise UserError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.randomness not in names.RANDOMNESS_LEVELS:
+            raise UserError(
+                f"randomness must be one of {', '.join(names.RANDOMNESS_LEVELS)}, got {self.randomness!r}"
+            )
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise UserError(f"workers must be a positive integer, got {self.workers!r}")
+        if self.image_size is not None and (not isinstance(self.image_size, int) or self.image_size < 16):
+            raise UserError(f"image_size must be an integer >= 16, got {self.image_size!r}")
+        if self.video_dir is not None and not self.cameras:
+            raise UserError("--video needs camera images: drop --no-cameras")
+
+    def env_overrides(self) -> dict[str, Any]:
+        overrides: dict[str, Any] = {}
+        if not self.cameras:
+            overrides["cameras"] = ()
+        if self.image_size is not None:
+            overrides["image_size"] = self.image_size
+        return overrides
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def run_rollout(config: RolloutConfig) -> dict[str, Any]:
+    """Evaluate ``config.policy`` as configured; write the JSON result if asked; return the result."""
+    result = evaluate(
+        config.policy,
+        episodes=config.episodes,
+        seed=config.seed,
+        randomness=config.randomness,
+        workers=config.workers,
+        env_overrides=config.env_overrides(),
+        video_dir=config.video_dir,
+        progress=config.progress,
+    )
+    if config.json_path is not None:
+        path = Path(config.json_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def format_summary(result: Mapping[str, Any]) -> str:
+    """A short human-readable table of a result from ``evaluate``."""
+    lo, hi = result["success_ci95"]
+    lines = [
+        f"episodes       {result['episodes']}  (seeds {result['seeds'][0]}..{result['seeds'][-1]})",
+        f"success        {result['successes']}/{result['episodes']} = {100 * result['success_rate']:.1f} %"
+        f"  (95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)",
+        f"mean steps     {result['mean_steps']:.1f}"
+        + (
+            f"  (successes: {result['mean_steps_success']:.1f}, max {result['max_steps_success']})"
+            if result.get("mean_steps_success") is not None
+            else ""
+        ),
+        "furthest stage " + "  ".join(f"{k}:{v}" for k, v in result["stage_reached"].items()),
+        f"policy         {result['policy_ms_per_step']:.2f} ms/step",
+    ]
+    if result.get("episodes_per_min") is not None:
+        lines.append(f"throughput     {result['episodes_per_min']:.1f} episodes/min")
+    return "\n".join(lines)

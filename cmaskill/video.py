@@ -1,0 +1,150 @@
+"""MP4 videos of rollouts: camera images side by side, a text line, and optional attention bars.
+
+Frames are composed with OpenCV and encoded with imageio-ffmpeg (H.264, yuv420p). The 96x96 camera
+images are upscaled with nearest-neighbour so the overlay text stays readable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+
+import cv2
+import numpy as np
+
+from cmaskill_sim import names
+
+# One colour per modality (RGB) so the bars read the same in every video.
+_MODALITY_COLOURS: dict[str, tuple[int, int, int]] = {
+    names.FRONT_RGB: (230, 120, 40),
+    names.WRIST_RGB: (240, 200, 40),
+    names.PROPRIO: (60, 170, 230),
+    names.TACTILE: (200, 80, 200),
+}
+_TEXT_ROW = 22  # pixels per overlay row (font scale 0.5 is ~12 px tall)
+_BAR_ROW = 16
+
+
+def _even(n: int) -> int:
+    # yuv420p needs even width and height
+    return n + (n % 2)
+
+
+def compose_frame(
+    images: Sequence[np.ndarray],
+    text: str = "",
+    weights: Mapping[str, float] | None = None,
+    scale: int = 3,
+    bar_slots: int | None = None,
+) -> np.ndarray:
+    """One video frame: ``images`` (each uint8 HxWx3) side by side, upscaled by ``scale``, above a
+    strip with ``text`` and, when ``weights`` ({modality: weight in [0, 1]}) is given, one
+    horizontal bar per modality. ``bar_slots`` reserves room for that many bars whatever ``weights``
+    holds (frames of one video must share a size). Returns uint8 (H', W', 3) with even sides."""
+    if not images:
+        raise ValueError("compose_frame needs at least one image")
+    height = max(img.shape[0] for img in images)
+    tiles = []
+    for img in images:
+        img = np.asarray(img, dtype=np.uint8)
+        if img.shape[0] != height:  # pad shorter images at the bottom
+            pad = np.zeros((height - img.shape[0], img.shape[1], 3), np.uint8)
+            img = np.concatenate([img, pad], axis=0)
+        tiles.append(img)
+    top = np.concatenate(tiles, axis=1)
+    if scale != 1:
+        top = cv2.resize(top, (top.shape[1] * scale, top.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+    n_bars = len(weights) if weights else 0
+    if bar_slots is not None:
+        if n_bars > bar_slots:
+            raise ValueError(f"{n_bars} attention bars do not fit in bar_slots={bar_slots}")
+        n_bars = bar_slots
+    strip_h = _TEXT_ROW + n_bars * _BAR_ROW + 4
+    width = _even(top.shape[1])
+    frame = np.zeros((_even(top.shape[0] + strip_h), width, 3), np.uint8)
+    frame[: top.shape[0], : top.shape[1]] = top
+    y0 = top.shape[0]
+    if text:
+        cv2.putText(frame, text, (4, y0 + 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    if weights:
+        label_w = min(80, width // 3)
+        bar_max = max(width - label_w - 44, 10)
+        for i, (modality, value) in enumerate(weights.items()):
+            y = y0 + _TEXT_ROW + i * _BAR_ROW
+            value = float(np.clip(value, 0.0, 1.0))
+            colour = _MODALITY_COLOURS.get(modality, (180, 180, 180))
+            cv2.putText(frame, modality, (4, y + 11), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
+            x1 = label_w + int(round(value * bar_max))
+            cv2.rectangle(frame, (label_w, y + 2), (max(x1, label_w + 1), y + 12), colour, thickness=-1)
+            cv2.putText(
+                frame,
+                f"{value:.2f}",
+                (label_w + bar_max + 4, y + 11),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.4,
+                (255, 255, 255),
+                1,
+                cv2.LINE_AA,
+            )
+    return frame
+
+
+class VideoWriter:
+    """Write composed frames to an MP4 file; use as a context manager.
+
+    ``add(images, text, weights)`` composes one frame (see ``compose_frame``). All frames of a file must
+    have the same size: pass the same cameras every frame; room for ``bar_slots`` attention bars is
+    always reserved (default: one per modality), so frames with and without weights can mix.
+    """
+
+    def __init__(
+        self, path: str | Path, fps: int = 10, scale: int = 3, bar_slots: int = len(names.MODALITIES)
+    ) -> None:
+        import imageio.v2 as imageio  # imported here: only video users pay for it
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.scale = scale
+        self.bar_slots = bar_slots
+        self.frames = 0
+        self._writer = imageio.get_writer(
+            str(self.path),
+            fps=fps,
+            codec="libx264",
+            pixelformat="yuv420p",
+            macro_block_size=1,  # sides are already even; never let imageio resize
+            quality=7,
+        )
+
+    def add(
+        self,
+        images: Sequence[np.ndarray],
+        text: str = "",
+        weights: Mapping[str, float] | None = None,
+    ) -> None:
+        """Append one frame built from ``images`` (uint8 HxWx3 each), ``text`` and optional ``weights``."""
+        self._writer.append_data(compose_frame(images, text, weights, self.scale, self.bar_slots))
+        self.frames += 1
+
+    def close(self) -> None:
+        """Finish the file (safe to call twice)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def camera_images(obs: Mapping[str, np.ndarray]) -> list[np.ndarray]:
+    """The camera images present in ``obs``, in names.CAMERAS order (front, then wrist)."""
+    return [np.asarray(obs[key]) for key in names.CAMERAS if key in obs]
