@@ -1,0 +1,152 @@
+"""HierarchicalPolicy: the skill selector picks the active skill, that skill's policy acts.
+
+Follows the evaluation runner's policy protocol (``reset``, ``select_action(obs) -> (10,)``,
+``primitive``, ``last_attention``) so ``cmaskill rollout --hierarchical`` uses the same runner and JSON
+as a flat policy; ``episode_info()`` adds the skill sequence and the switch count.
+
+On a switch the incoming skill policy is reset: its action queue is flushed (a chunk planned for the
+previous skill is never executed under the new one) and its observation history restarts (it did not
+see the steps the previous skill ran).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmaskill.errors import UserError
+from cmaskill.skills.selector import SkillSelector
+from cmaskill.skills.switching import SkillSwitcher, SwitchRule
+
+MANIFEST_FILE = "skills.json"
+MANIFEST_VERSION = 1
+
+
+def policy_modalities(policy: Any) -> list[str] | None:
+    """The modalities a loaded skill policy was built with (None when the object does not say)."""
+    for owner in (policy, getattr(policy, "config", None)):
+        mods = getattr(owner, "modalities", None)
+        if mods is not None and not isinstance(mods, str):
+            return list(mods)
+    return None
+
+
+class HierarchicalPolicy:
+    """selector + one policy per skill (index = skill id)."""
+
+    def __init__(
+        self,
+        selector: SkillSelector,
+        policies: Sequence[Any],
+        skill_names: Sequence[str] | None = None,
+        rule: SwitchRule | None = None,
+    ) -> None:
+        self.selector = selector
+        self.policies = list(policies)
+        self.skill_names = list(skill_names or selector.skill_names)
+        if len(self.policies) != selector.n_skills or len(self.skill_names) != selector.n_skills:
+            raise UserError(
+                f"the selector knows {selector.n_skills} skills but {len(self.policies)} skill policies "
+                f"and {len(self.skill_names)} names were given"
+            )
+        self.switcher = SkillSwitcher(rule or selector.config.switch)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start of an episode: reset selector, switcher and every skill policy."""
+        self.selector.reset()
+        self.switcher.reset()
+        for p in self.policies:
+            p.reset()
+        self.active: int | None = None
+        self.primitive: str | None = None
+        self.last_attention = None
+        self.last_probs: np.ndarray | None = None
+        self._sequence: list[list] = []  # [skill name, first step, steps]
+        self._t = 0
+
+    def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        """One env observation -> (10,) action of the active skill's policy."""
+        probs = self.selector.predict(obs)
+        self.last_probs = probs
+        active = self.switcher.update(int(np.argmax(probs)))
+        if active != self.active:
+            # Flush: the new skill plans from scratch on the current observation.
+            self.policies[active].reset()
+            self.active = active
+            self._sequence.append([self.skill_names[active], self._t, 0])
+        policy = self.policies[active]
+        action = policy.select_action(obs)
+        self.primitive = self.skill_names[active]
+        self.last_attention = getattr(policy, "last_attention", None)
+        self._sequence[-1][2] += 1
+        self._t += 1
+        return action
+
+    @property
+    def switches(self) -> int:
+        return max(0, len(self._sequence) - 1)
+
+    def episode_info(self) -> dict:
+        """Per-episode extras for the runner JSON: skill sequence (run-length), switch count."""
+        return {
+            "skill_sequence": [name for name, _, _ in self._sequence],
+            "skill_segments": [{"skill": n, "start": s, "steps": k} for n, s, k in self._sequence],
+            "switches": self.switches,
+        }
+
+    @classmethod
+    def load(
+        cls,
+        directory: str | Path,
+        device: str = "cpu",
+        policy_loader: Callable[[Path, str], Any] | None = None,
+    ) -> HierarchicalPolicy:
+        """Load a ``train-skills`` run dir (``skills.json`` + skill policy dirs + ``selector/``).
+
+        ``policy_loader(path, device)`` defaults to ``DiffusionPolicy.load``. Each skill policy must
+        use exactly the modalities the manifest records for it (the attention selection).
+        """
+        root = Path(directory)
+        manifest = read_manifest(root)
+        if policy_loader is None:
+            from cmaskill.policy import DiffusionPolicy
+
+            policy_loader = DiffusionPolicy.load
+        selector = SkillSelector.load(root / manifest["selector"])
+        policies = []
+        for skill in manifest["skills"]:
+            pdir = root / skill["dir"]
+            if not pdir.is_dir():
+                raise UserError(f"skill policy directory {pdir} is missing; re-run train-skills")
+            pol = policy_loader(pdir, device)
+            mods = policy_modalities(pol)
+            if mods is not None and sorted(mods) != sorted(skill["modalities"]):
+                raise UserError(
+                    f"skill {skill['name']} in {pdir} uses modalities {mods} but {MANIFEST_FILE} "
+                    f"selected {skill['modalities']}; the run dir is inconsistent"
+                )
+            policies.append(pol)
+        rule = SwitchRule(**manifest["switch"]) if "switch" in manifest else None
+        return cls(selector, policies, [s["name"] for s in manifest["skills"]], rule)
+
+
+def read_manifest(root: str | Path) -> dict:
+    """Read and check ``skills.json`` of a train-skills run dir."""
+    path = Path(root) / MANIFEST_FILE
+    if not path.is_file():
+        raise UserError(f"{root} is not a train-skills run (no {MANIFEST_FILE}); run `cmaskill train-skills`")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{path} is not valid JSON: {exc}") from None
+    for key in ("skills", "selector"):
+        if key not in manifest:
+            raise UserError(f"{path} lacks {key!r}; re-run train-skills")
+    if not manifest.get("complete", False):
+        raise UserError(f"{root} is an unfinished train-skills run; re-run or resume it")
+    return manifest
