@@ -197,11 +197,11 @@ def test_hierarchical_flushes_queue_on_switch() -> None:
     assert pols[1].resets == 2 and len(pols[1].queue) == 0
     assert h.primitive == "s1"
     assert h.last_attention == {names.TACTILE: 1.0}
-    info = h.episode_info()
+    info = h.episode_stats()
     assert info["skill_sequence"] == ["s0", "s1"] and info["switches"] == 1
     assert info["skill_segments"][1] == {"skill": "s1", "start": 3, "steps": 4}
     h.reset()
-    assert h.episode_info()["switches"] == 0
+    assert h.episode_stats()["switches"] == 0
 
 
 def test_hierarchical_load_honours_modalities(tmp_path) -> None:

@@ -2,7 +2,7 @@
 
 Follows the evaluation runner's policy protocol (``reset``, ``select_action(obs) -> (10,)``,
 ``primitive``, ``last_attention``) so ``cmaskill rollout --hierarchical`` uses the same runner and JSON
-as a flat policy; ``episode_info()`` adds the skill sequence and the switch count.
+as a flat policy; ``episode_stats()`` (the runner's per-episode ``policy_stats``) adds the skill sequence and the switch count.
 
 On a switch the incoming skill policy is reset: its action queue is flushed (a chunk planned for the
 previous skill is never executed under the new one) and its observation history restarts (it did not
@@ -91,7 +91,7 @@ class HierarchicalPolicy:
     def switches(self) -> int:
         return max(0, len(self._sequence) - 1)
 
-    def episode_info(self) -> dict:
+    def episode_stats(self) -> dict:
         """Per-episode extras for the runner JSON: skill sequence (run-length), switch count."""
         return {
             "skill_sequence": [name for name, _, _ in self._sequence],
