@@ -96,6 +96,11 @@ class PolicyKind:
 
 _POLICY_KINDS: dict[str, PolicyKind] = {
     "expert": PolicyKind(make="cmaskill.rollout:make_expert_policy"),
+    # selector + per-skill policies from `cmaskill train-skills` (issue 7)
+    "hierarchical": PolicyKind(
+        make="cmaskill.skills.hierarchical:make_hierarchical_policy",
+        env_kwargs="cmaskill.skills.hierarchical:hierarchical_env_kwargs",
+    ),
 }
 # Kinds that later issues provide; named here so the error says what is missing.
 _PLANNED_KINDS = ("checkpoint", "hierarchical")
