@@ -150,3 +150,49 @@ def read_manifest(root: str | Path) -> dict:
     if not manifest.get("complete", False):
         raise UserError(f"{root} is an unfinished train-skills run; re-run or resume it")
     return manifest
+
+
+# ---- the evaluation runner's "hierarchical" kind ----------------------------------------------------
+def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
+    """Runner factory (kind "hierarchical"): ``spec.path`` is a train-skills run dir."""
+    device = getattr(spec, "device", "cpu") or "cpu"
+    if device == "auto":
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return HierarchicalPolicy.load(spec.path, device=device)
+
+
+def needed_modalities(manifest: Mapping[str, Any]) -> list[str]:
+    """Every observation modality the skill policies and the selector read."""
+    from cmaskill_sim import names
+
+    used = {m for s in manifest["skills"] for m in s["modalities"]}
+    sel_cfg = Path(manifest.get("_root", ".")) / manifest["selector"] / "selector.json"
+    if sel_cfg.is_file():
+        used |= set(json.loads(sel_cfg.read_text())["config"]["features"])
+    return [m for m in names.MODALITIES if m in used]
+
+
+def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
+    """Env kwargs for a skills run: the data's env settings, with only the cameras some skill uses."""
+    from cmaskill_sim import names
+
+    root = Path(spec.path)
+    manifest = read_manifest(root)
+    manifest["_root"] = str(root)
+    env_args = manifest.get("env_args") or {}
+    kwargs = dict(env_args.get("env_kwargs", {})) if isinstance(env_args, Mapping) else {}
+    try:
+        import dataclasses
+
+        from cmaskill_sim.env import EnvConfig
+
+        known = {f.name for f in dataclasses.fields(EnvConfig)}
+        kwargs = {k: v for k, v in kwargs.items() if k in known}
+    except (ImportError, TypeError):
+        kwargs = {k: v for k, v in kwargs.items() if k in ("image_size", "tactile", "max_steps")}
+    kwargs.pop("randomness", None)  # the rollout's --randomness decides
+    mods = needed_modalities(manifest)
+    kwargs["cameras"] = tuple(m for m in names.CAMERAS if m in mods)
+    return kwargs

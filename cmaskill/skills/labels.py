@@ -102,23 +102,11 @@ def expert_labels(f: h5py.File) -> SkillLabels:
 
 
 def _read_segment_file(path: Path) -> tuple[dict[str, np.ndarray], dict]:
-    """Prefer the segmentation package's reader; fall back to the agreed layout (labels/<demo>)."""
-    try:
-        from cmaskill.segment.io import load_labels  # the owner's reader (validates its own format)
-    except ImportError:  # pragma: no cover - only before the segmentation package exists
-        load_labels = None
-    try:
-        with h5py.File(path, "r") as f:
-            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-            if load_labels is None:
-                if "labels" not in f:
-                    raise UserError(f"{path} has no 'labels' group; not a segment-label file")
-                raw = {d: f["labels"][d][()].astype(np.int64) for d in f["labels"]}
-    except OSError:
-        raise UserError(f"labels file {path} is not an HDF5 file (use 'expert' or a segments.h5)") from None
-    if load_labels is not None:
-        raw = {d: np.asarray(v).astype(np.int64) for d, v in load_labels(str(path)).items()}
-    return raw, attrs
+    """Labels and attrs through the segmentation package's reader (it validates its own format)."""
+    from cmaskill.segment.io import labels_info, load_labels
+
+    raw = {d: np.asarray(v).astype(np.int64) for d, v in load_labels(str(path)).items()}
+    return raw, labels_info(str(path))
 
 
 def segment_labels(path: str | Path, f: h5py.File) -> SkillLabels:
@@ -149,7 +137,17 @@ def segment_labels(path: str | Path, f: h5py.File) -> SkillLabels:
     hi = max(int(v.max()) for v in raw.values())
     if lo < 0 or hi >= k:
         raise UserError(f"labels in {p} hold ids {lo}..{hi}, outside 0..{k - 1} (k={k})")
-    skill_names = [f"skill{i}" for i in range(k)]
+    fingerprint = attrs.get("source_fingerprint")
+    if fingerprint:  # demos and lengths agree; the fingerprint also covers the env args
+        from cmaskill.segment.io import check_same_dataset
+
+        check_same_dataset(str(fingerprint), f.filename, f"segment-label file {p}")
+    names_attr = attrs.get("label_names")
+    skill_names = (
+        [str(x) for x in names_attr]
+        if isinstance(names_attr, list) and len(names_attr) == k
+        else [f"skill{i}" for i in range(k)]
+    )
     return SkillLabels({d: raw[d] for d in lengths}, skill_names, str(p), attrs.get("method"))
 
 
