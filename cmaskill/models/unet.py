@@ -1,0 +1,146 @@
+"""The 1-D conditional U-Net denoiser of Diffusion Policy (Chi et al., 2023), written from its description.
+
+Structure (REFERENCE.md): residual blocks of two (Conv1d, GroupNorm, Mish) units with FiLM conditioning
+(per-channel scale and bias predicted from [diffusion-step embedding | global condition]) applied after
+the first unit; two blocks per resolution level, stride-2 down-sampling after every level but the last,
+two middle blocks, transposed-conv up-sampling with skip concatenation, then a conv block and a 1x1 conv.
+The parameter count equals the reference class exactly at the configurations in REFERENCE.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+
+class SinusoidalStepEmbedding(nn.Module):
+    """Sinusoidal embedding of the (integer) diffusion step: (B,) -> (B, dim)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        if dim % 2:
+            raise ValueError(f"step embedding dim must be even, got {dim}")
+        self.dim = dim
+
+    def forward(self, steps: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        # geometric frequencies from 1 down to 1/10000, as in the Transformer positional encoding
+        freqs = torch.exp(torch.arange(half, device=steps.device) * (-math.log(10000.0) / (half - 1)))
+        angles = steps.float()[:, None] * freqs[None, :]
+        return torch.cat((angles.sin(), angles.cos()), dim=-1)
+
+
+class ConvUnit(nn.Sequential):
+    """Conv1d (same padding) -> GroupNorm -> Mish: (B, C_in, T) -> (B, C_out, T)."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int, groups: int) -> None:
+        super().__init__(
+            nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2),
+            nn.GroupNorm(groups, c_out),
+            nn.Mish(),
+        )
+
+
+class FiLMResidualBlock(nn.Module):
+    """Two conv units with FiLM from the condition after the first, plus a (1x1 if needed) residual path.
+
+    forward(x (B, C_in, T), cond (B, cond_dim)) -> (B, C_out, T)
+    """
+
+    def __init__(
+        self, c_in: int, c_out: int, cond_dim: int, kernel: int, groups: int, film_scale: bool
+    ) -> None:
+        super().__init__()
+        self.units = nn.ModuleList(
+            [ConvUnit(c_in, c_out, kernel, groups), ConvUnit(c_out, c_out, kernel, groups)]
+        )
+        self.c_out = c_out
+        self.film_scale = film_scale
+        # Mish before the projection: the condition vector is a raw concatenation of embeddings
+        self.cond_proj = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out if film_scale else c_out))
+        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = self.units[0](x)
+        film = self.cond_proj(cond).unsqueeze(-1)  # (B, C or 2C, 1), broadcast over time
+        if self.film_scale:
+            scale, bias = film[:, : self.c_out], film[:, self.c_out :]
+            h = scale * h + bias
+        else:
+            h = h + film
+        h = self.units[1](h)
+        return h + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """Denoiser over an action chunk, conditioned on the diffusion step and a global feature vector.
+
+    forward(sample (B, T, input_dim), steps (B,) or scalar, global_cond (B, global_cond_dim))
+      -> predicted noise (B, T, input_dim).  T must be divisible by 2 ** (len(down_dims) - 1).
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        global_cond_dim: int,
+        step_embed_dim: int = 128,
+        down_dims: Sequence[int] = (256, 512, 1024),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+        film_scale: bool = True,
+    ) -> None:
+        super().__init__()
+        dims = [input_dim, *down_dims]
+        levels = list(zip(dims[:-1], dims[1:], strict=True))
+        cond_dim = step_embed_dim + global_cond_dim
+
+        def block(c_in: int, c_out: int) -> FiLMResidualBlock:
+            return FiLMResidualBlock(c_in, c_out, cond_dim, kernel_size, n_groups, film_scale)
+
+        self.step_encoder = nn.Sequential(
+            SinusoidalStepEmbedding(step_embed_dim),
+            nn.Linear(step_embed_dim, 4 * step_embed_dim),
+            nn.Mish(),
+            nn.Linear(4 * step_embed_dim, step_embed_dim),
+        )
+        self.down = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(levels):
+            last = i == len(levels) - 1
+            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+            self.down.append(nn.ModuleList([block(c_in, c_out), block(c_out, c_out), resample]))
+        self.mid = nn.ModuleList([block(dims[-1], dims[-1]), block(dims[-1], dims[-1])])
+        self.up = nn.ModuleList()
+        # Up path mirrors every level except the input one; each takes [x | skip] (twice the channels).
+        for c_in, c_out in reversed(levels[1:]):
+            upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
+            self.up.append(nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in), upsample]))
+        self.final = nn.Sequential(
+            ConvUnit(down_dims[0], down_dims[0], kernel_size, n_groups),
+            nn.Conv1d(down_dims[0], input_dim, 1),
+        )
+        self.time_divisor = 2 ** (len(down_dims) - 1)
+
+    def forward(
+        self, sample: torch.Tensor, steps: torch.Tensor | int, global_cond: torch.Tensor
+    ) -> torch.Tensor:
+        if sample.shape[1] % self.time_divisor:
+            raise ValueError(f"horizon {sample.shape[1]} must be divisible by {self.time_divisor}")
+        if not torch.is_tensor(steps):
+            steps = torch.tensor([steps], device=sample.device)
+        steps = steps.reshape(-1).to(sample.device).expand(sample.shape[0])
+        cond = torch.cat((self.step_encoder(steps), global_cond), dim=-1)
+        x = sample.transpose(1, 2)  # (B, C, T): convolve over time
+        skips: list[torch.Tensor] = []
+        for block_a, block_b, downsample in self.down:
+            x = block_b(block_a(x, cond), cond)
+            skips.append(x)
+            x = downsample(x)
+        for block in self.mid:
+            x = block(x, cond)
+        for block_a, block_b, upsample in self.up:
+            x = torch.cat((x, skips.pop()), dim=1)
+            x = upsample(block_b(block_a(x, cond), cond))
+        return self.final(x).transpose(1, 2)

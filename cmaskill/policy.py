@@ -1,0 +1,510 @@
+"""The multi-modal CMA diffusion policy: encoders -> Cross-Modality Attention -> conditional 1-D U-Net.
+
+``DiffusionPolicy`` is the object that training produces and evaluation runs:
+``reset()``, ``select_action(obs)`` (obs history + action queue, executes ``n_action_steps`` of each
+``horizon``-step chunk from index ``obs_steps - 1``), ``predict_action_chunk(obs_window)``,
+``compute_loss(batch) -> (loss, info)``, ``attention(obs_window) -> AttentionOutput``,
+``save(dir)`` / ``DiffusionPolicy.load(dir, device)`` (safetensors + JSON; loading never unpickles).
+
+Observation windows are dicts {modality: tensor (B, To, ...)}: images uint8 (B, To, H, W, 3), or for a
+frozen R3M encoder optionally precomputed float features (B, To, 512); proprio/tactile float (B, To, D)
+in env units (the policy normalises them). Actions are (B, horizon, 10) in env units.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections import deque
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from cmaskill.errors import UserError
+from cmaskill.models.cma import CrossModalityAttention
+from cmaskill.models.encoders import ConvImageEncoder, LowDimEncoder, R3MImageEncoder
+from cmaskill.models.unet import ConditionalUnet1D
+from cmaskill.normalizer import MinMaxNormalizer
+from cmaskill_sim import names
+
+CHECKPOINT_FORMAT = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+IMAGE_ENCODERS: tuple[str, ...] = ("conv", "r3m")
+
+
+@dataclass
+class PolicyConfig:
+    """Architecture and diffusion settings of a DiffusionPolicy (JSON-able; saved in config.json)."""
+
+    modalities: tuple[str, ...] = names.MODALITIES  # subset of names.MODALITIES; kept in canonical order
+    obs_steps: int = 2  # To: observation steps conditioning each chunk
+    horizon: int = 16  # actions per predicted chunk
+    n_action_steps: int = 8  # actions executed per chunk (from index obs_steps - 1)
+    action_dim: int = names.ACTION_DIM
+    token_dim: int = 128  # D: every modality token (and encoder output) is D-dim
+    cma_layers: int = 2
+    cma_heads: int = 8
+    cma_dropout: float = 0.0
+    down_dims: tuple[int, ...] = (256, 512, 1024)  # U-Net channels per level (paper size)
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 128
+    film_scale: bool = True
+    image_encoder: str = "conv"  # "conv" (small trainable CNN) or "r3m" (frozen ResNet-18 + Linear)
+    conv_width: int = 32  # channels of the conv encoder's first layers
+    r3m_input_size: int | None = None  # resize images to this square before R3M; None = native size
+    num_train_timesteps: int = 100  # DDPM schedule length
+    num_inference_steps: int = 10  # DDIM sampling steps
+
+    def __post_init__(self) -> None:
+        self.modalities = tuple(self.modalities)
+        self.down_dims = tuple(int(d) for d in self.down_dims)
+        self.validate()
+
+    def validate(self) -> None:
+        unknown = [m for m in self.modalities if m not in names.MODALITIES]
+        if unknown or not self.modalities:
+            raise UserError(
+                f"PolicyConfig.modalities={list(self.modalities)} invalid; choose a non-empty subset of {list(names.MODALITIES)}"
+            )
+        if len(set(self.modalities)) != len(self.modalities):
+            raise UserError(f"PolicyConfig.modalities={list(self.modalities)} has duplicates")
+        self.modalities = tuple(m for m in names.MODALITIES if m in self.modalities)
+        for name in (
+            "obs_steps",
+            "horizon",
+            "n_action_steps",
+            "token_dim",
+            "cma_layers",
+            "cma_heads",
+            "num_train_timesteps",
+            "num_inference_steps",
+        ):
+            if getattr(self, name) < 1:
+                raise UserError(f"PolicyConfig.{name}={getattr(self, name)} must be >= 1")
+        if self.obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise UserError(
+                f"PolicyConfig: obs_steps-1+n_action_steps={self.obs_steps - 1 + self.n_action_steps} exceeds horizon={self.horizon}"
+            )
+        if not self.down_dims or any(d < 1 or d % self.n_groups for d in self.down_dims):
+            raise UserError(
+                f"PolicyConfig.down_dims={list(self.down_dims)} must be positive multiples of n_groups={self.n_groups}"
+            )
+        if self.horizon % 2 ** (len(self.down_dims) - 1):
+            raise UserError(
+                f"PolicyConfig.horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)={2 ** (len(self.down_dims) - 1)}"
+            )
+        if self.token_dim % self.cma_heads:
+            raise UserError(
+                f"PolicyConfig.token_dim={self.token_dim} must be divisible by cma_heads={self.cma_heads}"
+            )
+        if self.image_encoder not in IMAGE_ENCODERS:
+            raise UserError(
+                f"PolicyConfig.image_encoder={self.image_encoder!r} invalid; choose one of {list(IMAGE_ENCODERS)}"
+            )
+        if self.num_inference_steps > self.num_train_timesteps:
+            raise UserError(
+                f"PolicyConfig.num_inference_steps={self.num_inference_steps} exceeds num_train_timesteps={self.num_train_timesteps}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["modalities"] = list(self.modalities)
+        d["down_dims"] = list(self.down_dims)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PolicyConfig:
+        known = {f.name for f in fields(cls)}
+        extra = sorted(set(d) - known)
+        if extra:
+            raise UserError(f"unknown PolicyConfig fields {extra}")
+        return cls(**dict(d))
+
+
+@dataclass
+class AttentionOutput:
+    """CMA attention of a batch of observation windows (L = To * N tokens, step-major).
+
+    weights: (B, L, L) last-layer head-averaged softmax(QK^T/sqrt(d)); rows are queries and sum to 1.
+    embedding: (B, L, D) CMA output tokens.  layer_weights: per layer (B, H, L, L), unaveraged.
+    """
+
+    weights: torch.Tensor
+    embedding: torch.Tensor
+    token_modalities: list[str]
+    token_steps: list[int]
+    layer_weights: list[torch.Tensor] = field(default_factory=list)
+
+    def modality_weights(self) -> torch.Tensor:
+        """(B, N) attention received per modality (mean over queries, summed over steps); rows sum to 1."""
+        received = self.weights.mean(dim=1)  # (B, L): average over query tokens
+        mods = list(dict.fromkeys(self.token_modalities))
+        idx = torch.tensor([mods.index(m) for m in self.token_modalities], device=received.device)
+        out = torch.zeros(received.shape[0], len(mods), device=received.device, dtype=received.dtype)
+        return out.index_add_(1, idx, received)
+
+
+class PolicyNetwork(nn.Module):
+    """The trainable part: per-modality encoders, CMA, U-Net. EMA keeps a copy of this module.
+
+    forward(obs (normalised window), noisy_actions (B, H, A), steps (B,)) -> predicted noise (B, H, A).
+    """
+
+    def __init__(self, config: PolicyConfig, shape_meta: Mapping[str, Sequence[int]]) -> None:
+        super().__init__()
+        self.config = config
+        d = config.token_dim
+        self.encoders = nn.ModuleDict()
+        for m in config.modalities:
+            if m in names.IMAGE_MODALITIES:
+                if config.image_encoder == "r3m":
+                    self.encoders[m] = R3MImageEncoder(d, config.r3m_input_size)
+                else:
+                    self.encoders[m] = ConvImageEncoder(d, config.conv_width)
+            else:
+                self.encoders[m] = LowDimEncoder(int(np.prod(shape_meta[m])), d)
+        self.cma = CrossModalityAttention(
+            config.modalities, config.obs_steps, d, config.cma_layers, config.cma_heads, config.cma_dropout
+        )
+        self.unet = ConditionalUnet1D(
+            config.action_dim,
+            global_cond_dim=config.obs_steps * len(config.modalities) * d,
+            step_embed_dim=config.step_embed_dim,
+            down_dims=config.down_dims,
+            kernel_size=config.kernel_size,
+            n_groups=config.n_groups,
+            film_scale=config.film_scale,
+        )
+
+    def encode(
+        self, obs: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """obs window -> (global condition (B, L*D), CMA tokens (B, L, D), per-layer weights)."""
+        tokens = torch.stack(
+            [self.encoders[m](obs[m]) for m in self.config.modalities], dim=2
+        )  # (B, To, N, D)
+        out, weights = self.cma(tokens)
+        return out.flatten(1), out, weights
+
+    def forward(
+        self, obs: Mapping[str, torch.Tensor], noisy_actions: torch.Tensor, steps: torch.Tensor
+    ) -> torch.Tensor:
+        cond, _, _ = self.encode(obs)
+        return self.unet(noisy_actions, steps, cond)
+
+
+def ema_decay(step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:
+    """Diffusion Policy's EMA warm-up: decay = 1 - (1 + step)^-power, clipped to [0, max_decay]."""
+    if step <= 0:
+        return 0.0
+    return float(min(max_decay, max(0.0, 1.0 - (1.0 + step) ** -power)))
+
+
+class DiffusionPolicy(nn.Module):
+    """CMA diffusion policy with EMA weights and a min-max normaliser (see the module docstring).
+
+    ``shape_meta``: {modality: per-step shape} for the policy's modalities (from WindowDataset).
+    ``metadata``: free JSON-able facts saved in config.json (env_args, preset, steps trained, ...).
+    """
+
+    def __init__(
+        self,
+        config: PolicyConfig,
+        shape_meta: Mapping[str, Sequence[int]],
+        metadata: Mapping[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        from diffusers import DDIMScheduler, DDPMScheduler  # slow import: only where a policy is built
+
+        missing = [m for m in config.modalities if m not in shape_meta]
+        if missing:
+            raise UserError(f"shape_meta lacks {missing}; it has {sorted(shape_meta)}")
+        self.config = config
+        self.shape_meta = {m: [int(s) for s in shape_meta[m]] for m in config.modalities}
+        self.metadata: dict[str, Any] = dict(metadata or {})
+        self.net = PolicyNetwork(config, self.shape_meta)
+        self.ema_net = copy.deepcopy(self.net).requires_grad_(False).eval()
+        self.normalizer = MinMaxNormalizer()
+        for m in config.modalities:
+            if m in names.LOW_DIM_MODALITIES:
+                self.normalizer.declare(m, int(np.prod(self.shape_meta[m])))
+        self.normalizer.declare("action", config.action_dim)
+        schedule = dict(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule="squaredcos_cap_v2",
+            clip_sample=True,
+            prediction_type="epsilon",
+        )
+        self.train_scheduler = DDPMScheduler(**schedule)
+        self.sample_scheduler = DDIMScheduler(**schedule, set_alpha_to_one=True, steps_offset=0)
+        self.primitive: str | None = None
+        self.last_attention: dict[str, float] | None = None
+        self.reset()
+
+    # ---- setup ----------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+    def fit_normalizer(self, stats: Mapping[str, tuple[np.ndarray, np.ndarray]]) -> None:
+        """Fit the normaliser from {key: (min, max)} for every low-dim modality and "action"."""
+        for key in self.normalizer.keys:
+            if key not in stats:
+                raise UserError(f"normaliser statistics lack {key!r}")
+            self.normalizer.fit(key, *stats[key])
+
+    def load_r3m_weights(self, trunk_state: Mapping[str, torch.Tensor]) -> None:
+        """Copy frozen R3M trunk weights into every image encoder (trained and EMA nets)."""
+        for net in (self.net, self.ema_net):
+            for enc in net.encoders.values():
+                if isinstance(enc, R3MImageEncoder):
+                    enc.features.convnet.load_state_dict(trunk_state)
+
+    def update_ema(self, step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:
+        """ema = d * ema + (1 - d) * param for trainable params; copy everything else. Returns d."""
+        decay = ema_decay(step, power, max_decay)
+        with torch.no_grad():
+            for p_ema, p in zip(self.ema_net.parameters(), self.net.parameters(), strict=True):
+                if p.requires_grad:
+                    p_ema.lerp_(p.detach(), 1.0 - decay)
+                else:
+                    p_ema.copy_(p)
+            for b_ema, b in zip(self.ema_net.buffers(), self.net.buffers(), strict=True):
+                b_ema.copy_(b)
+        return decay
+
+    # ---- tensors in -----------------------------------------------------------------------------
+    def _prepare_obs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """Window dict -> tensors on the policy's device; low-dim modalities normalised."""
+        out: dict[str, torch.Tensor] = {}
+        for m in self.config.modalities:
+            if m not in obs:
+                raise UserError(
+                    f"observation lacks modality {m!r} that the policy uses; it has {sorted(obs)}"
+                )
+            x = torch.as_tensor(obs[m], device=self.device)
+            if m in names.LOW_DIM_MODALITIES:
+                x = self.normalizer.normalize(m, x.float())
+            elif x.dtype != torch.uint8:
+                x = x.float()  # precomputed frozen features
+            out[m] = x
+        return out
+
+    # ---- training -------------------------------------------------------------------------------
+    def compute_loss(
+        self,
+        batch: Mapping[str, Any],
+        net: nn.Module | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Epsilon-prediction MSE on one batch {"obs": window, "action": (B, H, A)}.
+
+        ``net`` overrides the module called (e.g. its DDP wrapper); ``generator`` fixes the noise and
+        diffusion steps (validation at fixed seeds). Returns (scalar loss, {"loss": float}).
+        """
+        net = self.net if net is None else net
+        obs = self._prepare_obs(batch["obs"])
+        actions = self.normalizer.normalize(
+            "action", torch.as_tensor(batch["action"], device=self.device).float()
+        )
+        b = actions.shape[0]
+        noise = torch.randn(actions.shape, generator=generator, device=self.device)
+        steps = torch.randint(
+            0, self.config.num_train_timesteps, (b,), generator=generator, device=self.device
+        )
+        noisy = self.train_scheduler.add_noise(actions, noise, steps)
+        pred = net(obs, noisy, steps)
+        loss = torch.nn.functional.mse_loss(pred, noise)
+        return loss, {"loss": float(loss.detach())}
+
+    def forward(self, batch: Mapping[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        """LeRobot-style alias of compute_loss."""
+        return self.compute_loss(batch)
+
+    # ---- inference ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_action_chunk(
+        self,
+        obs_window: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        use_ema: bool = True,
+        num_inference_steps: int | None = None,
+    ) -> torch.Tensor:
+        """Sample action chunks with DDIM: window (B, To, ...) -> actions (B, horizon, A) in env units."""
+        return self._sample(obs_window, generator, use_ema, num_inference_steps)[0]
+
+    def _sample(
+        self,
+        obs_window: Mapping[str, Any],
+        generator: torch.Generator | None,
+        use_ema: bool,
+        num_inference_steps: int | None,
+    ) -> tuple[torch.Tensor, AttentionOutput]:
+        net = self.ema_net if use_ema else self.net
+        cond, tokens, weights = net.encode(self._prepare_obs(obs_window))
+        sched = self.sample_scheduler
+        sched.set_timesteps(num_inference_steps or self.config.num_inference_steps)
+        shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
+        traj = torch.randn(shape, generator=generator, device=self.device)
+        for t in sched.timesteps:
+            eps = net.unet(traj, t.to(self.device), cond)
+            traj = sched.step(eps, t, traj).prev_sample
+        att = AttentionOutput(
+            weights[-1].mean(dim=1), tokens, net.cma.token_modalities, net.cma.token_steps, weights
+        )
+        return self.normalizer.unnormalize("action", traj), att
+
+    @torch.no_grad()
+    def attention(self, obs_window: Mapping[str, Any], use_ema: bool = True) -> AttentionOutput:
+        """CMA attention and embeddings for a batch of windows (see AttentionOutput)."""
+        net = self.ema_net if use_ema else self.net
+        _, tokens, weights = net.encode(self._prepare_obs(obs_window))
+        return AttentionOutput(
+            weights=weights[-1].mean(dim=1),
+            embedding=tokens,
+            token_modalities=net.cma.token_modalities,
+            token_steps=net.cma.token_steps,
+            layer_weights=weights,
+        )
+
+    def reset(self) -> None:
+        """Forget the observation history and queued actions (call at every episode start)."""
+        self._obs_history: deque[dict[str, np.ndarray]] = deque(maxlen=self.config.obs_steps)
+        self._action_queue: deque[np.ndarray] = deque()
+        self.last_attention = None
+
+    @torch.no_grad()
+    def select_action(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> np.ndarray:
+        """One env observation (images uint8 HxWx3, low-dim 1-D) -> one action (A,) float32.
+
+        Re-plans when the queue is empty: samples a chunk from the last To observations (the first
+        observation repeated at episode start, as the dataset pads) and queues actions
+        [To-1, To-1+n_action_steps). Sets ``last_attention`` {modality: weight} for that plan.
+        """
+        frame = {}
+        for m in self.config.modalities:
+            if m not in obs:
+                raise UserError(
+                    f"observation lacks modality {m!r} that the policy uses; it has {sorted(obs)}"
+                )
+            frame[m] = np.asarray(obs[m])
+        if not self._obs_history:
+            self._obs_history.extend([frame] * self.config.obs_steps)
+        else:
+            self._obs_history.append(frame)
+        if not self._action_queue:
+            window = {m: np.stack([f[m] for f in self._obs_history])[None] for m in self.config.modalities}
+            chunk, attention = self._sample(window, generator, True, None)
+            chunk_np = chunk[0].cpu().numpy().astype(np.float32)
+            start = self.config.obs_steps - 1
+            self._action_queue.extend(chunk_np[start : start + self.config.n_action_steps])
+            att = attention.modality_weights()[0].cpu().numpy()
+            self.last_attention = {m: float(w) for m, w in zip(self.config.modalities, att, strict=True)}
+        return self._action_queue.popleft()
+
+    # ---- checkpoints ----------------------------------------------------------------------------
+    def save(self, directory: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
+        """Write config.json + model.safetensors (net, EMA net, normaliser) into ``directory``.
+
+        Files are written under temporary names and renamed, so a crash never leaves a torn pair.
+        """
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        if metadata:
+            self.metadata.update(metadata)
+        state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        doc = {
+            "format": CHECKPOINT_FORMAT,
+            "kind": "cmaskill.DiffusionPolicy",
+            "policy": self.config.to_dict(),
+            "shape_meta": self.shape_meta,
+            "metadata": self.metadata,
+        }
+        tmp_w, tmp_c = directory / (WEIGHTS_FILE + ".tmp"), directory / (CONFIG_FILE + ".tmp")
+        save_file(state, str(tmp_w), metadata={"format": str(CHECKPOINT_FORMAT)})
+        tmp_c.write_text(json.dumps(doc, indent=2, sort_keys=True))
+        tmp_w.replace(directory / WEIGHTS_FILE)
+        tmp_c.replace(directory / CONFIG_FILE)
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, device: str | torch.device = "cpu") -> DiffusionPolicy:
+        """Rebuild a saved policy (a policy dir, or a run dir holding ``policy/``). Never unpickles."""
+        directory = resolve_policy_dir(directory)
+        doc = read_policy_config(directory)
+        policy = cls(PolicyConfig.from_dict(doc["policy"]), doc["shape_meta"], doc.get("metadata", {}))
+        try:
+            state = load_file(str(directory / WEIGHTS_FILE))
+        except Exception as exc:  # noqa: BLE001 - corrupt file: one user error
+            raise UserError(f"cannot read {directory / WEIGHTS_FILE}: {exc}") from None
+        expected = policy.state_dict()
+        missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
+        bad_shape = [
+            k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape)
+        ]
+        if missing or unexpected or bad_shape:
+            raise UserError(
+                f"{directory / WEIGHTS_FILE} does not match its config.json: missing {missing[:3]}, "
+                f"unexpected {unexpected[:3]}, wrong shape {sorted(bad_shape)[:3]}"
+            )
+        policy.load_state_dict(state)
+        return policy.to(device).eval()
+
+
+def resolve_policy_dir(directory: str | Path) -> Path:
+    """A policy dir (config.json + model.safetensors) or a run dir whose ``policy/`` is one."""
+    directory = Path(directory)
+    if (directory / "policy" / CONFIG_FILE).is_file():
+        directory = directory / "policy"
+    if not (directory / CONFIG_FILE).is_file() or not (directory / WEIGHTS_FILE).is_file():
+        raise UserError(
+            f"{directory} is not a policy checkpoint: expected {CONFIG_FILE} and {WEIGHTS_FILE} (a `cmaskill train --out` dir or its policy/)"
+        )
+    return directory
+
+
+def read_policy_config(directory: str | Path) -> dict[str, Any]:
+    """Parse and check a checkpoint's config.json (no weights read)."""
+    path = resolve_policy_dir(directory) / CONFIG_FILE
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UserError(f"cannot parse {path}: {exc}") from None
+    if (
+        not isinstance(doc, dict)
+        or doc.get("kind") != "cmaskill.DiffusionPolicy"
+        or "policy" not in doc
+        or "shape_meta" not in doc
+    ):
+        raise UserError(f"{path} is not a cmaskill policy config (missing kind/policy/shape_meta)")
+    if doc.get("format") != CHECKPOINT_FORMAT:
+        raise UserError(
+            f"{path}: checkpoint format {doc.get('format')!r} unsupported (this version reads {CHECKPOINT_FORMAT})"
+        )
+    return doc
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters (optionally only those with requires_grad)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+__all__ = [
+    "AttentionOutput",
+    "DiffusionPolicy",
+    "PolicyConfig",
+    "PolicyNetwork",
+    "count_parameters",
+    "ema_decay",
+    "read_policy_config",
+    "resolve_policy_dir",
+]

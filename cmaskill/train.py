@@ -1,0 +1,737 @@
+"""Training of the CMA diffusion policy: one linear loop, single process or DDP under ``torchrun``.
+
+``train(TrainConfig(...)) -> TrainResult``. The run dir (``cfg.out``) receives:
+``config.json`` (training + policy config, preset, data facts; written first), ``checkpoint/``
+(policy + optimiser state, replaced atomically every ``checkpoint_every`` steps; ``--resume`` reads it),
+``metrics.csv`` (step, train loss, lr; on eval rows also validation loss on ``mask/valid`` at fixed
+noise seeds and the action MSE of sampled chunks), ``loss.png``, and at the very end ``policy/`` (the
+final policy, ``DiffusionPolicy.load(out)``) and the ``done.json`` marker. A run dir without
+``done.json`` is incomplete.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch.utils.data import DataLoader, Dataset
+
+from cmaskill.data import schema
+from cmaskill.errors import UserError
+from cmaskill.policy import DiffusionPolicy, PolicyConfig, read_policy_config
+from cmaskill_sim import names
+
+DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
+DONE_FILE = "done.json"
+METRIC_FIELDS: tuple[str, ...] = ("step", "train_loss", "lr", "val_loss", "action_mse", "steps_per_s")
+
+# Presets: "paper" = the paper's sizes; "cpu" = small enough to train here in well under an hour.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "policy": {"down_dims": (256, 512, 1024), "image_encoder": "r3m"},
+        "steps": 1_200_000,
+        "batch_size": 32,
+        "eval_every": 10_000,
+        "checkpoint_every": 10_000,
+    },
+    "cpu": {
+        "policy": {"down_dims": (64, 128, 256), "conv_width": 32},
+        "steps": 6_000,
+        "batch_size": 32,
+        "eval_every": 500,
+        "checkpoint_every": 500,
+    },
+}
+
+
+@dataclass
+class TrainConfig:
+    """Everything that determines a training run (JSON-able; saved to ``<out>/config.json``)."""
+
+    data: str  # HDF5 demo file from `cmaskill collect`
+    modalities: str | tuple[str, ...] = "all"  # "all" or a subset of names.MODALITIES
+    preset: str = "cpu"  # "cpu" | "paper"
+    steps: int | None = None  # optimiser steps; None = the preset's
+    batch_size: int | None = None  # per process; None = the preset's
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500  # scaled down to steps // 10 for short runs
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    image_encoder: str | None = None  # "conv" | "r3m"; None = r3m when r3m_weights given, else conv
+    r3m_weights: str | None = None  # official R3M checkpoint file (needed for image_encoder="r3m")
+    r3m_input_size: int | None = None  # resize before R3M (224 as published); None = native
+    feature_cache_dir: str | None = None  # where R3M features are cached; None = beside the data
+    device: str = "auto"  # "auto" (CUDA when present) | "cpu" | "cuda"
+    seed: int = 0
+    out: str = "runs/train"
+    resume: bool = False
+    eval_every: int | None = None  # None = the preset's; 0 = never (except at the end)
+    checkpoint_every: int | None = None
+    log_every: int = 10
+    num_workers: int = 0  # DataLoader workers per process
+    val_items: int = 256  # validation windows (evenly spaced over mask/valid) per eval
+    mse_items: int = 32  # of those, windows whose chunk is sampled for the action MSE
+    train_mask: str | None = "train"  # mask of the training demos (None = all demos)
+    valid_mask: str | None = "valid"
+    labels: str | None = None  # segment-label file (cmaskill.segment.io) passed to WindowDataset
+    label_subset: tuple[int, ...] | None = None  # train only on steps whose label is in this set
+    primitives: tuple[int, ...] | None = None  # passthrough to WindowDataset
+    policy: dict[str, Any] = field(default_factory=dict)  # PolicyConfig overrides (e.g. horizon)
+    name: str | None = None  # free label saved in the config (e.g. the skill trained)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.modalities, (list, tuple)):
+            self.modalities = tuple(self.modalities)
+        for name in ("label_subset", "primitives"):
+            if getattr(self, name) is not None:
+                setattr(self, name, tuple(int(v) for v in getattr(self, name)))
+        self.betas = tuple(self.betas)  # type: ignore[assignment]
+        self.validate()
+
+    def validate(self) -> None:
+        if self.preset not in PRESETS:
+            raise UserError(f"TrainConfig.preset={self.preset!r} invalid; choose one of {list(PRESETS)}")
+        if self.steps is not None and self.steps < 1:
+            raise UserError(f"TrainConfig.steps={self.steps} must be >= 1 (optimiser steps to run)")
+        if self.batch_size is not None and self.batch_size < 1:
+            raise UserError(f"TrainConfig.batch_size={self.batch_size} must be >= 1")
+        if self.device not in DEVICES:
+            raise UserError(f"TrainConfig.device={self.device!r} invalid; choose one of {list(DEVICES)}")
+        if self.image_encoder not in (None, "conv", "r3m"):
+            raise UserError(f"TrainConfig.image_encoder={self.image_encoder!r} invalid; choose conv or r3m")
+        if self.image_encoder == "r3m" and not self.r3m_weights and self.preset != "paper":
+            raise UserError(
+                "TrainConfig.image_encoder='r3m' needs r3m_weights (path of the official R3M model.pt)"
+            )
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise UserError(f"TrainConfig.lr={self.lr} must be a positive number")
+        for name in ("log_every", "val_items", "mse_items"):
+            if getattr(self, name) < 1:
+                raise UserError(f"TrainConfig.{name}={getattr(self, name)} must be >= 1")
+        for name in ("eval_every", "checkpoint_every", "num_workers"):
+            value = getattr(self, name)
+            if value is not None and value < 0:
+                raise UserError(f"TrainConfig.{name}={value} must be >= 0")
+        unknown = sorted(set(self.policy) - {f.name for f in fields(PolicyConfig)})
+        if unknown:
+            raise UserError(f"TrainConfig.policy has unknown PolicyConfig fields {unknown}")
+        self.resolved_modalities()
+
+    def resolved_modalities(self) -> tuple[str, ...]:
+        """The modality tuple in canonical order ("all" = names.MODALITIES)."""
+        mods = self.modalities
+        if isinstance(mods, str):
+            mods = (
+                names.MODALITIES if mods == "all" else tuple(m.strip() for m in mods.split(",") if m.strip())
+            )
+        bad = [m for m in mods if m not in names.MODALITIES]
+        if bad or not mods:
+            raise UserError(
+                f"--modalities {','.join(mods) or '(empty)'}: unknown {bad}; use 'all' or a comma list of {','.join(names.MODALITIES)}"
+            )
+        return tuple(m for m in names.MODALITIES if m in mods)
+
+    def resolved(self, key: str) -> Any:
+        """A field, or the preset's value when the field is None (steps, batch_size, eval_every, ...)."""
+        value = getattr(self, key)
+        return PRESETS[self.preset][key] if value is None else value
+
+    def resolved_image_encoder(self) -> str:
+        if self.image_encoder is not None:
+            return self.image_encoder
+        if self.r3m_weights:
+            return "r3m"
+        return "conv"  # the paper preset also falls back to conv when no weights can be given
+
+    def policy_config(self) -> PolicyConfig:
+        """PolicyConfig = preset sizes, then the user's overrides, modalities and image encoder."""
+        values = {k: v for k, v in PRESETS[self.preset]["policy"].items() if k != "image_encoder"}
+        values.update(self.policy)
+        values["modalities"] = self.resolved_modalities()
+        values["image_encoder"] = self.resolved_image_encoder()
+        if values["image_encoder"] == "r3m" and self.r3m_input_size is not None:
+            values["r3m_input_size"] = self.r3m_input_size
+        return PolicyConfig(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+@dataclass
+class TrainResult:
+    """What a finished run reports (also written to ``done.json``)."""
+
+    out: str
+    policy_dir: str
+    preset: str
+    steps: int
+    train_loss: float
+    val_loss: float | None
+    action_mse: float | None
+    steps_per_s: float
+    wall_s: float
+    world_size: int = 1
+    policy: DiffusionPolicy | None = field(default=None, repr=False, compare=False)  # the trained policy
+
+    def to_dict(self) -> dict[str, Any]:
+        # not asdict(): it would deep-copy the policy
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "policy"}
+
+
+# ---- data helpers ---------------------------------------------------------------------------------
+def file_modalities(path: str | Path) -> tuple[list[str], dict[str, Any]]:
+    """(policy modalities stored in a demo file, env_args); UserError for a missing/non-demo file."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"--data {path}: file not found (make one with `cmaskill collect`)")
+    try:
+        with h5py.File(path, "r") as f:
+            if schema.DATA not in f:
+                raise UserError(
+                    f"--data {path}: no '{schema.DATA}' group; not a demo file from `cmaskill collect`"
+                )
+            data = f[schema.DATA]
+            demos = schema.sorted_demo_names(data.keys())
+            if not demos:
+                raise UserError(f"--data {path}: holds no demos")
+            obs = data[demos[0]][schema.OBS]
+            have = [m for m in names.MODALITIES if m in obs]
+            raw = data.attrs.get(schema.ENV_ARGS, "{}")
+            env_args = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    except OSError:
+        raise UserError(f"--data {path}: not an HDF5 file") from None
+    return have, env_args
+
+
+class CachedFeatureWindows(Dataset):
+    """Wraps a WindowDataset and adds frozen image features per obs step from the R3M cache.
+
+    Each item gets obs[camera] = float32 (To, 512), the features of steps t-To+1..t (clamped at 0,
+    the same repeat-padding as the base dataset's images).
+    """
+
+    def __init__(
+        self,
+        base: Dataset,
+        features: Mapping[str, Mapping[str, np.ndarray]],
+        cameras: Sequence[str],
+        obs_steps: int,
+        drop: Sequence[str] = (),
+    ) -> None:
+        self.base = base
+        self.features = features
+        self.cameras = tuple(cameras)
+        self.obs_steps = obs_steps
+        self.drop = tuple(drop)
+        self.demo_keys = list(base.demo_keys)
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        item = self.base[i]
+        demo = self.demo_keys[int(item["demo_index"])]
+        t = int(item["t"])
+        idx = np.clip(np.arange(t - self.obs_steps + 1, t + 1), 0, None)
+        obs = {k: v for k, v in item["obs"].items() if k not in self.drop}
+        for cam in self.cameras:
+            obs[cam] = torch.from_numpy(self.features[demo][cam][idx])
+        return {**item, "obs": obs}
+
+
+def _default_dataset_factory(**kwargs: Any) -> Dataset:
+    from cmaskill.data.dataset import WindowDataset
+
+    return WindowDataset(**kwargs)
+
+
+def _evenly_spaced(n_total: int, n: int) -> list[int]:
+    if n_total <= 0:
+        return []
+    return sorted(set(np.linspace(0, n_total - 1, min(n, n_total)).round().astype(int).tolist()))
+
+
+def _collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    return torch.utils.data.default_collate(list(items))
+
+
+@torch.no_grad()
+def validation_metrics(
+    policy: DiffusionPolicy,
+    dataset: Dataset,
+    indices: Sequence[int],
+    batch_size: int = 32,
+    seed: int = 1234,
+    mse_items: int = 32,
+    use_ema: bool = True,
+) -> tuple[float, float]:
+    """(validation loss, action MSE) on fixed windows at fixed noise seeds (comparable across runs).
+
+    Loss: epsilon MSE with noise and diffusion steps drawn from ``seed + batch index``.
+    Action MSE: DDIM-sampled chunks (initial noise from ``seed``) vs the demo's actions, in the
+    normalised [-1, 1] action space, over the first ``mse_items`` windows.
+    """
+    net = policy.ema_net if use_ema else policy.net
+    was_training = net.training
+    net.eval()
+    device = policy.device
+    losses, weights = [], []
+    mse_sum, mse_n = 0.0, 0
+    for b, start in enumerate(range(0, len(indices), batch_size)):
+        batch = _collate([dataset[i] for i in indices[start : start + batch_size]])
+        gen = torch.Generator(device=device).manual_seed(seed + b)
+        loss, _ = policy.compute_loss(batch, net=net, generator=gen)
+        losses.append(float(loss))
+        weights.append(len(batch["action"]))
+        if mse_n < mse_items:
+            take = min(mse_items - mse_n, len(batch["action"]))
+            sub = {"obs": {k: v[:take] for k, v in batch["obs"].items()}, "action": batch["action"][:take]}
+            gen = torch.Generator(device=device).manual_seed(seed + 10_000 + b)
+            pred = policy.predict_action_chunk(sub["obs"], generator=gen, use_ema=use_ema)
+            norm = policy.normalizer
+            err = norm.normalize("action", pred) - norm.normalize("action", sub["action"].to(device).float())
+            mse_sum += float(err.pow(2).mean()) * take
+            mse_n += take
+    net.train(was_training)
+    val = float(np.average(losses, weights=weights)) if losses else float("nan")
+    return val, (mse_sum / mse_n if mse_n else float("nan"))
+
+
+# ---- run-dir helpers ------------------------------------------------------------------------------
+def _lr_at(step: int, base_lr: float, warmup: int, total: int) -> float:
+    """Linear warm-up then cosine decay to 0 (the schedule of diffusers' get_cosine_schedule_with_warmup)."""
+    if step < warmup:
+        return base_lr * (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return base_lr * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _save_optimizer(opt: torch.optim.Optimizer, directory: Path) -> None:
+    """Optimiser state as safetensors (tensors) + JSON (hyper-parameters): no pickle."""
+    sd = opt.state_dict()
+    tensors = {}
+    for idx, state in sd["state"].items():
+        for name, value in state.items():
+            tensors[f"{idx}.{name}"] = torch.as_tensor(value).detach().cpu().contiguous()
+    save_file(tensors, str(directory / "optimizer.safetensors"))
+    groups = [{k: (list(v) if isinstance(v, tuple) else v) for k, v in g.items()} for g in sd["param_groups"]]
+    (directory / "optimizer.json").write_text(json.dumps(groups))
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, directory: Path) -> None:
+    tensors = load_file(str(directory / "optimizer.safetensors"))
+    groups = json.loads((directory / "optimizer.json").read_text())
+    for g in groups:
+        if "betas" in g:
+            g["betas"] = tuple(g["betas"])
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        idx, name = key.split(".", 1)
+        state.setdefault(int(idx), {})[name] = value
+    opt.load_state_dict({"state": state, "param_groups": groups})
+
+
+def _write_checkpoint(
+    out: Path, policy: DiffusionPolicy, opt: torch.optim.Optimizer, step: int, meta: Mapping[str, Any]
+) -> None:
+    """Write ``checkpoint/`` atomically: build ``checkpoint.tmp/`` then swap it in."""
+    tmp, final, old = out / "checkpoint.tmp", out / "checkpoint", out / "checkpoint.old"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    policy.save(tmp / "policy", metadata={**meta, "steps_trained": step})
+    _save_optimizer(opt, tmp)
+    (tmp / "train_state.json").write_text(json.dumps({"step": step}))
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+    tmp.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _find_checkpoint(out: Path) -> Path | None:
+    for name in ("checkpoint", "checkpoint.old"):  # .old survives a crash between the two renames
+        if (out / name / "train_state.json").is_file():
+            return out / name
+    return None
+
+
+def _read_metrics(path: Path, upto: int) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [row for row in csv.DictReader(f) if int(row["step"]) <= upto]
+
+
+def _write_metrics(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: row.get(k, "") for k in METRIC_FIELDS})
+    tmp.replace(path)
+
+
+def plot_losses(metrics_csv: str | Path, png: str | Path, title: str = "") -> None:
+    """Train loss (and validation loss where evaluated) against step, log scale."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with Path(metrics_csv).open() as f:
+        rows = list(csv.DictReader(f))
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=100)
+    train = [(int(r["step"]), float(r["train_loss"])) for r in rows if r["train_loss"]]
+    val = [(int(r["step"]), float(r["val_loss"])) for r in rows if r["val_loss"]]
+    if train:
+        ax.plot(*zip(*train, strict=True), lw=1, label="train loss")
+    if val:
+        ax.plot(*zip(*val, strict=True), "o-", ms=3, label="validation loss (fixed seeds)")
+    ax.set_yscale("log")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("epsilon MSE")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png)
+    plt.close(fig)
+
+
+def _pick_device(device: str, local_rank: int) -> torch.device:
+    if device == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is available here; use --device cpu or auto")
+    if device == "cpu" or (device == "auto" and not torch.cuda.is_available()):
+        return torch.device("cpu")
+    return torch.device("cuda", local_rank)
+
+
+def _infinite(loader: DataLoader, sampler: Any, start_epoch: int):  # noqa: ANN202 - generator
+    epoch = start_epoch
+    while True:
+        if hasattr(sampler, "set_epoch"):
+            sampler.set_epoch(epoch)
+        yield from loader
+        epoch += 1
+
+
+# ---- the training run -----------------------------------------------------------------------------
+def train(
+    cfg: TrainConfig,
+    progress: bool = True,
+    dataset_factory: Callable[..., Dataset] | None = None,
+    labels: Mapping[str, np.ndarray] | None = None,
+) -> TrainResult:
+    """Train a DiffusionPolicy as ``cfg`` says (see the module docstring for what is written).
+
+    ``dataset_factory(**WindowDataset kwargs)`` replaces WindowDataset (tests); ``labels`` passes
+    in-memory segment labels instead of ``cfg.labels``. Under ``torchrun`` every rank calls this;
+    only rank 0 writes.
+    """
+    t_start = time.time()
+    make_dataset = dataset_factory or _default_dataset_factory
+
+    # -- 1. setup: processes, device, seeds, run dir -------------------------------------------------
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = _pick_device(cfg.device, local_rank)
+    distributed = world_size > 1
+    if distributed and not torch.distributed.is_initialized():
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        torch.distributed.init_process_group(backend=backend)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    is_main = rank == 0
+    steps = int(cfg.resolved("steps"))
+    batch_size = int(cfg.resolved("batch_size"))
+    eval_every = int(cfg.resolved("eval_every"))
+    ckpt_every = int(cfg.resolved("checkpoint_every"))
+    out = Path(cfg.out)
+    ckpt = _find_checkpoint(out) if cfg.resume else None
+    if not cfg.resume and out.exists() and any(out.iterdir()):
+        raise UserError(
+            f"--out {out} already holds a run; pass --resume to continue it or choose another --out"
+        )
+    if cfg.resume and (out / DONE_FILE).is_file():
+        done = json.loads((out / DONE_FILE).read_text())
+        if int(done.get("steps", -1)) >= steps:
+            return TrainResult(**{k: done[k] for k in TrainResult.__dataclass_fields__ if k in done})
+    torch.manual_seed(cfg.seed + rank)
+    np.random.seed(cfg.seed + rank)
+
+    # -- 2. data: check modalities, datasets, normaliser statistics, frozen features ----------------
+    policy_cfg = cfg.policy_config()
+    have, env_args = file_modalities(cfg.data)
+    lacking = [m for m in policy_cfg.modalities if m not in have]
+    if lacking:
+        raise UserError(
+            f"--modalities: {cfg.data} lacks {','.join(lacking)}; it has {','.join(have) or 'none'} (use --modalities {','.join(have)})"
+        )
+    if labels is None and cfg.labels is not None:
+        from cmaskill.segment.io import load_labels
+
+        labels = load_labels(cfg.labels, cfg.data)
+    use_cache = policy_cfg.image_encoder == "r3m"
+    cameras = [m for m in policy_cfg.modalities if m in names.IMAGE_MODALITIES]
+    # with cached features the dataset need not decode images; it still needs one modality to read
+    read_mods = [m for m in policy_cfg.modalities if not (use_cache and m in cameras)] or [names.PROPRIO]
+    common = dict(
+        path=cfg.data,
+        modalities=read_mods,
+        obs_steps=policy_cfg.obs_steps,
+        horizon=policy_cfg.horizon,
+        primitives=cfg.primitives,
+        labels=labels,
+        label_subset=cfg.label_subset,
+    )
+    train_ds = make_dataset(mask=cfg.train_mask, **common)
+    if len(train_ds) == 0:
+        raise UserError(
+            f"no training windows in {cfg.data} (mask {cfg.train_mask!r}, label_subset {cfg.label_subset})"
+        )
+    try:
+        valid_ds = make_dataset(mask=cfg.valid_mask, **common) if cfg.valid_mask else None
+    except (KeyError, UserError, ValueError):
+        valid_ds = None  # a file without a validation split: no validation metrics
+    if valid_ds is not None and len(valid_ds) == 0:
+        valid_ds = None
+    stats = {m: train_ds.stats(m) for m in policy_cfg.modalities if m in names.LOW_DIM_MODALITIES}
+    stats["action"] = train_ds.stats("action")
+    shape_meta = {m: list(train_ds.shape_meta[m]) for m in read_mods if m in train_ds.shape_meta}
+    meta = {
+        "preset": cfg.preset,
+        "data": str(Path(cfg.data).resolve()),
+        "env_args": dict(getattr(train_ds, "env_args", env_args) or env_args),
+        "train_config": cfg.to_dict(),
+    }
+
+    # -- 3. model: policy, normaliser, frozen encoder, optimiser ------------------------------------
+    r3m_state = None
+    if use_cache:
+        from cmaskill.models.encoders import R3MFeatureExtractor, load_r3m_state_dict, state_dict_hash
+        from cmaskill.models.r3m_cache import build_feature_cache, load_feature_cache
+
+        if not cfg.r3m_weights:
+            raise UserError("--image-encoder r3m needs --r3m-weights PATH (the official R3M model.pt)")
+        r3m_state = load_r3m_state_dict(cfg.r3m_weights)
+        with h5py.File(cfg.data, "r") as f:
+            first = schema.sorted_demo_names(f[schema.DATA].keys())[0]
+            for cam in cameras:
+                shape_meta[cam] = list(f[schema.DATA][first][schema.OBS][cam].shape[1:])
+        weights_hash = state_dict_hash(r3m_state)
+        meta["r3m_weights_sha256"] = weights_hash
+        cache_file = None
+        if is_main:  # rank 0 builds the cache; the others wait, then read it
+            extractor = R3MFeatureExtractor(policy_cfg.r3m_input_size)
+            extractor.convnet.load_state_dict(r3m_state)
+            extractor.to(device)
+            t0 = time.time()
+            cache_file, reused = build_feature_cache(
+                cfg.data, cameras, extractor, weights_hash, cfg.feature_cache_dir, progress=progress
+            )
+            meta["feature_cache"] = {
+                "path": str(cache_file),
+                "reused": reused,
+                "seconds": round(time.time() - t0, 3),
+            }
+            del extractor
+        if distributed:
+            torch.distributed.barrier()
+        if cache_file is None:
+            from cmaskill.models.r3m_cache import cache_path
+
+            cache_file = cache_path(cfg.data, weights_hash, policy_cfg.r3m_input_size, cfg.feature_cache_dir)
+        features = load_feature_cache(cache_file, cameras)
+        drop = [m for m in read_mods if m not in policy_cfg.modalities]
+        train_ds = CachedFeatureWindows(train_ds, features, cameras, policy_cfg.obs_steps, drop)
+        if valid_ds is not None:
+            valid_ds = CachedFeatureWindows(valid_ds, features, cameras, policy_cfg.obs_steps, drop)
+    else:
+        shape_meta = {m: list(train_ds.shape_meta[m]) for m in policy_cfg.modalities}
+
+    policy = DiffusionPolicy(policy_cfg, shape_meta, meta)
+    policy.fit_normalizer(stats)
+    if r3m_state is not None:
+        policy.load_r3m_weights(r3m_state)
+    policy.to(device)
+    trainable = [p for p in policy.net.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    start_step = 0
+    if ckpt is not None:
+        saved = read_policy_config(ckpt / "policy")
+        if (
+            saved["policy"]["modalities"] != list(policy_cfg.modalities)
+            or saved["shape_meta"] != policy.shape_meta
+        ):
+            raise UserError(
+                f"--resume: checkpoint in {out} was trained on modalities {saved['policy']['modalities']} with shapes "
+                f"{saved['shape_meta']}, but this data/config gives {list(policy_cfg.modalities)} with {policy.shape_meta}; use another --out"
+            )
+        if saved["policy"] != policy_cfg.to_dict():
+            raise UserError(
+                f"--resume: the checkpoint in {out} has another policy config; resume with the same --preset/options or use another --out"
+            )
+        loaded = DiffusionPolicy.load(ckpt / "policy", device)
+        policy.load_state_dict(loaded.state_dict())
+        _load_optimizer(opt, ckpt)
+        start_step = int(json.loads((ckpt / "train_state.json").read_text())["step"])
+        del loaded
+    net: torch.nn.Module = policy.net
+    if distributed:
+        net = torch.nn.parallel.DistributedDataParallel(
+            policy.net, device_ids=[device.index] if device.type == "cuda" else None
+        )
+
+    # -- 4. run dir: config first, metrics continued on resume --------------------------------------
+    metrics_path = out / "metrics.csv"
+    rows: list[dict[str, Any]] = []
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / DONE_FILE).unlink(missing_ok=True)
+        run_doc = {
+            "train": cfg.to_dict(),
+            "policy": policy_cfg.to_dict(),
+            "preset": cfg.preset,
+            "world_size": world_size,
+            "shape_meta": policy.shape_meta,
+            "env_args": meta["env_args"],
+            "train_windows": len(train_ds),
+            "valid_windows": len(valid_ds) if valid_ds is not None else 0,
+        }
+        (out / "config.json").write_text(json.dumps(run_doc, indent=2, sort_keys=True))
+        rows = _read_metrics(metrics_path, start_step)
+    val_indices = _evenly_spaced(len(valid_ds), cfg.val_items) if valid_ds is not None else []
+
+    # -- 5. loader: shuffled windows, one shard per rank ---------------------------------------------
+    if distributed:
+        sampler: Any = torch.utils.data.distributed.DistributedSampler(
+            train_ds, num_replicas=world_size, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True
+        )
+    else:
+        gen = torch.Generator().manual_seed(cfg.seed + start_step)
+        sampler = torch.utils.data.RandomSampler(train_ds, generator=gen)
+    loader = DataLoader(
+        train_ds,
+        batch_size=batch_size,
+        sampler=sampler,
+        num_workers=cfg.num_workers,
+        drop_last=len(train_ds) >= batch_size * world_size,
+        persistent_workers=cfg.num_workers > 0,
+        collate_fn=_collate,
+    )
+    batches = _infinite(loader, sampler, start_step // max(1, len(loader)))
+
+    # -- 6. the loop ---------------------------------------------------------------------------------
+    warmup = min(cfg.warmup_steps, max(1, steps // 10))
+    bar = None
+    if is_main and progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=steps, initial=start_step, desc=f"train [{cfg.preset}]", unit="step", dynamic_ncols=True
+        )
+    policy.net.train()
+    recent: list[float] = []
+    last_loss = float("nan")
+    val_loss: float | None = None
+    action_mse: float | None = None
+    t_loop, steps_done = time.time(), 0
+    for step in range(start_step, steps):
+        lr = _lr_at(step, cfg.lr, warmup, steps)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        batch = next(batches)
+        loss, _ = policy.compute_loss(batch, net=net)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        policy.update_ema(step + 1, cfg.ema_power, cfg.ema_max_decay)
+        last_loss = float(loss.detach())
+        if not math.isfinite(last_loss):
+            raise RuntimeError(f"training diverged: loss {last_loss} at step {step + 1}")
+        recent.append(last_loss)
+        steps_done += 1
+        done_step = step + 1
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{last_loss:.4f}", lr=f"{lr:.1e}")
+        if not is_main:
+            continue
+        # -- logging, evaluation and checkpoints (rank 0 only; the others keep stepping) ---------
+        evaluate_now = done_step == steps or (eval_every > 0 and done_step % eval_every == 0)
+        if done_step % cfg.log_every == 0 or evaluate_now:
+            row: dict[str, Any] = {
+                "step": done_step,
+                "train_loss": f"{np.mean(recent):.6g}",
+                "lr": f"{lr:.6g}",
+                "steps_per_s": f"{steps_done / (time.time() - t_loop):.4g}",
+            }
+            recent = []
+            if evaluate_now and val_indices:
+                val_loss, action_mse = validation_metrics(
+                    policy, valid_ds, val_indices, batch_size, mse_items=cfg.mse_items
+                )
+                row.update(val_loss=f"{val_loss:.6g}", action_mse=f"{action_mse:.6g}")
+                policy.net.train()
+                if bar is not None:
+                    bar.write(f"step {done_step}: val loss {val_loss:.4f}, action MSE {action_mse:.4f}")
+            rows.append(row)
+        if done_step == steps or (ckpt_every > 0 and done_step % ckpt_every == 0):
+            _write_metrics(metrics_path, rows)
+            _write_checkpoint(out, policy, opt, done_step, meta)
+    if bar is not None:
+        bar.close()
+    wall = time.time() - t_start
+    sps = steps_done / max(1e-9, time.time() - t_loop)
+
+    # -- 7. finish: final policy, plot, done marker (written last) ----------------------------------
+    if distributed:
+        torch.distributed.barrier()
+    result = TrainResult(
+        out=str(out),
+        policy_dir=str(out / "policy"),
+        preset=cfg.preset,
+        steps=steps,
+        train_loss=last_loss,
+        val_loss=val_loss,
+        action_mse=action_mse,
+        steps_per_s=sps,
+        wall_s=wall,
+        world_size=world_size,
+        policy=policy,
+    )
+    if is_main:
+        if steps_done == 0:  # resumed a run whose steps were all done: final files only
+            _write_metrics(metrics_path, rows)
+        policy.save(out / "policy.tmp", metadata={**meta, "steps_trained": steps})
+        shutil.rmtree(out / "policy", ignore_errors=True)
+        (out / "policy.tmp").rename(out / "policy")
+        plot_losses(
+            metrics_path, out / "loss.png", title=f"{cfg.preset} preset, {','.join(policy_cfg.modalities)}"
+        )
+        (out / DONE_FILE).write_text(json.dumps(result.to_dict(), indent=2))
+    return result
