@@ -1,0 +1,70 @@
+"""`cmaskill train-skills`: one policy per skill label, the skill selector and the comparison with the
+whole-trajectory policy (library: cmaskill.skills.train_skills)."""
+
+from __future__ import annotations
+
+import typer
+
+from cli.app import app
+
+
+@app.command("train-skills")
+def train_skills_cmd(
+    data: str = typer.Option(..., "--data", help="Demo file (HDF5) from `cmaskill collect`."),
+    labels: str = typer.Option(
+        "expert", help="'expert' (the expert's primitives) or a segments.h5 from `cmaskill segment`."
+    ),
+    total_steps: int = typer.Option(
+        None, help="Steps over all skills (default: the baseline's, else the preset's)."
+    ),
+    budget: str = typer.Option("equal", help="Split of the steps: equal (paper) or proportional to frames."),
+    modalities: str = typer.Option(
+        "all", help="all | attention | a comma list (e.g. proprio,tactile) for every skill."
+    ),
+    attention: str = typer.Option(
+        None, help="attention.h5 from `cmaskill attend` (for --modalities attention)."
+    ),
+    threshold: float = typer.Option(
+        None, help="Keep modalities with mean importance >= T in a skill (default 1/(2N))."
+    ),
+    baseline: str = typer.Option(None, help="Run dir of the whole-trajectory policy to compare against."),
+    out: str = typer.Option("runs/skills", help="Output run directory."),
+    preset: str = typer.Option("cpu", help="Training preset of each skill policy: cpu or paper."),
+    batch_size: int = typer.Option(None, help="Batch size (default: the preset's)."),
+    image_encoder: str = typer.Option(None, help="conv or r3m (default: the preset's)."),
+    r3m_weights: str = typer.Option(None, help="R3M checkpoint file (for --image-encoder r3m)."),
+    device: str = typer.Option("auto", help="auto, cpu or cuda."),
+    seed: int = typer.Option(0, help="Seed of every skill run and the selector."),
+    confirm_steps: int = typer.Option(3, help="Selector hysteresis: agreeing predictions needed to switch."),
+    regress_after: int = typer.Option(30, help="Agreeing predictions needed to move back a skill."),
+    resume: bool = typer.Option(False, "--resume", help="Keep finished skill runs, resume unfinished ones."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Print progress."),
+) -> None:
+    """Train one diffusion policy per skill, the skill selector, and compare with --baseline."""
+    from cmaskill.skills.selector import SelectorConfig
+    from cmaskill.skills.switching import SwitchRule
+    from cmaskill.skills.train_skills import TrainSkillsConfig, format_report, train_skills
+
+    cfg = TrainSkillsConfig(
+        data=data,
+        labels=labels,
+        total_steps=total_steps,
+        budget=budget,
+        modalities=modalities,
+        attention=attention,
+        threshold=threshold,
+        baseline=baseline,
+        out=out,
+        preset=preset,
+        batch_size=batch_size,
+        image_encoder=image_encoder,
+        r3m_weights=r3m_weights,
+        device=device,
+        seed=seed,
+        selector=SelectorConfig(
+            seed=seed, switch=SwitchRule(confirm_steps=confirm_steps, regress_after=regress_after)
+        ),
+        resume=resume,
+    )
+    manifest = train_skills(cfg, progress=progress)
+    typer.echo(format_report(manifest))

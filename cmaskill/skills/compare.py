@@ -1,0 +1,240 @@
+"""The paper's comparison: per-primitive validation loss of the skill policies against the
+whole-trajectory (baseline) policy on the SAME validation windows with the SAME diffusion noise.
+
+For every validation window (one per demo step, mask/valid) we know its expert primitive p and its
+skill label l (equal to p with expert labels). The skill side of the comparison is the policy of skill l
+(the policy a perfect selector would run there), the baseline side is the one flat policy. Windows are
+grouped by (p, l) and batched identically for both; batch b draws its noise and diffusion steps from a
+generator seeded with ``seed + b``, so both policies are scored on identical noisy inputs. The EMA
+weights (the ones used at inference) are scored. At most ``compare_windows`` windows are
+used per (primitive, skill) group, evenly spaced.
+
+Outputs: ``comparison.csv`` / ``comparison.md`` (per primitive, and per skill label when the labels are
+not the expert's) and ``comparison.png`` (validation-loss curves over the share of each policy's
+budget spent, from the runs' metrics.csv; at share 1 the skills together have used the same total
+steps as the baseline).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cmaskill.errors import UserError
+from cmaskill.skills.labels import SkillLabels, mask, open_demo_file
+from cmaskill_sim import names
+
+BATCH = 64
+
+
+def _groups(data: str, lab: SkillLabels) -> tuple[list[tuple[int, int]], list[str]]:
+    """(expert primitive, skill label) pairs present in the validation demos, and primitive names."""
+    import json
+
+    with open_demo_file(data) as f:
+        valid = mask(f, "valid")
+        raw = f["data"].attrs.get("primitive_names")
+        prim_names = list(json.loads(raw)) if raw is not None else list(names.PRIMITIVES)
+        pairs = set()
+        for d in valid:
+            prim = f["data"][d]["primitive"][()].astype(np.int64)
+            pairs |= set(zip(prim.tolist(), lab.labels[d].tolist(), strict=True))
+    if not valid or not pairs:
+        raise UserError(f"{data} has no validation demos (mask/valid); the comparison needs some")
+    return sorted(pairs), prim_names
+
+
+@torch.no_grad()
+def _group_loss(policy, batches: Sequence[dict], seed: int) -> list[float]:
+    out = []
+    for b, batch in enumerate(batches):
+        gen = torch.Generator(device=policy.device).manual_seed(seed + b)
+        loss, _ = policy.compute_loss(batch, net=policy.ema_net, generator=gen)
+        out.append(float(loss))
+    return out
+
+
+def score_policies(
+    data: str,
+    lab: SkillLabels,
+    baseline,
+    skill_policies: Sequence,
+    per_group: int = 256,
+    seed: int = 0,
+    dataset_factory=None,
+) -> dict[str, Any]:
+    """Losses of the baseline and the routed skill policies on identical windows and noise.
+
+    Windows of each (expert primitive p, skill label l) group of mask/valid, at most ``per_group``
+    evenly spaced ones. Returns {"primitives": [row per expert primitive], "skills": [row per skill
+    label]}, a row being {name, windows, baseline_loss, skills_loss, ratio}.
+    """
+    from torch.utils.data import DataLoader, Subset
+
+    if dataset_factory is None:
+        from cmaskill.data.dataset import WindowDataset as dataset_factory
+
+    cfgs = [baseline.config, *[p.config for p in skill_policies]]
+    if len({(c.obs_steps, c.horizon) for c in cfgs}) != 1:
+        raise UserError("the baseline and skill policies use different obs_steps/horizon; cannot compare")
+    mods = [m for m in names.MODALITIES if any(m in c.modalities for c in cfgs)]
+    pairs, prim_names = _groups(data, lab)
+    acc_base: dict[str, list] = defaultdict(list)  # name -> [(loss, n)]
+    acc_skill: dict[str, list] = defaultdict(list)
+    batch_seed = seed
+    for p, lbl in pairs:
+        ds = dataset_factory(
+            path=data,
+            modalities=mods,
+            mask="valid",
+            obs_steps=cfgs[0].obs_steps,
+            horizon=cfgs[0].horizon,
+            primitives=[p],
+            labels=None if lab.is_expert else lab.labels,
+            label_subset=[lbl],
+        )
+        if len(ds) == 0:
+            continue
+        idx = sorted(set(np.linspace(0, len(ds) - 1, min(per_group, len(ds))).round().astype(int).tolist()))
+        batches = list(DataLoader(Subset(ds, idx), batch_size=BATCH, shuffle=False, num_workers=0))
+        sizes = [len(b["action"]) for b in batches]
+        base = _group_loss(baseline, batches, batch_seed)
+        skill = _group_loss(skill_policies[lbl], batches, batch_seed)
+        batch_seed += len(batches)
+        for key in (f"p:{prim_names[p]}", f"s:{lab.skill_names[lbl]}"):
+            acc_base[key] += list(zip(base, sizes, strict=True))
+            acc_skill[key] += list(zip(skill, sizes, strict=True))
+
+    def row(key: str, name: str) -> dict[str, Any]:
+        n = sum(s for _, s in acc_base[key])
+        b = sum(v * s for v, s in acc_base[key]) / n
+        k = sum(v * s for v, s in acc_skill[key]) / n
+        return {
+            "name": name,
+            "windows": n,
+            "baseline_loss": b,
+            "skills_loss": k,
+            "ratio": k / b if b > 0 else math.nan,
+        }
+
+    prims = [row(f"p:{n}", n) for n in prim_names if f"p:{n}" in acc_base]
+    skills = [row(f"s:{n}", n) for n in lab.skill_names if f"s:{n}" in acc_base]
+    return {"primitives": prims, "skills": skills}
+
+
+def write_tables(result: dict[str, Any], out: Path, expert: bool) -> None:
+    """comparison.csv and comparison.md."""
+    rows = [("primitive", r) for r in result["primitives"]]
+    if not expert:
+        rows += [("skill", r) for r in result["skills"]]
+    with open(out / "comparison.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["group", "name", "windows", "baseline_loss", "skills_loss", "ratio", "skills_better"])
+        for g, r in rows:
+            w.writerow(
+                [
+                    g,
+                    r["name"],
+                    r["windows"],
+                    f"{r['baseline_loss']:.6f}",
+                    f"{r['skills_loss']:.6f}",
+                    f"{r['ratio']:.4f}",
+                    int(r["skills_loss"] < r["baseline_loss"]),
+                ]
+            )
+    wins = sum(r["skills_loss"] < r["baseline_loss"] for r in result["primitives"])
+    lines = [
+        "| group | name | windows | baseline loss | skill loss | skill/baseline |",
+        "|---|---|---:|---:|---:|---:|",
+    ]
+    for g, r in rows:
+        lines.append(
+            f"| {g} | {r['name']} | {r['windows']} | {r['baseline_loss']:.4f} | {r['skills_loss']:.4f} | {r['ratio']:.3f} |"
+        )
+    lines.append("")
+    lines.append(f"Skill policies lower on {wins} of {len(result['primitives'])} primitives.")
+    (out / "comparison.md").write_text("\n".join(lines) + "\n")
+
+
+def _read_curve(run_dir: Path, column: str = "val_loss") -> tuple[np.ndarray, np.ndarray]:
+    path = run_dir / "metrics.csv"
+    if not path.is_file():
+        return np.zeros(0), np.zeros(0)
+    steps, vals = [], []
+    with open(path) as fh:
+        for r in csv.DictReader(fh):
+            v = r.get(column)
+            if v not in (None, "", "nan"):
+                steps.append(float(r["step"]))
+                vals.append(float(v))
+    return np.asarray(steps), np.asarray(vals)
+
+
+def plot_curves(
+    baseline_dir: Path | None,
+    skill_dirs: Sequence[Path],
+    skill_names: Sequence[str],
+    skill_steps: Sequence[int],
+    baseline_steps: int | None,
+    out: Path,
+    column: str = "val_loss",
+) -> Path:
+    """comparison.png: each policy's validation loss over the share of its budget spent."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for d, n, s in zip(skill_dirs, skill_names, skill_steps, strict=True):
+        x, y = _read_curve(d, column)
+        if len(x):
+            ax.plot(x / s, y, label=f"skill {n}")
+    if baseline_dir is not None and baseline_steps:
+        x, y = _read_curve(baseline_dir, column)
+        if len(x):
+            ax.plot(x / baseline_steps, y, "k--", lw=2, label="whole trajectory")
+    ax.set_xlabel("share of budget spent (1 = equal total steps)")
+    ax.set_ylabel(f"validation loss ({column})")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7)
+    ax.set_title("skill policies vs whole-trajectory policy")
+    fig.tight_layout()
+    path = out / "comparison.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: bool = True) -> dict[str, Any]:
+    """Load the baseline and the trained skill policies, score them, write tables and the figure."""
+    from cmaskill.policy import DiffusionPolicy, read_policy_config, resolve_policy_dir
+
+    baseline = DiffusionPolicy.load(cfg.baseline, "cpu")
+    skills = [DiffusionPolicy.load(out / p.dir, "cpu") for p in plans]
+    result = score_policies(cfg.data, lab, baseline, skills, per_group=cfg.compare_windows, seed=cfg.seed)
+    write_tables(result, out, lab.is_expert)
+    meta = read_policy_config(cfg.baseline).get("metadata", {})
+    base_dir = (
+        resolve_policy_dir(cfg.baseline).parent
+        if (Path(cfg.baseline) / "policy").is_dir()
+        else Path(cfg.baseline)
+    )
+    plot_curves(
+        base_dir,
+        [out / p.dir for p in plans],
+        [p.name for p in plans],
+        [p.steps for p in plans],
+        int(meta.get("steps_trained") or 0) or None,
+        out,
+    )
+    if progress:
+        print((out / "comparison.md").read_text())
+    return result

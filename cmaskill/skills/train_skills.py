@@ -1,0 +1,381 @@
+"""``train-skills``: one diffusion policy per skill label, the skill selector, a manifest, and the
+paper's comparison of per-skill policies against the whole-trajectory policy at equal total budget.
+
+Output directory layout::
+
+    out/
+      train_skills.json      the TrainSkillsConfig of this run
+      skill_<i>_<name>/      one ``cmaskill train`` run per skill (its config records the modalities)
+      selector/              selector.safetensors + selector.json (validation accuracy in it)
+      comparison.csv/.md     per-primitive validation loss: skill policies vs the baseline
+      comparison.png         validation-loss curves over the share of the budget spent
+      skills.json            the manifest HierarchicalPolicy.load reads; written last ("complete")
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cmaskill.errors import UserError
+from cmaskill.skills.budget import BUDGET_MODES, split_budget
+from cmaskill.skills.hierarchical import MANIFEST_FILE, MANIFEST_VERSION
+from cmaskill.skills.labels import (
+    EXPERT,
+    SkillLabels,
+    demo_names,
+    frames_per_skill,
+    mask,
+    open_demo_file,
+    read_arrays,
+    resolve_labels,
+)
+from cmaskill.skills.selection import SelectionRule, SkillSelection, select_modalities
+from cmaskill.skills.selector import SelectorConfig, train_selector
+from cmaskill_sim import names
+
+MODALITY_MODES: tuple[str, ...] = ("all", "attention")
+CONFIG_FILE = "train_skills.json"
+
+
+@dataclass
+class TrainSkillsConfig:
+    """Settings of one ``cmaskill train-skills`` run (JSON-able, validated).
+
+    data: demo file (HDF5). labels: ``expert`` or a segment-label file from ``cmaskill segment``.
+    total_steps: steps summed over all skill policies; None = the baseline run's steps (equal budget,
+        as the paper: 6 x 200 k = 1.2 M), or the preset's default when no baseline is given.
+    budget: ``equal`` (paper) or ``proportional`` to each skill's training frames.
+    modalities: ``all`` (every policy modality in the file), a comma list used for every skill, or
+        ``attention`` (per-skill selection from ``attention``, rule in cmaskill.skills.selection).
+    attention: attention file from ``cmaskill attend`` (needed for ``modalities=attention``).
+    threshold: selection threshold (None = 1/(2N)).
+    baseline: run dir of the whole-trajectory policy to compare against (optional).
+    out: run directory. preset, batch_size, device, seed, image_encoder, r3m_weights: passed to each
+        skill's ``cmaskill train``. train_options: further TrainConfig fields (JSON-able).
+    selector: selector architecture/training and its switching rule.
+    compare_windows: at most this many validation windows per primitive for the comparison.
+    resume: keep skill runs that already finished (and resume unfinished ones).
+    """
+
+    data: str
+    labels: str = EXPERT
+    total_steps: int | None = None
+    budget: str = "equal"
+    modalities: str = "all"
+    attention: str | None = None
+    threshold: float | None = None
+    baseline: str | None = None
+    out: str = "runs/skills"
+    preset: str = "cpu"
+    batch_size: int | None = None
+    device: str = "auto"
+    seed: int = 0
+    image_encoder: str | None = None
+    r3m_weights: str | None = None
+    train_options: dict[str, Any] = field(default_factory=dict)
+    selector: SelectorConfig = field(default_factory=SelectorConfig)
+    compare_windows: int = 256
+    resume: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.selector, Mapping):
+            self.selector = SelectorConfig(**self.selector)
+        if self.total_steps is not None and (
+            int(self.total_steps) != self.total_steps or self.total_steps < 1
+        ):
+            raise UserError(f"total_steps={self.total_steps} must be a positive integer")
+        if self.budget not in BUDGET_MODES:
+            raise UserError(f"budget={self.budget!r} must be one of {', '.join(BUDGET_MODES)}")
+        if self.modalities not in MODALITY_MODES:
+            mods = [m.strip() for m in self.modalities.split(",") if m.strip()]
+            bad = [m for m in mods if m not in names.MODALITIES]
+            if bad or not mods:
+                raise UserError(
+                    f"modalities={self.modalities!r}: use 'all', 'attention' or a comma list of "
+                    f"{', '.join(names.MODALITIES)}"
+                )
+        if self.modalities == "attention" and not self.attention:
+            raise UserError("modalities=attention needs --attention attention.h5 (from `cmaskill attend`)")
+        SelectionRule(self.threshold)  # validates the threshold
+        if int(self.compare_windows) < 1:
+            raise UserError(f"compare_windows={self.compare_windows} must be >= 1")
+        try:
+            json.dumps(self.train_options)
+        except TypeError:
+            raise UserError(f"train_options must be JSON-able, got {self.train_options!r}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["selector"] = self.selector.to_dict()
+        return d
+
+
+@dataclass
+class SkillPlan:
+    """What one skill policy is trained on."""
+
+    index: int
+    name: str
+    dir: str
+    modalities: list[str]
+    steps: int
+    train_frames: int
+    valid_frames: int
+    selection: dict | None = None
+
+
+def _safe_name(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "-" for c in name)
+
+
+def _file_modalities(f) -> list[str]:
+    d0 = demo_names(f)[0]
+    obs = f["data"][d0]["obs"]
+    return [m for m in names.MODALITIES if m in obs]
+
+
+def _baseline_steps(baseline: str) -> int:
+    from cmaskill.policy import read_policy_config
+
+    doc = read_policy_config(baseline)
+    meta = doc.get("metadata", {})
+    for key in ("steps_trained", "steps", "step"):
+        if isinstance(meta.get(key), int) and meta[key] > 0:
+            return int(meta[key])
+    cfg_path = Path(baseline) / "config.json"
+    if cfg_path.is_file():
+        run = json.loads(cfg_path.read_text())
+        for key in ("steps", "total_steps"):
+            v = run.get(key) if isinstance(run, dict) else None
+            if isinstance(v, int) and v > 0:
+                return v
+    raise UserError(f"cannot read the training steps of baseline {baseline}; pass --total-steps")
+
+
+def _plan(
+    cfg: TrainSkillsConfig, f, lab: SkillLabels
+) -> tuple[list[SkillPlan], int, list[SkillSelection] | None]:
+    """Budget, modalities and frame counts per skill; every bad input is caught here, before training."""
+    train_demos, valid_demos = mask(f, "train"), mask(f, "valid")
+    train_frames = frames_per_skill(lab.labels, train_demos, lab.k)
+    valid_frames = frames_per_skill(lab.labels, valid_demos, lab.k)
+    empty = [f"{i} ({lab.skill_names[i]})" for i, n in enumerate(train_frames) if n == 0]
+    if empty:
+        raise UserError(
+            f"skills {', '.join(empty)} have no training frames in mask/train; use other labels or more demos"
+        )
+    if cfg.total_steps is not None:
+        total = int(cfg.total_steps)
+    elif cfg.baseline:
+        total = _baseline_steps(cfg.baseline)
+    else:
+        total = _preset_steps(cfg.preset)
+    steps = split_budget(total, train_frames, cfg.budget)
+    have = _file_modalities(f)
+    selections = None
+    if cfg.modalities == "all":
+        per_skill = [have] * lab.k
+    elif cfg.modalities == "attention":
+        selections = _select_from_attention(cfg, lab)
+        per_skill = [s.modalities for s in selections]
+    else:
+        per_skill = [[m for m in names.MODALITIES if m in cfg.modalities.split(",")]] * lab.k
+    for i, mods in enumerate(per_skill):
+        lacking = [m for m in mods if m not in have]
+        if lacking:
+            raise UserError(
+                f"skill {lab.skill_names[i]} needs modalities {lacking} that {cfg.data} lacks; it has {have}"
+            )
+    plans = [
+        SkillPlan(
+            index=i,
+            name=lab.skill_names[i],
+            dir=f"skill_{i}_{_safe_name(lab.skill_names[i])}",
+            modalities=list(per_skill[i]),
+            steps=steps[i],
+            train_frames=train_frames[i],
+            valid_frames=valid_frames[i],
+            selection=None if selections is None else selections[i].to_dict(),
+        )
+        for i in range(lab.k)
+    ]
+    return plans, total, selections
+
+
+def _preset_steps(preset: str) -> int:
+    from cmaskill.train import PRESETS
+
+    if preset not in PRESETS:
+        raise UserError(f"preset={preset!r} invalid; choose one of {list(PRESETS)}")
+    return int(PRESETS[preset]["steps"])
+
+
+def _train_skill(cfg: TrainSkillsConfig, plan: SkillPlan, labels, out_dir: Path, progress: bool) -> dict:
+    """One ``cmaskill train`` run on the skill's windows (label_subset = its id)."""
+    from cmaskill.train import TrainConfig, train
+
+    options = dict(cfg.train_options)
+    # about 10 validation points per skill, so its curve can be drawn beside the baseline's
+    options.setdefault("eval_every", max(1, plan.steps // 10))
+    tcfg = TrainConfig(
+        data=cfg.data,
+        modalities=tuple(plan.modalities),
+        preset=cfg.preset,
+        steps=plan.steps,
+        batch_size=cfg.batch_size,
+        image_encoder=cfg.image_encoder,
+        r3m_weights=cfg.r3m_weights,
+        device=cfg.device,
+        seed=cfg.seed,
+        out=str(out_dir),
+        resume=cfg.resume,
+        label_subset=(plan.index,),
+        name=f"skill {plan.index} {plan.name}",
+        **options,
+    )
+    result = train(tcfg, progress=progress, labels=labels)
+    return result.to_dict()
+
+
+def plan_skills(cfg: TrainSkillsConfig) -> tuple[list[SkillPlan], int, SkillLabels]:
+    """Check every input and plan the run without training: (plans, total steps, labels)."""
+    with open_demo_file(cfg.data) as f:
+        lab = resolve_labels(cfg.labels, f)
+        plans, total, _ = _plan(cfg, f, lab)
+    return plans, total, lab
+
+
+def format_report(manifest: Mapping[str, Any]) -> str:
+    """A short human-readable summary of a finished train-skills run."""
+    lines = [f"skills run: {len(manifest['skills'])} skills, {manifest['total_steps']} steps in total"]
+    for s in manifest["skills"]:
+        lines.append(f"  {s['index']} {s['name']:<16} {s['steps']:>8} steps  {','.join(s['modalities'])}")
+    m = manifest.get("selector_metrics") or {}
+    if "valid_accuracy" in m:
+        lines.append(
+            f"selector: valid accuracy {m['valid_accuracy']:.3f}, after switching "
+            f"{m['valid_accuracy_switched']:.3f} (chance {m['chance_accuracy']:.3f}), "
+            f"{m['valid_switches_per_demo']:.1f} switches/demo (true {m['valid_true_switches_per_demo']:.1f})"
+        )
+    comp = manifest.get("comparison")
+    if comp:
+        rows = comp["primitives"]
+        wins = sum(r["skills_loss"] < r["baseline_loss"] for r in rows)
+        lines.append(f"validation loss, skills vs whole trajectory: lower on {wins}/{len(rows)} primitives")
+        for r in rows:
+            lines.append(f"  {r['name']:<16} {r['skills_loss']:.4f} vs {r['baseline_loss']:.4f}")
+    return "\n".join(lines)
+
+
+def _select_from_attention(cfg: TrainSkillsConfig, lab: SkillLabels) -> list[SkillSelection]:
+    from cmaskill.segment.io import read_attention
+
+    att = read_attention(cfg.attention, fields=("modality_importance",), data_path=cfg.data)
+    if "modality_importance" not in att.arrays:
+        raise UserError(
+            f"attention file {cfg.attention} holds no modality_importance; re-run `cmaskill attend`"
+        )
+    importance = att.arrays["modality_importance"]
+    # attend may have covered only some demos (--demos valid): the selection uses those it covers
+    return select_modalities(
+        importance, lab.labels, att.modalities, lab.skill_names, SelectionRule(cfg.threshold)
+    )
+
+
+def _selector_data(f, lab: SkillLabels, demos: Sequence[str], features: Sequence[str]) -> list:
+    return [(read_arrays(f, d, features), lab.labels[d]) for d in demos]
+
+
+def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any]:
+    """Train every skill policy and the selector, compare with the baseline, write the manifest.
+
+    Returns the manifest dict (also written to ``out/skills.json``).
+    """
+    t0 = time.perf_counter()
+    out = Path(cfg.out)
+    with open_demo_file(cfg.data) as f:
+        lab = resolve_labels(cfg.labels, f)
+        plans, total, _ = _plan(cfg, f, lab)
+        train_demos, valid_demos = mask(f, "train"), mask(f, "valid")
+        env_args = f["data"].attrs.get("env_args")
+        env_args = json.loads(env_args) if env_args is not None else {}
+        sel_train = _selector_data(f, lab, train_demos, cfg.selector.features)
+        sel_valid = _selector_data(f, lab, valid_demos, cfg.selector.features)
+    if out.exists() and (out / MANIFEST_FILE).exists() and not cfg.resume:
+        raise UserError(
+            f"{out} already holds a finished train-skills run; choose another --out or pass --resume"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
+    if progress:
+        for p in plans:
+            print(
+                f"skill {p.index} {p.name}: {p.steps} steps, {p.train_frames} train frames, modalities {p.modalities}"
+            )
+
+    # ---- one policy per skill ------------------------------------------------------------------
+    labels_arg = None if lab.is_expert else lab.labels
+    results = []
+    for p in plans:
+        if progress:
+            print(f"== skill {p.index}/{len(plans)} {p.name}")
+        results.append(_train_skill(cfg, p, labels_arg, out / p.dir, progress))
+
+    # ---- the selector ----------------------------------------------------------------------------
+    selector = train_selector(sel_train, sel_valid, lab.skill_names, cfg.selector, progress=False)
+    selector.save(out / "selector")
+    if progress:
+        m = selector.metrics
+        print(
+            f"selector: valid accuracy {m.get('valid_accuracy', float('nan')):.3f} "
+            f"(after switching {m.get('valid_accuracy_switched', float('nan')):.3f}, chance {m['chance_accuracy']:.3f})"
+        )
+
+    # ---- the comparison with the whole-trajectory policy -------------------------------------------
+    comparison = None
+    if cfg.baseline:
+        from cmaskill.skills.compare import compare_with_baseline
+
+        comparison = compare_with_baseline(cfg, plans, lab, out, progress=progress)
+
+    manifest = {
+        "format": MANIFEST_VERSION,
+        "kind": "cmaskill.skills",
+        "complete": True,
+        "data": str(cfg.data),
+        "labels": lab.source,
+        "label_method": lab.method,
+        "total_steps": total,
+        "budget": cfg.budget,
+        "modalities_mode": cfg.modalities,
+        "selection_rule": "keep modalities whose mean attention importance within the skill >= threshold "
+        "(default 1/(2N)); see cmaskill.skills.selection",
+        "skills": [asdict(p) for p in plans],
+        "selector": "selector",
+        "selector_metrics": selector.metrics,
+        "switch": cfg.selector.switch.to_dict(),
+        "env_args": env_args,
+        "baseline": cfg.baseline,
+        "comparison": comparison,
+        "skill_results": results,
+        "wall_s": time.perf_counter() - t0,
+    }
+    tmp = out / (MANIFEST_FILE + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2, default=_json_default))
+    tmp.replace(out / MANIFEST_FILE)
+    return manifest
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))

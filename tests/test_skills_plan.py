@@ -1,0 +1,193 @@
+"""train-skills input checks and planning on a small fake demo file (no simulator, no training)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cli.main import run
+from cmaskill.data.episode import Episode
+from cmaskill.data.writer import DemoWriter
+from cmaskill.errors import UserError
+from cmaskill.segment.io import AttentionWriter, dataset_fingerprint, save_labels
+from cmaskill.skills.train_skills import TrainSkillsConfig, plan_skills
+from cmaskill_sim import names
+
+
+def fake_episode(seed: int, cameras: tuple[str, ...] = (), size: int = 16) -> Episode:
+    """All six primitives in order, 4-9 steps each; proprio dim 0 = primitive id + noise."""
+    rng = np.random.default_rng(seed)
+    prim = np.repeat(np.arange(len(names.PRIMITIVES)), rng.integers(4, 10, size=len(names.PRIMITIVES)))
+    n = len(prim)
+    proprio = rng.normal(0, 0.05, (n, names.PROPRIO_DIM)).astype(np.float32)
+    proprio[:, 0] += prim
+    tactile = np.zeros((n, names.TACTILE_DIM), np.float32)
+    tactile[prim >= 3] = 1.0
+    obs = {names.PROPRIO: proprio, names.TACTILE: tactile}
+    for cam in cameras:
+        obs[cam] = rng.integers(0, 255, (n, size, size, 3), dtype=np.uint8)
+    obs[names.PARTS_POSES] = np.zeros((n, names.PARTS_POSES_DIM), np.float32)
+    actions = np.zeros((n, names.ACTION_DIM), np.float32)
+    actions[:, 0] = prim * 0.1 + np.arange(n) * 0.001
+    return Episode(
+        obs=obs,
+        actions=actions,
+        rewards=np.zeros(n, np.float32),
+        dones=np.zeros(n, np.uint8),
+        states=np.zeros((n, 4)),
+        primitive=prim.astype(np.int64),
+        success=True,
+        seed=seed,
+    )
+
+
+def make_demo_file(path, n: int = 10, cameras: tuple[str, ...] = (), size: int = 16) -> str:
+    env_args = {
+        "env_name": names.ENV_ID,
+        "type": 2,
+        "env_kwargs": {"image_size": size, "cameras": list(cameras)},
+    }
+    with DemoWriter.create(path, env_args, {"seed": 0, "n": n}) as w:
+        for i in range(n):
+            w.append(fake_episode(i, cameras, size), attempt=i)
+    return str(path)
+
+
+def _lengths(path) -> dict[str, int]:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        return {d: int(f["data"][d]["actions"].shape[0]) for d in f["data"]}
+
+
+@pytest.fixture
+def demo_file(tmp_path) -> str:
+    return make_demo_file(tmp_path / "demos.h5")
+
+
+def test_plan_expert_labels_equal_budget(demo_file) -> None:
+    plans, total, lab = plan_skills(TrainSkillsConfig(data=demo_file, total_steps=600))
+    assert total == 600 and [p.steps for p in plans] == [100] * 6
+    assert [p.name for p in plans] == list(names.PRIMITIVES)
+    assert all(p.modalities == [names.PROPRIO, names.TACTILE] for p in plans)
+    assert all(p.train_frames > 0 for p in plans)
+    assert plans[0].dir == "skill_0_reach_base"
+
+
+def test_plan_segment_labels_and_mismatch(demo_file, tmp_path) -> None:
+    lengths = _lengths(demo_file)
+    labels = {d: (np.arange(n) * 3 // n).astype(np.int64) for d, n in lengths.items()}
+    fp = dataset_fingerprint(demo_file)
+    seg = save_labels(
+        tmp_path / "seg.h5",
+        labels,
+        source=demo_file,
+        source_fingerprint=fp,
+        method="temporal",
+        k=3,
+        features="embedding",
+    )
+    plans, _, lab = plan_skills(
+        TrainSkillsConfig(data=demo_file, labels=str(seg), total_steps=30, budget="proportional")
+    )
+    assert lab.k == 3 and lab.method == "temporal" and sum(p.steps for p in plans) == 30
+    # lengths that do not match the demos
+    bad = dict(labels)
+    first = sorted(bad)[0]
+    bad[first] = bad[first][:-1]
+    seg2 = save_labels(
+        tmp_path / "seg2.h5", bad, source=demo_file, source_fingerprint=fp, method="t", k=3, features="e"
+    )
+    with pytest.raises(UserError, match="steps"):
+        plan_skills(TrainSkillsConfig(data=demo_file, labels=str(seg2), total_steps=30))
+    # demos that the data does not have
+    bad = {f"demo_{100 + i}": v for i, v in enumerate(labels.values())}
+    seg3 = save_labels(
+        tmp_path / "seg3.h5", bad, source=demo_file, source_fingerprint=fp, method="t", k=3, features="e"
+    )
+    with pytest.raises(UserError, match="do not match the demos"):
+        plan_skills(TrainSkillsConfig(data=demo_file, labels=str(seg3), total_steps=30))
+
+
+def test_plan_skill_without_training_frames(demo_file, tmp_path) -> None:
+    lengths = _lengths(demo_file)
+    labels = {d: (np.arange(n) * 3 // n).astype(np.int64) for d, n in lengths.items()}  # id 3 never used
+    seg = save_labels(
+        tmp_path / "seg.h5",
+        labels,
+        source=demo_file,
+        source_fingerprint=dataset_fingerprint(demo_file),
+        method="t",
+        k=4,
+        features="e",
+    )
+    with pytest.raises(UserError, match="no training frames"):
+        plan_skills(TrainSkillsConfig(data=demo_file, labels=str(seg), total_steps=40))
+
+
+def _attention_file(path, demo_file) -> str:
+    mods = [names.PROPRIO, names.TACTILE]
+    w = AttentionWriter(
+        path, {"source": demo_file, "source_fingerprint": dataset_fingerprint(demo_file), "modalities": mods}
+    )
+    import h5py
+
+    with h5py.File(demo_file, "r") as f:
+        for d in f["data"]:
+            prim = f["data"][d]["primitive"][()]
+            imp = np.where((prim < 3)[:, None], [0.9, 0.1], [0.3, 0.7]).astype(np.float32)
+            w.add(d, {"modality_importance": imp, "primitive": prim})
+    w.close()
+    return str(path)
+
+
+def test_plan_attention_selection(demo_file, tmp_path) -> None:
+    att = _attention_file(tmp_path / "att.h5", demo_file)
+    plans, _, _ = plan_skills(
+        TrainSkillsConfig(data=demo_file, modalities="attention", attention=att, total_steps=60)
+    )
+    assert [p.modalities for p in plans[:3]] == [[names.PROPRIO]] * 3
+    assert [p.modalities for p in plans[3:]] == [[names.PROPRIO, names.TACTILE]] * 3
+    assert plans[0].selection["threshold"] == pytest.approx(0.25)
+    with pytest.raises(UserError, match="no modality"):
+        plan_skills(
+            TrainSkillsConfig(
+                data=demo_file, modalities="attention", attention=att, threshold=0.95, total_steps=60
+            )
+        )
+
+
+def test_config_bad_values(demo_file) -> None:
+    with pytest.raises(UserError, match="needs --attention"):
+        TrainSkillsConfig(data=demo_file, modalities="attention")
+    with pytest.raises(UserError, match="modalities"):
+        TrainSkillsConfig(data=demo_file, modalities="sonar")
+    with pytest.raises(UserError, match="total_steps"):
+        TrainSkillsConfig(data=demo_file, total_steps=0)
+    with pytest.raises(UserError, match="total_steps"):
+        plan_skills(TrainSkillsConfig(data=demo_file, total_steps=3))  # fewer steps than skills
+    with pytest.raises(UserError, match="lacks"):
+        plan_skills(TrainSkillsConfig(data=demo_file, modalities="front_rgb", total_steps=60))
+
+
+def test_cli_bad_input_one_line(demo_file, tmp_path, capsys) -> None:
+    seg = tmp_path / "nope.h5"
+    assert (
+        run(
+            [
+                "train-skills",
+                "--data",
+                demo_file,
+                "--labels",
+                str(seg),
+                "--total-steps",
+                "60",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:")
+    assert not (tmp_path / "o").exists()
