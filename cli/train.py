@@ -1,0 +1,67 @@
+"""`cmaskill train`: train the CMA diffusion policy on a demo file (library: cmaskill.train.train)."""
+
+from __future__ import annotations
+
+import os
+
+import typer
+
+from cli.app import app
+
+
+@app.command("train")
+def train_cmd(
+    data: str = typer.Option(..., "--data", help="Demo file (HDF5) from `cmaskill collect`."),
+    modalities: str = typer.Option(
+        "all", help="all, or a comma list of front_rgb,wrist_rgb,proprio,tactile."
+    ),
+    preset: str = typer.Option(
+        "cpu",
+        help="cpu (small, trains here in well under an hour) or paper (U-Net 256/512/1024, 1.2 M steps).",
+    ),
+    steps: int = typer.Option(None, help="Optimiser steps (default: the preset's)."),
+    batch_size: int = typer.Option(None, help="Batch size per process (default: the preset's, 32)."),
+    image_encoder: str = typer.Option(
+        None,
+        help="conv (trainable CNN) or r3m (frozen R3M ResNet-18); default r3m when --r3m-weights is given, else conv.",
+    ),
+    r3m_weights: str = typer.Option(None, help="The official R3M ResNet-18 checkpoint file (model.pt)."),
+    device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda."),
+    seed: int = typer.Option(0, help="Seed of initialisation, shuffling and noise."),
+    out: str = typer.Option(
+        "runs/train", help="Run directory (config.json, checkpoint/, metrics.csv, loss.png, policy/)."
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the run in --out from its last checkpoint."
+    ),
+    eval_every: int = typer.Option(
+        None, help="Steps between validation evaluations (default: the preset's)."
+    ),
+    num_workers: int = typer.Option(0, help="DataLoader worker processes."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Train the multi-modal CMA diffusion policy (works under `torchrun --nproc_per_node N` too)."""
+    from cmaskill.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        data=data,
+        modalities=modalities,
+        preset=preset,
+        steps=steps,
+        batch_size=batch_size,
+        image_encoder=image_encoder,
+        r3m_weights=r3m_weights,
+        device=device,
+        seed=seed,
+        out=out,
+        resume=resume,
+        eval_every=eval_every,
+        num_workers=num_workers,
+    )
+    result = train(cfg, progress=progress)
+    if result.world_size == 1 or os.environ.get("RANK", "0") == "0":
+        val = "n/a" if result.val_loss is None else f"{result.val_loss:.4f}"
+        typer.echo(
+            f"trained {result.steps} steps ({result.preset} preset, {result.steps_per_s:.2f} steps/s): "
+            f"train loss {result.train_loss:.4f}, val loss {val} -> {result.policy_dir}"
+        )
