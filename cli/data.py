@@ -1,0 +1,120 @@
+"""`cmaskill collect`, `cmaskill info`, `cmaskill replay`: thin wrappers over cmaskill.data."""
+
+from __future__ import annotations
+
+import json
+
+import typer
+
+from cli.app import app
+from cmaskill_sim import names
+
+
+def _split(value: str) -> tuple[str, ...]:
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
+@app.command()
+def collect(
+    n: int = typer.Option(50, "--n", help="Successful demos to collect."),
+    out: str = typer.Option("data/one_leg.h5", "--out", help="HDF5 file to write."),
+    seed: int = typer.Option(0, help="Attempt j uses seed + j."),
+    randomness: str = typer.Option(
+        "low", help="Initial-pose randomness: " + ", ".join(names.RANDOMNESS_LEVELS) + "."
+    ),
+    workers: str = typer.Option(
+        "auto", help="Worker processes: 'auto' (CPU count) or an integer; 1 = no pool."
+    ),
+    image_size: int = typer.Option(96, help="Camera image side in pixels."),
+    cameras: str = typer.Option(",".join(names.CAMERAS), help="Comma-separated cameras to record."),
+    noise: float | None = typer.Option(None, help="Expert action noise (default: the expert's own)."),
+    keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
+    max_attempts: int | None = typer.Option(None, help="Give up after this many attempts (default 2n+20)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted file up to --n."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing file."),
+    source: str = typer.Option("expert", hidden=True, help="Episode source: expert | fake (no simulator)."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+) -> None:
+    """Run the scripted expert and write successful demos to a robomimic-layout HDF5 file."""
+    from cmaskill.data.collect import CollectConfig
+    from cmaskill.data.collect import collect as run_collect
+
+    cfg = CollectConfig(
+        n=n,
+        out=out,
+        seed=seed,
+        randomness=randomness,
+        workers=workers,
+        image_size=image_size,
+        cameras=_split(cameras),
+        noise=noise,
+        keep_failures=keep_failures,
+        max_attempts=max_attempts,
+        resume=resume,
+        overwrite=overwrite,
+        source=source,
+    )
+    s = run_collect(cfg, progress=progress)
+    if as_json:
+        typer.echo(json.dumps(s, indent=2))
+    else:
+        typer.echo(
+            f"{s['path']}: {s['successful_demos']}/{s['wanted']} demos from {s['attempts']} attempts "
+            f"({s['failures']} failed); this run {s['new_demos']} demos in {s['wall_s']:.1f} s "
+            f"with {s['workers']} workers; {s['file_bytes'] / 1e6:.1f} MB"
+        )
+    if s["interrupted"]:
+        typer.echo(f"interrupted: finished demos kept; continue with --resume --out {out}", err=True)
+        raise typer.Exit(130)
+    if not s["complete"]:
+        typer.echo(f"only {s['successful_demos']} of {n} demos after {s['attempts']} attempts", err=True)
+        raise typer.Exit(1)
+
+
+@app.command()
+def info(
+    file: str = typer.Argument(..., help="HDF5 demo file (robomimic layout)."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
+) -> None:
+    """Show what a demo file holds: demos, samples, keys, primitives, masks, env args."""
+    from cmaskill.data.info import describe, format_description
+
+    desc = describe(file)
+    typer.echo(json.dumps(desc, indent=2) if as_json else format_description(desc))
+
+
+@app.command()
+def replay(
+    file: str = typer.Argument(..., help="HDF5 demo file."),
+    demo: str = typer.Option("0", help="Demo index or name (3 or demo_3)."),
+    out: str = typer.Option("demo.mp4", help="MP4 to write."),
+    frames: str = typer.Option(
+        "render", help="render: restore each state and render it; recorded: stored images."
+    ),
+    check_actions: bool = typer.Option(
+        True, help="Also replay the actions from the first state and report drift."
+    ),
+    fps: int = typer.Option(names.CONTROL_HZ, help="Video frame rate."),
+    as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
+) -> None:
+    """Render a recorded demo to MP4 and report how far replaying its actions drifts."""
+    from cmaskill.data.replay import ReplayConfig
+    from cmaskill.data.replay import replay as run_replay
+
+    report = run_replay(
+        ReplayConfig(path=file, demo=demo, out=out, frames=frames, check_actions=check_actions, fps=fps)
+    )
+    if as_json:
+        typer.echo(json.dumps(report, indent=2))
+        return
+    typer.echo(f"{report['demo']}: {report['steps']} steps -> {report.get('video')}")
+    if "state_restore_max_abs" in report:
+        typer.echo(f"state restore: max |get_state - recorded| = {report['state_restore_max_abs']:.3g}")
+    ar = report.get("action_replay")
+    if ar:
+        typer.echo(
+            f"action replay: ee max err {ar['ee_pos_max_err_m'] * 1000:.3f} mm, parts max err "
+            f"{ar['parts_pos_max_err_m'] * 1000:.3f} mm, first step > 1 mm: {ar['first_step_over_1mm']}, "
+            f"success recorded {ar['success_recorded']} / replayed {ar['success_replayed']}"
+        )

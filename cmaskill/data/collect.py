@@ -1,0 +1,359 @@
+"""`cmaskill collect`: run the scripted expert in worker processes and append demos crash-safely.
+
+Attempt j always uses seed ``cfg.seed + j``; results are committed strictly in attempt order, so the file
+does not depend on the number of workers or on where a run was interrupted and resumed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import signal
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from cmaskill.data import schema
+from cmaskill.data.episode import Episode, fake_episode
+from cmaskill.data.writer import DemoWriter
+from cmaskill_sim import names
+from cmaskill_sim.errors import UserError
+
+
+def run_expert_episode(seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any]) -> Episode:
+    """Run one scripted-expert episode in a fresh env and return every step's arrays.
+
+    obs t, state t (``env.get_state()`` before the action) and the expert's primitive label are recorded
+    for each step t, then action t is applied; the episode ends on termination or truncation.
+    """
+    from cmaskill_sim.env import OneLegEnv
+    from cmaskill_sim.expert import ScriptedExpert
+
+    env = OneLegEnv(**env_kwargs)
+    try:
+        obs, info = env.reset(seed=seed)
+        expert = ScriptedExpert(seed=seed, **expert_kwargs)
+        expert.reset(obs)
+        frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+        actions, rewards, dones, states, labels = [], [], [], [], []
+        prim_index = {p: i for i, p in enumerate(names.PRIMITIVES)}
+        done = False
+        while not done:
+            for key, value in obs.items():
+                frames[key].append(np.asarray(value))
+            states.append(np.asarray(env.get_state(), dtype=np.float64))
+            action = np.asarray(expert.act(obs), dtype=np.float32)
+            labels.append(prim_index[expert.primitive])
+            obs, reward, terminated, truncated, info = env.step(action)
+            done = bool(terminated or truncated)
+            actions.append(action)
+            rewards.append(float(reward))
+            dones.append(int(terminated))
+        return Episode(
+            obs={k: np.stack(v) for k, v in frames.items()},
+            actions=np.stack(actions).astype(np.float32),
+            rewards=np.asarray(rewards, dtype=np.float32),
+            dones=np.asarray(dones, dtype=np.uint8),
+            states=np.stack(states),
+            primitive=np.asarray(labels, dtype=np.int64),
+            success=bool(info.get("success", False)),
+            seed=seed,
+            info={k: info[k] for k in ("stage", "stage_index", "screw_turns") if k in info},
+        )
+    finally:
+        env.close()
+
+
+def _expert_env_settings(env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Every sim setting (defaults included) for env_args, from the env's own config."""
+    from cmaskill_sim.env import EnvConfig
+
+    return EnvConfig(**env_kwargs).to_dict()
+
+
+@dataclass(frozen=True)
+class EpisodeSource:
+    """Where episodes come from: ``run(seed, env_kwargs, expert_kwargs)`` (module-level, picklable) and
+    ``env_settings(env_kwargs)`` (the full env config recorded in env_args)."""
+
+    run: Callable[[int, dict[str, Any], dict[str, Any]], Episode]
+    env_settings: Callable[[dict[str, Any]], dict[str, Any]]
+
+
+# "fake" makes random arrays with the real shapes: tests, benchmarks and smoke runs without the sim.
+SOURCES: dict[str, EpisodeSource] = {
+    "expert": EpisodeSource(run_expert_episode, _expert_env_settings),
+    "fake": EpisodeSource(fake_episode, dict),
+}
+
+
+@dataclass
+class CollectConfig:
+    """Settings of one collection run (JSON-able; ``settings()`` is what must match on --resume)."""
+
+    n: int = 50  # successful demos wanted
+    out: str = "data/one_leg.h5"
+    seed: int = 0  # attempt j uses seed + j (env reset and expert)
+    randomness: str = "low"  # one of names.RANDOMNESS_LEVELS
+    workers: int | str = "auto"  # "auto" = CPU count; 1 = run in this process
+    image_size: int = 96
+    cameras: tuple[str, ...] = names.CAMERAS
+    tactile: bool = True
+    max_steps: int = names.MAX_EPISODE_STEPS
+    noise: float | None = None  # expert action noise; None = the expert's default
+    keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
+    max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
+    resume: bool = False
+    overwrite: bool = False
+    source: str = "expert"  # key of SOURCES
+    env_options: dict[str, Any] = field(default_factory=dict)  # extra env kwargs (or fake_* knobs)
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        if not isinstance(self.n, int) or self.n < 1:
+            raise UserError(f"n must be an integer >= 1, got {self.n!r} (e.g. --n 50)")
+        if self.randomness not in names.RANDOMNESS_LEVELS:
+            raise UserError(
+                f"randomness must be one of {', '.join(names.RANDOMNESS_LEVELS)}, got {self.randomness!r}"
+            )
+        if isinstance(self.workers, str):
+            if self.workers != "auto":
+                try:
+                    self.workers = int(self.workers)
+                except ValueError:
+                    raise UserError(
+                        f"workers must be 'auto' or an integer >= 1, got {self.workers!r}"
+                    ) from None
+        if not isinstance(self.workers, str) and self.workers < 1:
+            raise UserError(f"workers must be 'auto' or an integer >= 1, got {self.workers!r}")
+        if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
+            raise UserError(f"image_size must be an integer in [16, 1024], got {self.image_size!r}")
+        bad = [c for c in self.cameras if c not in names.CAMERAS]
+        if bad:
+            raise UserError(f"cameras must be among {', '.join(names.CAMERAS)}, got {', '.join(bad)}")
+        if not 1 <= self.max_steps <= 100_000:
+            raise UserError(f"max_steps must be in [1, 100000], got {self.max_steps!r}")
+        if self.noise is not None and self.noise < 0:
+            raise UserError(f"noise must be >= 0, got {self.noise!r}")
+        if self.max_attempts is not None and self.max_attempts < 1:
+            raise UserError(f"max_attempts must be >= 1, got {self.max_attempts!r}")
+        if self.resume and self.overwrite:
+            raise UserError("choose one of --resume and --overwrite, not both")
+        if self.source not in SOURCES:
+            raise UserError(f"source must be one of {', '.join(SOURCES)}, got {self.source!r}")
+        if not str(self.out):
+            raise UserError("out must be a file path, got ''")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["cameras"] = list(self.cameras)
+        return d
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of the env (OneLegEnv(**kwargs))."""
+        kw: dict[str, Any] = {
+            "randomness": self.randomness,
+            "image_size": self.image_size,
+            "cameras": tuple(self.cameras),
+            "tactile": self.tactile,
+            "max_steps": self.max_steps,
+        }
+        kw.update(self.env_options)
+        return kw
+
+    def expert_kwargs(self) -> dict[str, Any]:
+        return {} if self.noise is None else {"noise": float(self.noise)}
+
+    def settings(self) -> dict[str, Any]:
+        """Everything that determines the demos (JSON-able); a resumed run must match it exactly."""
+        env = self.env_kwargs()
+        env["cameras"] = list(env["cameras"])
+        return {
+            "seed": self.seed,
+            "source": self.source,
+            "env_kwargs": env,
+            "expert_kwargs": self.expert_kwargs(),
+            "keep_failures": self.keep_failures,
+            "format_version": schema.FORMAT_VERSION,
+        }
+
+    def resolved_workers(self) -> int:
+        return (os.cpu_count() or 1) if self.workers == "auto" else int(self.workers)  # type: ignore[arg-type]
+
+    def resolved_max_attempts(self) -> int:
+        return self.max_attempts if self.max_attempts is not None else 2 * self.n + 20
+
+
+def _json_norm(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, sort_keys=True, default=str))
+
+
+def _check_out_path(cfg: CollectConfig) -> Path:
+    """Validate --out before any work (existing file, directory, writability)."""
+    out = Path(cfg.out)
+    if out.is_dir():
+        raise UserError(f"out {out} is a directory; give a file path such as {out / 'one_leg.h5'}")
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(
+            f"cannot create the folder {parent} for --out ({exc.strerror}); choose a writable path"
+        ) from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write to {parent} (permission denied); choose a writable --out")
+    if out.exists():
+        if not (cfg.resume or cfg.overwrite):
+            raise UserError(f"{out} exists; pass --resume to continue it or --overwrite to replace it")
+        if cfg.resume and not os.access(out, os.W_OK):
+            raise UserError(f"cannot write to {out} (permission denied); --resume needs a writable file")
+    return out
+
+
+def _open_resume(out: Path, cfg: CollectConfig) -> DemoWriter:
+    if not h5py.is_hdf5(out):
+        raise UserError(f"{out} is not an HDF5 file; cannot --resume it (use --overwrite to replace it)")
+    writer = DemoWriter.append_to(out)
+    stored = writer.settings()
+    wanted = _json_norm(cfg.settings())
+    if stored != wanted:
+        writer.close()
+        diffs = _diff(stored, wanted)
+        raise UserError(
+            f"--resume: {out} was collected with other settings ({diffs}); rerun with the same settings "
+            f"or use --overwrite"
+        )
+    return writer
+
+
+def _diff(stored: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> str:
+    parts = []
+    for key in sorted(set(stored) | set(wanted)):
+        a, b = stored.get(key, "<unset>"), wanted.get(key, "<unset>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            sub = _diff(a, b, f"{prefix}{key}.")
+            if sub:
+                parts.append(sub)
+        elif a != b:
+            parts.append(f"{prefix}{key}: file {a!r}, now {b!r}")
+    return "; ".join(parts)
+
+
+def _ignore_sigint() -> None:
+    # Ctrl-C goes to the whole process group: only the parent handles it and stops the pool.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+class _InProcess:
+    """A stand-in for a pool with one worker: runs the episode when its result is asked for."""
+
+    class _Lazy:
+        def __init__(self, fn: Callable[..., Episode], args: tuple[Any, ...]) -> None:
+            self._fn, self._args = fn, args
+
+        def get(self) -> Episode:
+            return self._fn(*self._args)
+
+    def apply_async(self, fn: Callable[..., Episode], args: tuple[Any, ...]) -> _InProcess._Lazy:
+        return _InProcess._Lazy(fn, args)
+
+    def terminate(self) -> None:
+        pass
+
+    def join(self) -> None:
+        pass
+
+
+def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
+    """Collect ``cfg.n`` successful demos into ``cfg.out`` (see module doc); returns a JSON-able summary.
+
+    Raises UserError for bad settings or paths before doing any work. Ctrl-C stops cleanly: committed
+    demos are kept and the summary says ``interrupted``.
+    """
+    from tqdm import tqdm
+
+    out = _check_out_path(cfg)
+    source = SOURCES[cfg.source]
+    if cfg.resume and out.exists():
+        writer = _open_resume(out, cfg)
+    else:
+        env_kwargs = cfg.env_kwargs()
+        env_args = {
+            "env_name": names.ENV_ID,
+            "type": schema.ROBOMIMIC_GYM_TYPE,
+            "env_kwargs": _json_norm(source.env_settings(env_kwargs)),
+            "collection": cfg.settings(),
+        }
+        writer = DemoWriter.create(out, _json_norm(env_args), _json_norm(cfg.settings()))
+
+    workers = cfg.resolved_workers()
+    max_attempts = cfg.resolved_max_attempts()
+    start_successes, start_attempts = writer.num_success, writer.attempts
+    t0 = time.perf_counter()
+    pool: Any = (
+        _InProcess() if workers == 1 else mp.get_context("spawn").Pool(workers, initializer=_ignore_sigint)
+    )
+    bar = tqdm(
+        total=cfg.n,
+        initial=min(writer.num_success, cfg.n),
+        unit="demo",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    interrupted = False
+    try:
+        env_kwargs, expert_kwargs = cfg.env_kwargs(), cfg.expert_kwargs()
+        next_attempt = writer.attempts
+        pending: deque[tuple[int, Any]] = deque()
+        while writer.num_success < cfg.n:
+            # keep every worker busy (2 in flight each), never beyond the attempt budget
+            while len(pending) < 2 * workers and next_attempt < max_attempts:
+                seed = cfg.seed + next_attempt
+                pending.append(
+                    (next_attempt, pool.apply_async(source.run, (seed, env_kwargs, expert_kwargs)))
+                )
+                next_attempt += 1
+            if not pending:
+                break  # attempt budget spent
+            attempt, result = pending.popleft()
+            episode: Episode = result.get()
+            if episode.success or cfg.keep_failures:
+                writer.append(episode, attempt)
+            else:
+                writer.record_failure(attempt)
+            if episode.success:
+                bar.update(1)
+            bar.set_postfix(attempts=writer.attempts, failed=writer.failures)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+        pool.terminate()
+        pool.join()
+        kept = writer.close(publish=not interrupted)
+    wall = time.perf_counter() - t0
+    new = writer.num_success - start_successes
+    return {
+        "path": str(kept) if kept else None,
+        "demos": writer.num_demos,
+        "successful_demos": writer.num_success,
+        "wanted": cfg.n,
+        "complete": writer.num_success >= cfg.n,
+        "interrupted": interrupted,
+        "attempts": writer.attempts,
+        "failures": writer.failures,
+        "new_demos": new,
+        "new_attempts": writer.attempts - start_attempts,
+        "workers": workers,
+        "wall_s": round(wall, 3),
+        "demos_per_s": round(new / wall, 4) if wall > 0 else None,
+        "file_bytes": kept.stat().st_size if kept and kept.exists() else 0,
+    }

@@ -1,0 +1,253 @@
+"""Training windows over a demo file: a torch Dataset, lazily opened so DataLoader workers work.
+
+One item per (demo, step t): observations at steps t-To+1..t and actions t-To+1..t-To+H, with indices
+clamped into [0, N-1] (edges padded by repeating the first / last frame - Diffusion Policy convention;
+the policy executes the chunk from index To-1, the action taken at step t).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from cmaskill.data import schema
+from cmaskill_sim import names
+from cmaskill_sim.errors import UserError
+
+ACTION_KEY = "action"
+
+
+def open_demo_file(path: str | os.PathLike[str]) -> h5py.File:
+    """Open a robomimic-layout file read-only (UserError if missing, not HDF5, or without ``data``).
+
+    File locking is off so a file can be read while ``collect`` is still appending to it.
+    """
+    p = os.fspath(path)
+    if not os.path.exists(p):
+        raise UserError(f"{p} does not exist; give the path of an HDF5 demo file (see cmaskill collect)")
+    if os.path.isdir(p) or not h5py.is_hdf5(p):
+        raise UserError(f"{p} is not an HDF5 file; give a demo file written by cmaskill collect or robomimic")
+    try:
+        f = h5py.File(p, "r", locking=False)
+    except OSError as exc:
+        raise UserError(f"cannot read {p} ({exc})") from None
+    if schema.DATA not in f or not isinstance(f[schema.DATA], h5py.Group):
+        f.close()
+        raise UserError(f"{p} has no '{schema.DATA}' group; not a robomimic-layout demo file")
+    return f
+
+
+def mask_demos(f: h5py.File, mask: str | None) -> list[str]:
+    """Demo names of ``mask`` (``None``: every demo), in robomimic order."""
+    all_demos = schema.sorted_demo_names(f[schema.DATA].keys())
+    if mask is None:
+        return all_demos
+    masks = f.get(schema.MASK)
+    if masks is None or mask not in masks:
+        have = ", ".join(masks.keys()) if masks is not None else "none"
+        raise UserError(f"mask {mask!r} not in {f.filename} (masks: {have}); pass one of them or mask=None")
+    listed = [m.decode() if isinstance(m, bytes) else str(m) for m in masks[mask][()]]
+    missing = [d for d in listed if d not in f[schema.DATA]]
+    if missing:
+        raise UserError(f"mask {mask!r} of {f.filename} names missing demos: {', '.join(missing[:5])}")
+    return schema.sorted_demo_names(listed)
+
+
+class WindowDataset(Dataset):
+    """Windows of ``obs_steps`` observations and ``horizon`` actions, one per (demo, step).
+
+    Item: ``obs`` {modality: (To, H, W, 3) uint8 | (To, D) float32}, ``action`` (horizon, 10) float32,
+    ``primitive`` / ``label`` int64 at step t, ``demo_index`` (into :attr:`demo_keys`) and ``t`` int64.
+    ``primitives`` keeps only steps whose expert label is in the set; ``labels`` (demo name -> (N,)
+    int array) replaces ``label``; ``label_subset`` keeps only steps whose label is in the subset.
+    Low-dim arrays are read once into memory; images are read per item from the lazily opened file.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        modalities: Sequence[str],
+        mask: str | None = schema.TRAIN,
+        obs_steps: int = 2,
+        horizon: int = 16,
+        primitives: Sequence[int] | None = None,
+        labels: Mapping[str, np.ndarray] | None = None,
+        label_subset: Sequence[int] | None = None,
+    ) -> None:
+        if isinstance(modalities, str):
+            modalities = [modalities]
+        if not modalities:
+            raise UserError("modalities is empty; pass at least one of " + ", ".join(names.MODALITIES))
+        if obs_steps < 1:
+            raise UserError(f"obs_steps must be >= 1, got {obs_steps}")
+        if horizon < obs_steps:
+            raise UserError(f"horizon must be >= obs_steps ({obs_steps}), got {horizon}")
+        self.path = os.fspath(path)
+        self.modalities = list(dict.fromkeys(modalities))
+        self.obs_steps, self.horizon = int(obs_steps), int(horizon)
+        self._file: h5py.File | None = None
+        self._pid: int | None = None
+
+        with open_demo_file(self.path) as f:
+            data = f[schema.DATA]
+            self.demo_keys: list[str] = mask_demos(f, mask)
+            if not self.demo_keys:
+                raise UserError(f"mask {mask!r} of {self.path} holds no demos")
+            self.env_args: dict[str, Any] = _json_attr(data.attrs.get(schema.ENV_ARGS, "{}"))
+            names_attr = data.attrs.get(schema.PRIMITIVE_NAMES)
+            self.primitive_names: list[str] = (
+                _json_attr(names_attr) if names_attr is not None else list(names.PRIMITIVES)
+            )
+            first = data[self.demo_keys[0]]
+            for m in self.modalities:
+                if f"{schema.OBS}/{m}" not in first:
+                    have = ", ".join(first[schema.OBS].keys()) if schema.OBS in first else "none"
+                    raise UserError(f"modality {m!r} not in {self.path} (obs keys: {have})")
+            self.shape_meta: dict[str, tuple[int, ...]] = {
+                m: tuple(first[schema.OBS][m].shape[1:]) for m in self.modalities
+            }
+            self.image_modalities = [m for m in self.modalities if len(self.shape_meta[m]) == 3]
+            lowdim = [m for m in self.modalities if m not in self.image_modalities]
+            self.lengths = np.array(
+                [int(data[d][schema.ACTIONS].shape[0]) for d in self.demo_keys], dtype=np.int64
+            )
+            # small per-step arrays live in memory (pickled to DataLoader workers; a few MB for 50 demos)
+            self._actions = [data[d][schema.ACTIONS][()].astype(np.float32) for d in self.demo_keys]
+            self._lowdim = {
+                m: [data[d][schema.OBS][m][()].astype(np.float32) for d in self.demo_keys] for m in lowdim
+            }
+            self._primitive = []
+            for d, n in zip(self.demo_keys, self.lengths, strict=True):
+                if schema.PRIMITIVE in data[d]:
+                    self._primitive.append(data[d][schema.PRIMITIVE][()].astype(np.int64))
+                else:  # a robomimic file without labels: -1 = unknown
+                    self._primitive.append(np.full(int(n), -1, dtype=np.int64))
+
+        if labels is not None:
+            self._label = []
+            for d, n in zip(self.demo_keys, self.lengths, strict=True):
+                if d not in labels:
+                    raise UserError(
+                        f"labels have no entry for {d}; the label file must cover every demo of the mask"
+                    )
+                lab = np.asarray(labels[d]).astype(np.int64).reshape(-1)
+                if lab.shape[0] != n:
+                    raise UserError(f"labels[{d!r}] has {lab.shape[0]} steps but the demo has {n}")
+                self._label.append(lab)
+        else:
+            self._label = self._primitive
+
+        keep_demo, keep_t = [], []
+        for i, n in enumerate(self.lengths):
+            ok = np.ones(int(n), dtype=bool)
+            if primitives is not None:
+                ok &= np.isin(self._primitive[i], np.asarray(list(primitives), dtype=np.int64))
+            if label_subset is not None:
+                ok &= np.isin(self._label[i], np.asarray(list(label_subset), dtype=np.int64))
+            ts = np.flatnonzero(ok)
+            keep_demo.append(np.full(ts.shape[0], i, dtype=np.int64))
+            keep_t.append(ts.astype(np.int64))
+        self._index_demo = np.concatenate(keep_demo)
+        self._index_t = np.concatenate(keep_t)
+
+    # ---- torch Dataset -----------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self._index_demo.shape[0])
+
+    def __getitem__(self, idx: int) -> dict[str, Any]:
+        if idx < 0:
+            idx += len(self)
+        if not 0 <= idx < len(self):
+            raise IndexError(f"window {idx} out of range for {len(self)} windows")
+        i, t = int(self._index_demo[idx]), int(self._index_t[idx])
+        n = int(self.lengths[i])
+        obs_idx = np.clip(np.arange(t - self.obs_steps + 1, t + 1), 0, n - 1)
+        act_idx = np.clip(np.arange(t - self.obs_steps + 1, t - self.obs_steps + 1 + self.horizon), 0, n - 1)
+        obs: dict[str, torch.Tensor] = {}
+        for m in self.modalities:
+            if m in self.image_modalities:
+                obs[m] = torch.from_numpy(self._read_frames(i, m, obs_idx))
+            else:
+                obs[m] = torch.from_numpy(self._lowdim[m][i][obs_idx])
+        return {
+            "obs": obs,
+            ACTION_KEY: torch.from_numpy(self._actions[i][act_idx]),
+            "primitive": torch.tensor(self._primitive[i][t], dtype=torch.int64),
+            "label": torch.tensor(self._label[i][t], dtype=torch.int64),
+            "demo_index": torch.tensor(i, dtype=torch.int64),
+            "t": torch.tensor(t, dtype=torch.int64),
+        }
+
+    def _read_frames(self, i: int, key: str, idx: np.ndarray) -> np.ndarray:
+        # read the contiguous in-range block once, then repeat rows for the padding
+        lo, hi = int(idx.min()), int(idx.max()) + 1
+        block = self._h5()[schema.DATA][self.demo_keys[i]][schema.OBS][key][lo:hi]
+        return np.ascontiguousarray(block[idx - lo])
+
+    def _h5(self) -> h5py.File:
+        # one handle per process: a handle inherited through fork must not be shared
+        if self._file is None or self._pid != os.getpid():
+            self._file = h5py.File(self.path, "r", locking=False)
+            self._pid = os.getpid()
+        return self._file
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_file"] = None
+        state["_pid"] = None
+        return state
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    # ---- metadata ----------------------------------------------------------------------------
+    @property
+    def steps(self) -> np.ndarray:
+        """(len, 2) int64 (demo_index, t) of every window, in item order."""
+        return np.stack([self._index_demo, self._index_t], axis=1)
+
+    def stats(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """Per-dimension (min, max) over all frames of the selected demos (not only the kept steps).
+
+        ``key``: an obs modality (any stored obs key) or ``"action"``; shapes are the per-step shape.
+        """
+        if key == ACTION_KEY:
+            arrays = self._actions
+        elif key in self._lowdim:
+            arrays = self._lowdim[key]
+        else:
+            with open_demo_file(self.path) as f:
+                data = f[schema.DATA]
+                if f"{schema.OBS}/{key}" not in data[self.demo_keys[0]]:
+                    raise UserError(f"stats: {key!r} is not an obs key of {self.path} nor 'action'")
+                lo = hi = None
+                for d in self.demo_keys:
+                    arr = data[d][schema.OBS][key][()]
+                    amin, amax = arr.min(axis=0), arr.max(axis=0)
+                    lo = amin if lo is None else np.minimum(lo, amin)
+                    hi = amax if hi is None else np.maximum(hi, amax)
+                return lo, hi  # type: ignore[return-value]
+        cat = np.concatenate(arrays, axis=0)
+        return cat.min(axis=0), cat.max(axis=0)
+
+    def demo_labels(self, demo_index: int) -> np.ndarray:
+        """(N,) int64 labels (external or primitive) of one selected demo."""
+        return self._label[demo_index]
+
+
+def _json_attr(value: Any) -> Any:
+    if isinstance(value, bytes):
+        value = value.decode()
+    try:
+        return json.loads(value)
+    except (TypeError, ValueError):
+        return value
