@@ -1,0 +1,152 @@
+"""A tiny end-to-end skills run: train-skills (6 tiny policies + selector) on a fake demo file, the
+comparison with a tiny whole-trajectory policy, loading the hierarchy with its per-skill modality
+subsets, and a short hierarchical rollout through the evaluation runner (fake env, no simulator)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_skills_plan import _attention_file, make_demo_file
+
+from cmaskill.rollout import PolicySpec, evaluate
+from cmaskill.skills.hierarchical import HierarchicalPolicy
+from cmaskill.skills.selector import SelectorConfig
+from cmaskill.skills.train_skills import TrainSkillsConfig, train_skills
+from cmaskill.train import TrainConfig, train
+from cmaskill_sim import names
+
+TINY = {
+    "policy": {
+        "down_dims": [16, 32],
+        "token_dim": 16,
+        "cma_heads": 2,
+        "horizon": 8,
+        "n_action_steps": 4,
+        "num_inference_steps": 2,
+    },
+    "val_items": 16,
+    "mse_items": 2,
+    "log_every": 1,
+    "warmup_steps": 1,
+}
+
+
+class FakeOneLegEnv:
+    """Low-dim observations only; proprio dim 0 ramps through the six primitives' levels."""
+
+    def __init__(self, randomness: str = "low", cameras: tuple[str, ...] = (), **_: object) -> None:
+        self.cameras = tuple(cameras)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        p = np.zeros(names.PROPRIO_DIM, np.float32)
+        p[0] = min(5.0, self.t / 3.0)
+        tac = np.full(names.TACTILE_DIM, float(p[0] >= 3), np.float32)
+        return {names.PROPRIO: p, names.TACTILE: tac}
+
+    def reset(self, seed: int | None = None):
+        self.t = 0
+        return self._obs(), {"success": False, "stage": names.STAGES[0]}
+
+    def step(self, action):
+        assert np.asarray(action).shape == (names.ACTION_DIM,)
+        self.t += 1
+        return self._obs(), 0.0, False, self.t >= 20, {"success": False, "stage": names.STAGES[0]}
+
+    def close(self) -> None:
+        pass
+
+
+@pytest.fixture(scope="module")
+def skills_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("skills")
+    data = make_demo_file(root / "demos.h5", n=10)
+    base = train(
+        TrainConfig(
+            data=data, modalities="proprio,tactile", steps=12, out=str(root / "flat"), device="cpu", **TINY
+        ),
+        progress=False,
+    )
+    att = _attention_file(root / "att.h5", data)
+    cfg = TrainSkillsConfig(
+        data=data,
+        modalities="attention",
+        attention=att,
+        baseline=str(root / "flat"),
+        out=str(root / "skills"),
+        device="cpu",
+        train_options=TINY,
+        selector=SelectorConfig(epochs=20, hidden=(32,), batch_size=32),
+        compare_windows=16,
+    )
+    manifest = train_skills(cfg, progress=False)
+    return root, data, manifest, base
+
+
+def test_train_skills_outputs(skills_run) -> None:
+    root, _, manifest, _ = skills_run
+    out = root / "skills"
+    assert manifest["complete"] and manifest["total_steps"] == 12  # the baseline's budget
+    assert [s["steps"] for s in manifest["skills"]] == [2] * 6
+    for s in manifest["skills"]:
+        assert (out / s["dir"] / "done.json").is_file()
+        cfg = json.loads((out / s["dir"] / "config.json").read_text())
+        assert cfg["policy"]["modalities"] == s["modalities"]  # the selection is what was trained
+        assert cfg["train"]["label_subset"] == [s["index"]]
+        assert s["selection"]["threshold"] == pytest.approx(0.25)
+    assert manifest["skills"][0]["modalities"] == [names.PROPRIO]
+    assert manifest["skills"][5]["modalities"] == [names.PROPRIO, names.TACTILE]
+    m = manifest["selector_metrics"]
+    assert m["valid_accuracy"] > m["chance_accuracy"]
+    rows = manifest["comparison"]["primitives"]
+    assert [r["name"] for r in rows] == list(names.PRIMITIVES)
+    assert all(np.isfinite(r["baseline_loss"]) and np.isfinite(r["skills_loss"]) for r in rows)
+    for f in ("comparison.csv", "comparison.md", "comparison.png", "skills.json", "selector/selector.json"):
+        assert (out / f).is_file(), f
+
+
+def test_comparison_uses_identical_noise(skills_run) -> None:
+    """Scoring the baseline against itself gives ratio exactly 1: same windows, same noise."""
+    from cmaskill.policy import DiffusionPolicy
+    from cmaskill.skills.compare import score_policies
+    from cmaskill.skills.labels import expert_labels, open_demo_file
+
+    root, data, _, _ = skills_run
+    flat = DiffusionPolicy.load(root / "flat")
+    with open_demo_file(data) as f:
+        lab = expert_labels(f)
+    res = score_policies(data, lab, flat, [flat] * 6, per_group=8)
+    assert all(r["ratio"] == 1.0 for r in res["primitives"])
+
+
+def test_hierarchy_loads_and_honours_subsets(skills_run) -> None:
+    root, _, manifest, _ = skills_run
+    h = HierarchicalPolicy.load(root / "skills")
+    assert [list(p.config.modalities) for p in h.policies] == [s["modalities"] for s in manifest["skills"]]
+    env = FakeOneLegEnv()
+    obs, _ = env.reset(seed=0)
+    h.reset()
+    only = {names.PROPRIO: obs[names.PROPRIO], names.TACTILE: obs[names.TACTILE]}
+    a = h.select_action(only)
+    assert a.shape == (names.ACTION_DIM,) and np.all(np.isfinite(a))
+    assert h.primitive in names.PRIMITIVES
+
+
+def test_tiny_hierarchical_rollout(skills_run) -> None:
+    root, _, _, _ = skills_run
+    res = evaluate(
+        PolicySpec(kind="hierarchical", path=str(root / "skills")),
+        episodes=2,
+        seed=100,
+        progress=False,
+        env_factory="test_skills_e2e:FakeOneLegEnv",
+    )
+    assert res["episodes"] == 2
+    assert res["settings"]["env_kwargs"]["cameras"] == []  # no skill and not the selector needs images
+    for ep in res["per_episode"]:
+        stats = ep["policy_stats"]
+        assert ep["steps"] == 20
+        assert stats["switches"] == len(stats["skill_sequence"]) - 1
+        assert sum(s["steps"] for s in stats["skill_segments"]) == 20
+        assert ep["primitives_visited"] == stats["skill_sequence"]
