@@ -1,0 +1,267 @@
+"""The one module that talks to PyBullet: a wrapper around one ``BulletClient`` in DIRECT mode.
+
+Robot, sensors, screw coupling and task use this class and never import pybullet themselves. Each env
+owns one ``BulletSim`` (one physics server), so many envs can live in one process.
+
+Physics runs at a small fixed timestep with several ``stepSimulation`` calls per 10 Hz action instead of
+``numSubSteps`` (which scales motor force limits and the contact forces PyBullet reports).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pybullet as p
+from pybullet_utils import bullet_client
+
+from cmaskill_sim.paths import urdf_path
+
+
+@dataclass(frozen=True)
+class Contact:
+    """One contact point, body A being the body queried (world frame, N)."""
+
+    body_b: int
+    link_b: int
+    pos_on_a: np.ndarray  # (3,)
+    normal_on_b: np.ndarray  # (3,) points from B toward A
+    normal_force: float
+    friction: np.ndarray  # (3,) lateral friction force vector reported for this point
+
+
+class BulletSim:
+    """A PyBullet physics server plus a registry of bodies by name."""
+
+    def __init__(self, timestep: float, gravity: float = -9.81) -> None:
+        self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        self.timestep = float(timestep)
+        self.gravity = float(gravity)
+        self.bodies: dict[str, int] = {}
+        self.configure()
+
+    # ---- engine -----------------------------------------------------------------------------------
+    def configure(self) -> None:
+        """(Re-)issue the engine parameters (restoreState does not restore them)."""
+        c = self.client
+        c.setTimeStep(self.timestep)
+        c.setGravity(0.0, 0.0, self.gravity)
+        # Deterministic pair ordering: bit-identical runs for the same seed and actions.
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=50)
+
+    def step(self) -> None:
+        self.client.stepSimulation()
+
+    def close(self) -> None:
+        try:
+            self.client.disconnect()
+        except p.error:  # already disconnected
+            pass
+
+    # ---- bodies -----------------------------------------------------------------------------------
+    def load(
+        self,
+        name: str,
+        urdf: str,
+        pos: np.ndarray,
+        quat: np.ndarray = (0.0, 0.0, 0.0, 1.0),
+        fixed: bool = False,
+        self_collision: bool = False,
+    ) -> int:
+        """Load ``assets/urdf/<urdf>`` as body ``name``; returns the body id."""
+        flags = p.URDF_ENABLE_CACHED_GRAPHICS_SHAPES | p.URDF_USE_INERTIA_FROM_FILE
+        if self_collision:
+            flags |= p.URDF_USE_SELF_COLLISION
+        body = self.client.loadURDF(
+            urdf_path(urdf), list(map(float, pos)), list(map(float, quat)), useFixedBase=fixed, flags=flags
+        )
+        self.bodies[name] = body
+        return body
+
+    def body(self, name: str) -> int:
+        return self.bodies[name]
+
+    def num_joints(self, body: int) -> int:
+        return self.client.getNumJoints(body)
+
+    def joint_info(self, body: int, joint: int) -> dict:
+        info = self.client.getJointInfo(body, joint)
+        return {
+            "name": info[1].decode(),
+            "type": info[2],
+            "lower": info[8],
+            "upper": info[9],
+            "max_force": info[10],
+            "max_velocity": info[11],
+            "link_name": info[12].decode(),
+            "movable": info[2] != p.JOINT_FIXED,
+        }
+
+    def base_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        pos, quat = self.client.getBasePositionAndOrientation(body)
+        return np.array(pos), np.array(quat)
+
+    def base_velocity(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        lin, ang = self.client.getBaseVelocity(body)
+        return np.array(lin), np.array(ang)
+
+    def reset_base(
+        self,
+        body: int,
+        pos: np.ndarray,
+        quat: np.ndarray,
+        lin: np.ndarray = (0.0, 0.0, 0.0),
+        ang: np.ndarray = (0.0, 0.0, 0.0),
+    ) -> None:
+        self.client.resetBasePositionAndOrientation(body, list(map(float, pos)), list(map(float, quat)))
+        self.client.resetBaseVelocity(body, list(map(float, lin)), list(map(float, ang)))
+
+    def change_dynamics(self, body: int, link: int, **kwargs: float) -> None:
+        self.client.changeDynamics(body, link, **kwargs)
+
+    # ---- joints -----------------------------------------------------------------------------------
+    def joint_states(self, body: int, joints: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        states = self.client.getJointStates(body, joints)
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    def reset_joint(self, body: int, joint: int, q: float, qd: float = 0.0) -> None:
+        self.client.resetJointState(body, joint, float(q), float(qd))
+
+    def position_control(
+        self,
+        body: int,
+        joints: list[int],
+        targets: np.ndarray,
+        forces: np.ndarray,
+        position_gain: float,
+        velocity_gain: float = 1.0,
+        max_velocity: float | None = None,
+    ) -> None:
+        c = self.client
+        for j, q, f in zip(joints, targets, forces, strict=True):
+            kwargs = {"maxVelocity": float(max_velocity)} if max_velocity is not None else {}
+            c.setJointMotorControl2(
+                body,
+                j,
+                p.POSITION_CONTROL,
+                targetPosition=float(q),
+                force=float(f),
+                positionGain=position_gain,
+                velocityGain=velocity_gain,
+                **kwargs,
+            )
+
+    def disable_velocity_motors(self, body: int, joints: list[int]) -> None:
+        for j in joints:
+            self.client.setJointMotorControl2(body, j, p.VELOCITY_CONTROL, force=0.0)
+
+    def link_state(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """World pose (link frame) and world linear/angular velocity of ``link``."""
+        s = self.client.getLinkState(body, link, computeLinkVelocity=1, computeForwardKinematics=1)
+        return np.array(s[4]), np.array(s[5]), np.array(s[6]), np.array(s[7])
+
+    def jacobian(self, body: int, link: int, q_movable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(3, n) linear and (3, n) angular Jacobians of ``link``'s frame origin (n movable joints).
+
+        The link must have its inertial frame at its link frame (true for the grasp-target link):
+        PyBullet reads ``localPosition`` relative to the centre of mass.
+        """
+        q = [float(v) for v in q_movable]
+        zeros = [0.0] * len(q)
+        jl, ja = self.client.calculateJacobian(body, link, [0.0, 0.0, 0.0], q, zeros, zeros)
+        return np.array(jl), np.array(ja)
+
+    # ---- contacts and constraints -----------------------------------------------------------------
+    def contacts(self, body_a: int, link_a: int | None = None, body_b: int | None = None) -> list[Contact]:
+        kwargs: dict[str, int] = {"bodyA": body_a}
+        if link_a is not None:
+            kwargs["linkIndexA"] = link_a
+        if body_b is not None:
+            kwargs["bodyB"] = body_b
+        out = []
+        for c in self.client.getContactPoints(**kwargs):
+            fric = c[10] * np.array(c[11]) + c[12] * np.array(c[13])
+            out.append(Contact(c[2], c[4], np.array(c[5]), np.array(c[7]), float(c[9]), fric))
+        return out
+
+    def has_contact(self, body_a: int, body_b: int) -> bool:
+        return len(self.client.getContactPoints(bodyA=body_a, bodyB=body_b)) > 0
+
+    def create_gear(
+        self, body: int, link_a: int, link_b: int, ratio: float, max_force: float, erp: float
+    ) -> int:
+        c = self.client
+        cid = c.createConstraint(body, link_a, body, link_b, p.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0])
+        c.changeConstraint(cid, gearRatio=ratio, maxForce=max_force, erp=erp)
+        return cid
+
+    def create_point_constraint(
+        self, parent: int, child: int, parent_pivot: np.ndarray, child_pivot: np.ndarray, max_force: float
+    ) -> int:
+        """Point-to-point: ``parent_pivot`` (parent base frame) coincides with ``child_pivot`` (child frame)."""
+        c = self.client
+        cid = c.createConstraint(
+            parent,
+            -1,
+            child,
+            -1,
+            p.JOINT_POINT2POINT,
+            [0, 0, 0],
+            list(map(float, parent_pivot)),
+            list(map(float, child_pivot)),
+        )
+        c.changeConstraint(cid, maxForce=max_force)
+        return cid
+
+    def create_fixed_constraint(
+        self,
+        parent: int,
+        child: int,
+        parent_pos: np.ndarray,
+        parent_quat: np.ndarray,
+        max_force: float,
+    ) -> int:
+        """Fixed: the child's base frame held at (parent_pos, parent_quat) in the parent's base frame."""
+        c = self.client
+        cid = c.createConstraint(
+            parent,
+            -1,
+            child,
+            -1,
+            p.JOINT_FIXED,
+            [0, 0, 0],
+            list(map(float, parent_pos)),
+            [0, 0, 0],
+            list(map(float, parent_quat)),
+            [0, 0, 0, 1],
+        )
+        c.changeConstraint(cid, maxForce=max_force)
+        return cid
+
+    def move_child_pivot(self, cid: int, child_pivot: np.ndarray, max_force: float) -> None:
+        self.client.changeConstraint(cid, jointChildPivot=list(map(float, child_pivot)), maxForce=max_force)
+
+    def remove_constraint(self, cid: int) -> None:
+        self.client.removeConstraint(cid)
+
+    # ---- rendering --------------------------------------------------------------------------------
+    def view_matrix(self, eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> list[float]:
+        return self.client.computeViewMatrix(
+            list(map(float, eye)), list(map(float, target)), list(map(float, up))
+        )
+
+    def projection_matrix(self, fov_deg: float, aspect: float, near: float, far: float) -> list[float]:
+        return self.client.computeProjectionMatrixFOV(fov_deg, aspect, near, far)
+
+    def render(self, width: int, height: int, view: list[float], proj: list[float]) -> np.ndarray:
+        """(height, width, 3) uint8 RGB through TinyRenderer (CPU, no display), no shadows."""
+        _, _, rgba, _, _ = self.client.getCameraImage(
+            width,
+            height,
+            view,
+            proj,
+            shadow=0,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+        )
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()

@@ -1,0 +1,307 @@
+"""``OneLegEnv``: the Gymnasium env composing sim, robot, sensors, screw coupling and task.
+
+Action (10,) float32, absolute, robot base frame: end-effector position (3, m; clipped to x [0.3, 0.8],
+y [-0.55, 0.55], z [0.005, 0.4]) | rotation 6D (6, first two ROWS of the rotation matrix; re-
+orthonormalised) | gripper target width (1, m, clipped to [0, 0.065]; 0 = close with 20 N per finger).
+The end-effector frame's z axis points out of the palm (down when the hand points at the table) and its
+y axis along the finger travel. One action lasts 0.1 s (10 Hz).
+
+Observation dict: the enabled cameras (uint8 H x W x 3), ``proprio`` (16,), ``tactile`` (38,) when
+enabled, ``parts_poses`` (35,) (layouts in ``names``).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from cmaskill_sim import names, task
+from cmaskill_sim.bullet import BulletSim
+from cmaskill_sim.errors import UserError
+from cmaskill_sim.geometry import matrix_to_rot6d, quat_to_matrix, rot6d_to_matrix
+from cmaskill_sim.robot import EE_HIGH, EE_LOW, GRIPPER_MAX, LEFT_FINGER, RIGHT_FINGER, PandaRobot
+from cmaskill_sim.screw import ScrewCoupling
+from cmaskill_sim.sensors import DEFAULT_CAMERAS, Camera, CameraSpec, Tactile
+
+_SPEC_FIELDS = ("eye", "target", "up", "fov_deg", "mount", "near", "far")
+
+
+@dataclass
+class EnvConfig:
+    """Everything that defines an env instance (saved as ``env_args`` beside every dataset).
+
+    randomness: initial-pose noise level, one of names.RANDOMNESS_LEVELS.
+    image_size: camera images are image_size x image_size pixels (16..512).
+    cameras: which cameras to render into the observation (subset of names.CAMERAS; () = none).
+    tactile: compute the ``tactile`` observation (omitted from the dict when False).
+    max_steps: episode length before truncation.
+    timestep: physics timestep (s); substeps * timestep must equal one control period (0.1 s).
+    substeps: stepSimulation calls per action.
+    ik_every: substeps between differential-IK updates.
+    camera_overrides: per camera name, fields of CameraSpec to change (eye, target, up, fov_deg, ...).
+    """
+
+    randomness: str = "low"
+    image_size: int = 96
+    cameras: tuple[str, ...] = names.CAMERAS
+    tactile: bool = True
+    max_steps: int = names.MAX_EPISODE_STEPS
+    timestep: float = 1.0 / 240.0
+    substeps: int = 24
+    ik_every: int = 4
+    camera_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        task.check_randomness(self.randomness)
+        for cam in self.cameras:
+            if cam not in names.CAMERAS:
+                raise UserError(f"unknown camera {cam!r} in cameras: use any of {', '.join(names.CAMERAS)}")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise UserError(f"cameras lists a camera twice: {self.cameras}")
+        if not (isinstance(self.image_size, int) and 16 <= self.image_size <= 512):
+            raise UserError(f"image_size must be an int in 16..512, got {self.image_size!r}")
+        if not (isinstance(self.max_steps, int) and self.max_steps >= 1):
+            raise UserError(f"max_steps must be a positive int, got {self.max_steps!r}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise UserError(f"substeps must be a positive int, got {self.substeps!r}")
+        if not (isinstance(self.ik_every, int) and 1 <= self.ik_every <= self.substeps):
+            raise UserError(f"ik_every must be an int in 1..substeps, got {self.ik_every!r}")
+        period = self.timestep * self.substeps
+        if abs(period - 1.0 / names.CONTROL_HZ) > 1e-9:
+            raise UserError(
+                f"timestep * substeps must be {1.0 / names.CONTROL_HZ} s (10 Hz control), got "
+                f"timestep={self.timestep} substeps={self.substeps}"
+            )
+        for cam, over in self.camera_overrides.items():
+            if cam not in names.CAMERAS:
+                raise UserError(
+                    f"unknown camera {cam!r} in camera_overrides: use any of {', '.join(names.CAMERAS)}"
+                )
+            bad = [k for k in over if k not in _SPEC_FIELDS]
+            if bad:
+                raise UserError(
+                    f"camera_overrides[{cam!r}] has unknown fields {bad}: use {', '.join(_SPEC_FIELDS)}"
+                )
+
+    def camera_spec(self, cam: str) -> CameraSpec:
+        over = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in self.camera_overrides.get(cam, {}).items()
+        }
+        return replace(DEFAULT_CAMERAS[cam], **over)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict (``from_dict`` inverts it)."""
+        d = asdict(self)
+        d["cameras"] = list(self.cameras)
+        json.dumps(d)  # fail early if an override is not JSON-able
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> EnvConfig:
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = [k for k in d if k not in known]
+        if unknown:
+            raise UserError(f"unknown env config keys {unknown}: known are {sorted(known)}")
+        return cls(**dict(d))
+
+
+class OneLegEnv(gym.Env):
+    """FurnitureBench ``one_leg`` in PyBullet: push the top into the fixture corner, pick a leg, insert
+    it into a sleeve and screw it in (see the module docstring for the action and observation)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": names.CONTROL_HZ}
+
+    def __init__(
+        self, config: EnvConfig | None = None, render_mode: str | None = None, **kwargs: Any
+    ) -> None:
+        if config is not None and kwargs:
+            raise UserError(f"pass either config or keyword arguments, not both (got {sorted(kwargs)})")
+        self.config = config if config is not None else EnvConfig(**kwargs)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
+        self.render_mode = render_mode
+        cfg = self.config
+        self.sim = BulletSim(cfg.timestep)
+        self.table = self.sim.load("table", "workspace_table.urdf", (0, 0, 0), fixed=True)
+        self.fixture = self.sim.load("fixture", "fixture.urdf", (0, 0, 0), fixed=True)
+        self.robot = PandaRobot(self.sim)
+        self.parts: list[int] = []
+        for name in names.PART_NAMES:
+            urdf = "table_top.urdf" if name == "table_top" else f"{name}.urdf"
+            self.parts.append(self.sim.load(name, urdf, (0, 0, -1.0 - len(self.parts))))
+        self.top, self.legs = self.parts[0], self.parts[1:]
+        self.screw = ScrewCoupling(self.sim, self.top, self.legs)
+        size = cfg.image_size
+        self.cameras = {
+            cam: Camera(self.sim, cfg.camera_spec(cam), size, size, self.robot) for cam in names.CAMERAS
+        }
+        self.tactile = Tactile(self.sim, self.robot)
+
+        spaces: dict[str, gym.Space] = {}
+        for cam in cfg.cameras:
+            spaces[cam] = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
+        spaces[names.PROPRIO] = gym.spaces.Box(-np.inf, np.inf, (names.PROPRIO_DIM,), np.float32)
+        if cfg.tactile:
+            spaces[names.TACTILE] = gym.spaces.Box(-np.inf, np.inf, (names.TACTILE_DIM,), np.float32)
+        spaces[names.PARTS_POSES] = gym.spaces.Box(-np.inf, np.inf, (names.PARTS_POSES_DIM,), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
+        low = np.concatenate([EE_LOW, -np.ones(6), [0.0]]).astype(np.float32)
+        high = np.concatenate([EE_HIGH, np.ones(6), [GRIPPER_MAX]]).astype(np.float32)
+        self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
+
+        self._steps = 0
+        self._stage = 0
+        self._success = False
+        self._pad_forces: dict[int, tuple[float, float]] = {}
+
+    # ---- Gymnasium API ----------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.screw.reset()
+        self.robot.reset()
+        poses = task.sample_initial_poses(self.np_random, self.config.randomness)
+        for name, body in zip(names.PART_NAMES, self.parts, strict=True):
+            self.sim.reset_base(body, *poses[name])
+        # Let the parts settle onto the table (they start DROP_CLEARANCE above it).
+        for _ in range(6):
+            self.sim.step()
+        self._steps = 0
+        self._stage = 0
+        self._success = False
+        self._update_task()
+        return self._obs(), self._info()
+
+    def step(self, action: np.ndarray):
+        a = self._check_action(action)
+        self.robot.set_target(
+            a[names.ACTION_SLICES["pos"]], rot6d_to_matrix(a[names.ACTION_SLICES["rot6d"]]), a[9]
+        )
+        cfg = self.config
+        for i in range(cfg.substeps):
+            if i % cfg.ik_every == 0:
+                self.robot.ik_update(min(1.0, (i + cfg.ik_every) / cfg.substeps))
+            self.sim.step()
+            self.screw.substep()
+        self.screw.check_engage()
+        self._steps += 1
+        self._update_task()
+        terminated = self._success
+        truncated = (not terminated) and self._steps >= cfg.max_steps
+        return self._obs(), float(self._success), terminated, truncated, self._info()
+
+    def render(self) -> np.ndarray:
+        """Front and wrist images side by side: (image_size, 2 * image_size, 3) uint8."""
+        return np.concatenate([self.cameras[cam].render() for cam in names.CAMERAS], axis=1)
+
+    def close(self) -> None:
+        if getattr(self, "sim", None) is not None:
+            self.sim.close()
+            self.sim = None  # type: ignore[assignment]
+
+    # ---- replay support ---------------------------------------------------------------------------
+    def get_state(self) -> np.ndarray:
+        """Flat float64 state: step count, stage, success, robot, parts (pose + velocity), couplings."""
+        parts = []
+        for body in self.parts:
+            pos, quat = self.sim.base_pose(body)
+            lin, ang = self.sim.base_velocity(body)
+            parts.append(np.concatenate([pos, quat, lin, ang]))
+        head = np.array([self._steps, self._stage, float(self._success)], dtype=np.float64)
+        return np.concatenate([head, self.robot.get_state(), *parts, self.screw.get_state()])
+
+    @property
+    def state_dim(self) -> int:
+        return 3 + PandaRobot.STATE_DIM + 13 * len(self.parts) + ScrewCoupling.STATE_DIM
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Restore a ``get_state`` vector (poses, velocities, motor targets, couplings). Continuing from
+        it matches the original run to solver precision, not bit for bit (contact warm-start caches
+        are not part of the state)."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (self.state_dim,):
+            raise UserError(f"state must have shape ({self.state_dim},), got {state.shape}")
+        self._steps, self._stage, self._success = int(state[0]), int(state[1]), bool(state[2] > 0.5)
+        k = 3
+        self.robot.set_state(state[k : k + PandaRobot.STATE_DIM])
+        k += PandaRobot.STATE_DIM
+        for body in self.parts:
+            s = state[k : k + 13]
+            self.sim.reset_base(body, s[0:3], s[3:7], s[7:10], s[10:13])
+            k += 13
+        self.screw.set_state(state[k:])
+        self.sim.configure()
+
+    # ---- internals --------------------------------------------------------------------------------
+    def _check_action(self, action: Any) -> np.ndarray:
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise UserError(f"action must be a numeric array of shape ({names.ACTION_DIM},): {exc}") from exc
+        if a.shape != (names.ACTION_DIM,):
+            raise UserError(f"action must have shape ({names.ACTION_DIM},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise UserError(
+                f"action has NaN or inf entries at {np.flatnonzero(~np.isfinite(a)).tolist()}: {a.tolist()}"
+            )
+        return a
+
+    def _update_task(self) -> None:
+        top_pos, top_quat = self.sim.base_pose(self.top)
+        stage = 0
+        if task.top_in_corner(top_pos, top_quat):
+            stage = 1
+        pads = [self._forces_by_body(LEFT_FINGER), self._forces_by_body(RIGHT_FINGER)]
+        success = False
+        for li, leg in enumerate(self.legs):
+            pos, quat = self.sim.base_pose(leg)
+            forces = (pads[0].get(leg, 0.0), pads[1].get(leg, 0.0))
+            if task.leg_held(forces, self.sim.has_contact(leg, self.table), float(pos[2])):
+                stage = max(stage, 2)
+            if self.screw.engaged_leg(li):
+                stage = max(stage, 3)
+            if task.is_assembled(top_pos, top_quat, pos, quat):
+                success = True
+        if self.screw.turns() >= 0.5:
+            stage = max(stage, 4)
+        if success:
+            stage = 5
+        self._success = success
+        self._stage = max(self._stage, stage)
+
+    def _forces_by_body(self, link: int) -> dict[int, float]:
+        out: dict[int, float] = {}
+        for c in self.sim.contacts(self.robot.body, link_a=link):
+            out[c.body_b] = out.get(c.body_b, 0.0) + c.normal_force
+        return out
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        obs: dict[str, np.ndarray] = {}
+        for cam in self.config.cameras:
+            obs[cam] = self.cameras[cam].render()
+        pos, quat, lin, ang = self.robot.ee_state()
+        obs[names.PROPRIO] = np.concatenate(
+            [pos, matrix_to_rot6d(quat_to_matrix(quat)), lin, ang, [self.robot.gripper_width()]]
+        ).astype(np.float32)
+        if self.config.tactile:
+            obs[names.TACTILE] = self.tactile.read()
+        poses = []
+        for body in self.parts:
+            p_, q_ = self.sim.base_pose(body)
+            poses.append(np.concatenate([p_, q_]))
+        obs[names.PARTS_POSES] = np.concatenate(poses).astype(np.float32)
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        return {
+            "success": bool(self._success),
+            "stage": names.STAGES[self._stage],
+            "stage_index": int(self._stage),
+            "screw_turns": float(self.screw.turns()),
+            "steps": int(self._steps),
+        }

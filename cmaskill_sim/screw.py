@@ -1,0 +1,207 @@
+"""The helical coupling between a leg's stud and a table-top sleeve (single start, right-handed).
+
+Design (REFERENCE.md, "two point-to-point constraints whose pivots are moved each step"): once a leg's
+stud tip is inside a sleeve (at least ``ENGAGE_DEPTH`` below the rim), its axis within ``ENGAGE_ANGLE``
+of the sleeve axis and the tip within ``ENGAGE_OFFSET`` of it, two point-to-point constraints pin two
+points of the leg's axis to the sleeve axis. The leg stays a free body that can only spin about the
+axis; its height follows the thread: ``h = LEAD * phi / 2pi`` where ``h`` is the height of the leg
+centre above the assembled pose and ``phi`` the unwrapped turn angle still to go. Every substep the
+measured change of the leg's yaw (relative to the top) updates ``phi`` and the pivots move with it.
+
+- Right-handed: turning clockwise seen from above (negative yaw about the top's +z) screws in.
+- Single start: the final yaw is fixed (leg axes aligned with the top's), so at engagement the leg
+  settles on the thread level at or just below its height (a drop of less than one lead).
+- Turning the wrong way raises the leg up to the thread start, then it spins there without rising.
+- No turning, no descent. At ``phi = 0`` the leg is seated: a fixed constraint holds it at the
+  assembled pose (the thread jams), so it cannot be over-turned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cmaskill_sim.assets_gen import HOLE_OFFSET, LEG_BODY_LEN, SLEEVE_HEIGHT, STUD_LEN, TOP_HEIGHT
+from cmaskill_sim.bullet import BulletSim
+from cmaskill_sim.geometry import quat_conjugate, quat_multiply, quat_to_matrix, wrap_angle
+
+LEAD = 0.0094  # m of descent per turn
+# Leg centre above the top's centre when assembled: stud fully in the sleeve, body on the sleeve rim.
+ASSEMBLED_Z = TOP_HEIGHT / 2 + LEG_BODY_LEN / 2
+HOLES = np.array(
+    [
+        [HOLE_OFFSET, HOLE_OFFSET],
+        [HOLE_OFFSET, -HOLE_OFFSET],
+        [-HOLE_OFFSET, HOLE_OFFSET],
+        [-HOLE_OFFSET, -HOLE_OFFSET],
+    ]
+)
+STUD_TIP_Z = -(LEG_BODY_LEN / 2 + STUD_LEN)  # in the leg frame
+ENGAGE_DEPTH = 0.001  # stud tip this far below the rim
+ENGAGE_ANGLE_DEG = 5.0
+ENGAGE_OFFSET = 0.003  # stud tip to sleeve axis (bore clearance is 2.5 mm)
+H_MAX = SLEEVE_HEIGHT - ENGAGE_DEPTH  # highest thread level (the thread start)
+PIVOT_DEPTH = 0.04  # second pivot this far down the axis from the first
+MAX_FORCE = 60.0  # N per constraint: stronger than any grip friction
+STATE_PER_HOLE = 6
+
+
+def leg_in_top(
+    top_pos: np.ndarray, top_quat: np.ndarray, leg_pos: np.ndarray, leg_quat: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Leg pose in the top's frame: position (3,) and rotation matrix (3, 3)."""
+    r_top = quat_to_matrix(top_quat)
+    rel_pos = r_top.T @ (np.asarray(leg_pos) - np.asarray(top_pos))
+    rel_q = quat_multiply(quat_conjugate(top_quat), leg_quat)
+    return rel_pos, quat_to_matrix(rel_q)
+
+
+@dataclass
+class _Coupling:
+    leg: int  # index into the leg body list
+    phi: float  # turn angle still to go (rad); h = LEAD * phi / 2pi
+    phi0: float  # phi at engagement (for the turns screwed so far)
+    yaw_prev: float
+    seated: bool
+    cids: list[int]
+
+
+class ScrewCoupling:
+    """Engages, drives and releases the helical couplings of all four sleeves."""
+
+    def __init__(self, sim: BulletSim, top: int, legs: list[int]) -> None:
+        self.sim, self.top, self.legs = sim, top, legs
+        self.couplings: dict[int, _Coupling] = {}
+        self._cos_tol = math.cos(math.radians(ENGAGE_ANGLE_DEG))
+
+    # ---- queries ----------------------------------------------------------------------------------
+    def rel_pose(self, leg_index: int) -> tuple[np.ndarray, np.ndarray]:
+        tp, tq = self.sim.base_pose(self.top)
+        lp, lq = self.sim.base_pose(self.legs[leg_index])
+        return leg_in_top(tp, tq, lp, lq)
+
+    def engaged_leg(self, leg_index: int) -> bool:
+        return any(c.leg == leg_index for c in self.couplings.values())
+
+    def turns(self) -> float:
+        """Turns screwed since engagement, the largest over engaged couplings (0 if none)."""
+        return (
+            max((c.phi0 - c.phi) / (2 * math.pi) for c in self.couplings.values()) if self.couplings else 0.0
+        )
+
+    def height(self, hole: int) -> float:
+        c = self.couplings[hole]
+        return LEAD * c.phi / (2 * math.pi)
+
+    # ---- engagement -------------------------------------------------------------------------------
+    def check_engage(self) -> None:
+        """Engage any aligned leg whose stud is in a free sleeve (call after the physics substeps)."""
+        for li in range(len(self.legs)):
+            if self.engaged_leg(li):
+                continue
+            rel_pos, rel_rot = self.rel_pose(li)
+            if rel_rot[2, 2] < self._cos_tol:
+                continue
+            tip = rel_pos + rel_rot @ np.array([0.0, 0.0, STUD_TIP_Z])
+            h0 = rel_pos[2] - ASSEMBLED_Z
+            if not (-0.003 <= h0 <= H_MAX):
+                continue
+            for hole, (hx, hy) in enumerate(HOLES):
+                if hole in self.couplings:
+                    continue
+                if math.hypot(tip[0] - hx, tip[1] - hy) > ENGAGE_OFFSET:
+                    continue
+                yaw = math.atan2(rel_rot[1, 0], rel_rot[0, 0])
+                # Thread levels at this yaw: phi = yaw + 2 pi k; take the highest one not above h0.
+                k = math.floor(max(h0, 0.0) / LEAD - yaw / (2 * math.pi))
+                phi = yaw + 2 * math.pi * k
+                if phi < 0.0:
+                    phi += 2 * math.pi
+                phi = min(phi, 2 * math.pi * H_MAX / LEAD)
+                self._attach(hole, _Coupling(li, phi, phi, yaw, False, []))
+                break
+
+    def _attach(self, hole: int, c: _Coupling) -> None:
+        hx, hy = HOLES[hole]
+        if c.seated:
+            c.cids = [
+                self.sim.create_fixed_constraint(
+                    self.top, self.legs[c.leg], (hx, hy, ASSEMBLED_Z), (0.0, 0.0, 0.0, 1.0), MAX_FORCE
+                )
+            ]
+        else:
+            h = LEAD * c.phi / (2 * math.pi)
+            c.cids = [
+                self.sim.create_point_constraint(
+                    self.top, self.legs[c.leg], (hx, hy, ASSEMBLED_Z), (0, 0, -h), MAX_FORCE
+                ),
+                self.sim.create_point_constraint(
+                    self.top,
+                    self.legs[c.leg],
+                    (hx, hy, ASSEMBLED_Z - PIVOT_DEPTH),
+                    (0, 0, -PIVOT_DEPTH - h),
+                    MAX_FORCE,
+                ),
+            ]
+        self.couplings[hole] = c
+
+    def _detach_all(self) -> None:
+        for c in self.couplings.values():
+            for cid in c.cids:
+                self.sim.remove_constraint(cid)
+        self.couplings = {}
+
+    # ---- per substep ------------------------------------------------------------------------------
+    def substep(self) -> None:
+        """Advance each engaged coupling by the leg's measured turn (call after each stepSimulation)."""
+        for hole, c in self.couplings.items():
+            if c.seated:
+                continue
+            _, rel_rot = self.rel_pose(c.leg)
+            yaw = math.atan2(rel_rot[1, 0], rel_rot[0, 0])
+            # Screwing in = negative yaw (right-handed thread, axis up), so phi follows yaw.
+            c.phi = min(c.phi + wrap_angle(yaw - c.yaw_prev), 2 * math.pi * H_MAX / LEAD)
+            c.yaw_prev = yaw
+            if c.phi <= 0.0:
+                c.phi = 0.0
+                for cid in c.cids:
+                    self.sim.remove_constraint(cid)
+                c.seated = True
+                self._attach(hole, c)
+                continue
+            h = LEAD * c.phi / (2 * math.pi)
+            self.sim.move_child_pivot(c.cids[0], (0.0, 0.0, -h), MAX_FORCE)
+            self.sim.move_child_pivot(c.cids[1], (0.0, 0.0, -PIVOT_DEPTH - h), MAX_FORCE)
+
+    # ---- state ------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self._detach_all()
+
+    STATE_DIM = 4 * STATE_PER_HOLE
+
+    def get_state(self) -> np.ndarray:
+        """Per hole: engaged, seated, leg index, phi, phi0, previous yaw."""
+        out = np.zeros(self.STATE_DIM)
+        for hole, c in self.couplings.items():
+            out[hole * STATE_PER_HOLE : (hole + 1) * STATE_PER_HOLE] = [
+                1.0,
+                float(c.seated),
+                c.leg,
+                c.phi,
+                c.phi0,
+                c.yaw_prev,
+            ]
+        return out
+
+    def set_state(self, state: np.ndarray) -> None:
+        """Re-create the constraints (restoring body poses does not restore user constraints)."""
+        self._detach_all()
+        for hole in range(4):
+            e, seated, leg, phi, phi0, yaw = state[hole * STATE_PER_HOLE : (hole + 1) * STATE_PER_HOLE]
+            if e > 0.5:
+                self._attach(
+                    hole,
+                    _Coupling(int(round(leg)), float(phi), float(phi0), float(yaw), bool(seated > 0.5), []),
+                )
