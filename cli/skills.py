@@ -37,6 +37,12 @@ def train_skills_cmd(
     seed: int = typer.Option(0, help="Seed of every skill run and the selector."),
     confirm_steps: int = typer.Option(3, help="Selector hysteresis: agreeing predictions needed to switch."),
     regress_after: int = typer.Option(30, help="Agreeing predictions needed to move back a skill."),
+    selector_features: str = typer.Option(
+        "proprio,tactile", help="Selector inputs (comma list of modalities)."
+    ),
+    selector_progress: bool = typer.Option(
+        True, "--selector-progress/--no-selector-progress", help="Give the selector the elapsed-time prior."
+    ),
     resume: bool = typer.Option(False, "--resume", help="Keep finished skill runs, resume unfinished ones."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Print progress."),
 ) -> None:

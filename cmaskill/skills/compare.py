@@ -184,28 +184,44 @@ def plot_curves(
     skill_steps: Sequence[int],
     baseline_steps: int | None,
     out: Path,
+    result: dict[str, Any] | None = None,
     column: str = "val_loss",
 ) -> Path:
-    """comparison.png: each policy's validation loss over the share of its budget spent."""
+    """comparison.png. Left: validation loss against total steps spent: a skill's step s is drawn at
+    s / its_steps x total (all skills progress together, so at the right end the skill set has used
+    the same total as the baseline); each skill on its own validation frames, the baseline on all.
+    Right: the final per-primitive losses on identical windows and noise (``result``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    total = baseline_steps or int(sum(skill_steps))
+    fig, axes = plt.subplots(1, 2 if result else 1, figsize=(12 if result else 7, 4.5), squeeze=False)
+    ax = axes[0, 0]
     for d, n, s in zip(skill_dirs, skill_names, skill_steps, strict=True):
         x, y = _read_curve(d, column)
         if len(x):
-            ax.plot(x / s, y, label=f"skill {n}")
-    if baseline_dir is not None and baseline_steps:
+            ax.plot(x / s * total, y, marker=".", label=f"skill {n} (own frames)")
+    if baseline_dir is not None:
         x, y = _read_curve(baseline_dir, column)
         if len(x):
-            ax.plot(x / baseline_steps, y, "k--", lw=2, label="whole trajectory")
-    ax.set_xlabel("share of budget spent (1 = equal total steps)")
-    ax.set_ylabel(f"validation loss ({column})")
+            ax.plot(x, y, "k--", marker="o", lw=2, label="whole trajectory (all frames)")
+    ax.set_xlabel("total optimiser steps spent (skills: their share of the budget x total)")
+    ax.set_ylabel(f"validation loss ({column}, fixed noise)")
     ax.set_yscale("log")
     ax.legend(fontsize=7)
-    ax.set_title("skill policies vs whole-trajectory policy")
+    ax.set_title("learning curves at equal total budget", fontsize=10)
+    if result:
+        ax = axes[0, 1]
+        rows = result["primitives"]
+        x = np.arange(len(rows))
+        ax.bar(x - 0.2, [r["baseline_loss"] for r in rows], 0.4, color="0.5", label="whole trajectory")
+        ax.bar(x + 0.2, [r["skills_loss"] for r in rows], 0.4, color="tab:blue", label="skill policies")
+        ax.set_xticks(x, [r["name"] for r in rows], rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel("validation loss (same windows and noise)")
+        ax.set_title("final validation loss per primitive", fontsize=10)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     path = out / "comparison.png"
     fig.savefig(path, dpi=120)
@@ -234,6 +250,7 @@ def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: boo
         [p.steps for p in plans],
         int(meta.get("steps_trained") or 0) or None,
         out,
+        result,
     )
     if progress:
         print((out / "comparison.md").read_text())

@@ -110,6 +110,18 @@ class TrainSkillsConfig:
             json.dumps(self.train_options)
         except TypeError:
             raise UserError(f"train_options must be JSON-able, got {self.train_options!r}") from None
+        # fields train-skills sets itself per skill must not be overridden through train_options
+        owned = {"data", "modalities", "steps", "out", "label_subset", "labels", "name", "resume"}
+        clash = sorted(owned & set(self.train_options))
+        if clash:
+            raise UserError(f"train_options may not set {clash}; train-skills sets them per skill")
+        from dataclasses import fields as _fields
+
+        from cmaskill.train import TrainConfig
+
+        unknown = sorted(set(self.train_options) - {f.name for f in _fields(TrainConfig)})
+        if unknown:
+            raise UserError(f"train_options has unknown TrainConfig fields {unknown}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
