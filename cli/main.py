@@ -12,7 +12,14 @@ from cli.app import app
 from cmaskill_sim.errors import UserError
 
 # One module per pipeline stage; each defines its commands with @app.command().
-COMMAND_MODULES: tuple[str, ...] = ("cli.info_version", "cli.data", "cli.rollout", "cli.skills", "cli.train")
+COMMAND_MODULES: tuple[str, ...] = (
+    "cli.info_version",
+    "cli.analysis",
+    "cli.data",
+    "cli.rollout",
+    "cli.skills",
+    "cli.train",
+)
 
 
 def _load_commands() -> None:

@@ -1,0 +1,101 @@
+"""`cmaskill attend` and `cmaskill segment`: attention analysis and unsupervised skill segmentation."""
+
+from __future__ import annotations
+
+import typer
+
+from cli.app import app
+
+
+@app.command()
+def attend(
+    policy: str = typer.Option(..., help="Trained policy: a `cmaskill train --out` run dir or its policy/."),
+    data: str = typer.Option(..., help="Demo file (HDF5) whose demos are run through the policy's CMA."),
+    demos: str = typer.Option("all", help="all, valid, train, or demo indices like 0,3,7."),
+    out: str = typer.Option("attention.h5", help="Attention file to write."),
+    figures: str = typer.Option(
+        None, help="Folder for figures and tables (default: <out folder>/attention_report)."
+    ),
+    batch_size: int = typer.Option(64, help="Observation windows per forward pass."),
+    device: str = typer.Option("cpu", help="Torch device: cpu or cuda."),
+    seed: int = typer.Option(0, help="Seed of the classifier's subsampling and label shuffling."),
+) -> None:
+    """Store per-step CMA attention, modality importance and embeddings; summarise by primitive."""
+    from cmaskill.attention import AttendConfig, run_attend
+
+    res = run_attend(
+        AttendConfig(
+            policy=policy,
+            data=data,
+            demos=demos,
+            out=out,
+            figures=figures,
+            batch_size=batch_size,
+            device=device,
+            seed=seed,
+        )
+    )
+    typer.echo(
+        f"wrote {res.out} ({len(res.demos)} demos, modalities {', '.join(res.modalities)}) in {res.seconds:.1f} s"
+    )
+    c = res.classification
+    if "accuracy_attention" in c:
+        typer.echo(
+            f"primitive from attention: accuracy {c['accuracy_attention']:.3f} "
+            f"(modality importance only {c['accuracy_modality_importance']:.3f}; "
+            f"shuffled labels {c['accuracy_shuffled_labels']:.3f}; chance {c['chance_majority']:.3f})"
+        )
+    typer.echo(f"tables and figures: {res.files.get('table_md', '')}")
+
+
+@app.command()
+def segment(
+    attention: str = typer.Option("attention.h5", help="Attention file from `cmaskill attend`."),
+    k: int = typer.Option(6, help="Number of skills to find."),
+    features: str = typer.Option("all", help="embedding, attention, both, proprio, a comma list, or all."),
+    method: str = typer.Option(
+        "all", help="kmeans, tw_kmeans, temporal, changepoint, ordered, a comma list, or all."
+    ),
+    out: str = typer.Option(
+        "segments.h5", help="Segment-label file for the best method (train-skills --labels)."
+    ),
+    figures: str = typer.Option(
+        None, help="Folder for tables and figures (default: <out folder>/segment_report)."
+    ),
+    data: str = typer.Option(
+        None, help="Demo file to check the attention file against (refused if another)."
+    ),
+    seed: int = typer.Option(0, help="Seed of k-means, PCA and t-SNE."),
+) -> None:
+    """Segment demos into skills without labels; score against the expert's primitives."""
+    from cmaskill.segment.run import SegmentConfig
+    from cmaskill.segment.run import segment as run_segment
+
+    res = run_segment(
+        SegmentConfig(
+            attention=attention,
+            k=k,
+            features=features,
+            method=method,
+            out=out,
+            figures=figures,
+            data=data,
+            seed=seed,
+        )
+    )
+    b = res.best
+    m = b["metrics"]
+    line = f"best: {b['method']} on {b['features']}"
+    if "mof" in m:
+        line += f": MoF {m['mof']:.1f}, Edit {m['edit']:.1f}, F1@50 {m['f1@50']:.1f}"
+    if "beats_proprio" in b:
+        base = b["baseline_proprio"]
+        line += f" (same method on proprio: MoF {base['mof']:.1f}, Edit {base['edit']:.1f}, F1@50 {base['f1@50']:.1f})"
+    typer.echo(line)
+    sel = res.model_selection
+    if sel:
+        typer.echo(
+            f"k selection on {sel['features']}: BIC {sel['best_bic']}, elbow {sel['best_elbow']}, "
+            f"silhouette {sel['best_silhouette']} (given k={k})"
+        )
+    typer.echo(f"wrote {res.files['labels']}; table {res.files['table_md']} ({res.seconds:.1f} s)")
