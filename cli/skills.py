@@ -43,14 +43,26 @@ def train_skills_cmd(
     selector_progress: bool = typer.Option(
         True, "--selector-progress/--no-selector-progress", help="Give the selector the elapsed-time prior."
     ),
+    train_options: str = typer.Option(
+        None, help="Extra TrainConfig fields as JSON, e.g. '{\"eval_every\": 100}'."
+    ),
     resume: bool = typer.Option(False, "--resume", help="Keep finished skill runs, resume unfinished ones."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Print progress."),
 ) -> None:
     """Train one diffusion policy per skill, the skill selector, and compare with --baseline."""
+    import json
+
+    from cmaskill.errors import UserError
     from cmaskill.skills.selector import SelectorConfig
     from cmaskill.skills.switching import SwitchRule
     from cmaskill.skills.train_skills import TrainSkillsConfig, format_report, train_skills
 
+    try:
+        options = json.loads(train_options) if train_options else {}
+    except json.JSONDecodeError as exc:
+        raise UserError(f"--train-options is not valid JSON ({exc}): {train_options!r}") from None
+    if not isinstance(options, dict):
+        raise UserError(f"--train-options must be a JSON object, got {train_options!r}")
     cfg = TrainSkillsConfig(
         data=data,
         labels=labels,
@@ -70,6 +82,7 @@ def train_skills_cmd(
         selector=SelectorConfig(
             seed=seed, switch=SwitchRule(confirm_steps=confirm_steps, regress_after=regress_after)
         ),
+        train_options=options,
         resume=resume,
     )
     manifest = train_skills(cfg, progress=progress)

@@ -191,3 +191,17 @@ def test_cli_bad_input_one_line(demo_file, tmp_path, capsys) -> None:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:")
     assert not (tmp_path / "o").exists()
+
+
+def test_bad_baseline_and_train_options(demo_file, tmp_path, capsys) -> None:
+    with pytest.raises(UserError, match="not a policy checkpoint"):
+        plan_skills(TrainSkillsConfig(data=demo_file, baseline=str(tmp_path), total_steps=60))
+    with pytest.raises(UserError, match="unknown TrainConfig"):
+        TrainSkillsConfig(data=demo_file, train_options={"stepz": 3})
+    with pytest.raises(UserError, match="may not set"):
+        TrainSkillsConfig(data=demo_file, train_options={"steps": 3})
+    assert (
+        run(["train-skills", "--data", demo_file, "--train-options", "{bad", "--out", str(tmp_path / "o")])
+        == 2
+    )
+    assert "train-options" in capsys.readouterr().err

@@ -153,6 +153,16 @@ def _file_modalities(f) -> list[str]:
     return [m for m in names.MODALITIES if m in obs]
 
 
+def _check_baseline(cfg: TrainSkillsConfig) -> None:
+    """The baseline must be a finished policy checkpoint; warn when it was trained on another file."""
+    from cmaskill.policy import read_policy_config
+
+    doc = read_policy_config(cfg.baseline)
+    trained_on = doc.get("metadata", {}).get("data")
+    if trained_on and Path(trained_on).resolve() != Path(cfg.data).resolve():
+        print(f"warning: baseline {cfg.baseline} was trained on {trained_on}, not {cfg.data}")
+
+
 def _baseline_steps(baseline: str) -> int:
     from cmaskill.policy import read_policy_config
 
@@ -183,6 +193,8 @@ def _plan(
         raise UserError(
             f"skills {', '.join(empty)} have no training frames in mask/train; use other labels or more demos"
         )
+    if cfg.baseline:
+        _check_baseline(cfg)  # fail now, not after hours of training
     if cfg.total_steps is not None:
         total = int(cfg.total_steps)
     elif cfg.baseline:
