@@ -233,3 +233,18 @@ def test_hierarchical_load_honours_modalities(tmp_path) -> None:
     (tmp_path / MANIFEST_FILE).write_text(json.dumps(manifest))
     with pytest.raises(UserError, match="unfinished"):
         HierarchicalPolicy.load(tmp_path, policy_loader=loader)
+
+
+def test_selector_with_image_thumbnails() -> None:
+    demos = []
+    for arrays, lab in _synthetic_demos(4, 3):
+        img = np.zeros((len(lab), 32, 32, 3), np.uint8)
+        img[lab == 1] = 200  # the camera alone tells skill 1 apart
+        demos.append(({**arrays, names.WRIST_RGB: img}, lab))
+    cfg = SelectorConfig(features=(names.WRIST_RGB, names.PROPRIO), epochs=5, hidden=(16,), batch_size=32)
+    sel = train_selector(demos, demos[:1], ["a", "b", "c"], cfg)
+    # 8x8 grey thumbnail (64) + proprio (16) per step, 2 steps, + progress
+    assert sel.model.net[0].in_features == 2 * (64 + names.PROPRIO_DIM) + 1
+    sel.reset()
+    with pytest.raises(UserError, match="lacks"):
+        sel.predict({names.PROPRIO: np.zeros(16, np.float32)})

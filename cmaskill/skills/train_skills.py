@@ -15,6 +15,7 @@ Output directory layout::
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -336,8 +337,13 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         raise UserError(
             f"{out} already holds a finished train-skills run; choose another --out or pass --resume"
         )
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
+    # Under torchrun every rank trains each skill with DDP (inside train()); only rank 0 writes the
+    # config, the selector, the comparison and the manifest.
+    is_main = int(os.environ.get("RANK", "0")) == 0
+    progress = progress and is_main
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
     if progress:
         for p in plans:
             print(
@@ -351,6 +357,9 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         if progress:
             print(f"== skill {p.index}/{len(plans)} {p.name}")
         results.append(_train_skill(cfg, p, labels_arg, out / p.dir, progress))
+
+    if not is_main:
+        return {"skills": [asdict(p) for p in plans], "rank": int(os.environ["RANK"])}
 
     # ---- the selector ----------------------------------------------------------------------------
     selector = train_selector(sel_train, sel_valid, lab.skill_names, cfg.selector, progress=False)
