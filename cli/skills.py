@@ -37,6 +37,7 @@ def train_skills_cmd(
     seed: int = typer.Option(0, help="Seed of every skill run and the selector."),
     confirm_steps: int = typer.Option(3, help="Selector hysteresis: agreeing predictions needed to switch."),
     regress_after: int = typer.Option(30, help="Agreeing predictions needed to move back a skill."),
+    max_jump: int = typer.Option(1, help="Most skills the selector may move ahead at once (0 = no limit)."),
     selector_features: str = typer.Option(
         "proprio,tactile", help="Selector inputs (comma list of modalities)."
     ),

@@ -248,3 +248,10 @@ def test_selector_with_image_thumbnails() -> None:
     sel.reset()
     with pytest.raises(UserError, match="lacks"):
         sel.predict({names.PROPRIO: np.zeros(16, np.float32)})
+
+
+def test_forward_jump_is_limited() -> None:
+    rule = SwitchRule(confirm_steps=2, monotone=True, max_jump=1)
+    assert apply_switching([0, 3, 3, 3, 3, 3, 3], rule) == [0, 0, 1, 1, 2, 2, 3]
+    free = SwitchRule(confirm_steps=2, monotone=True, max_jump=None)
+    assert apply_switching([0, 3, 3, 3], free) == [0, 0, 3, 3]

@@ -6,7 +6,9 @@ Two mechanisms, both on by default:
 - monotone progress: skills are ordered (expert primitives by definition, segment labels by typical
   start time), so only a move forward is accepted after ``confirm_steps``; a move back needs a much
   longer run of agreeing predictions (``regress_after``), the timeout that lets the robot recover, e.g.
-  re-reach a leg it dropped.
+  re-reach a leg it dropped; and a forward move goes at most ``max_jump`` skills ahead (a prediction
+  two skills ahead moves to the next one first: the skill in between cannot have been done by a
+  policy that never ran), ``None`` = no limit.
 """
 
 from __future__ import annotations
@@ -20,17 +22,21 @@ from cmaskill.errors import UserError
 class SwitchRule:
     """confirm_steps: consecutive agreeing predictions needed to switch forward (1 = no hysteresis).
     monotone: forbid quick moves back in skill order. regress_after: consecutive agreeing predictions
-    needed to move back when monotone (ignored otherwise)."""
+    needed to move back when monotone (ignored otherwise). max_jump: largest forward move at once when
+    monotone (None = unlimited)."""
 
     confirm_steps: int = 3
     monotone: bool = True
     regress_after: int = 30
+    max_jump: int | None = 1
 
     def __post_init__(self) -> None:
         if int(self.confirm_steps) < 1:
             raise UserError(f"confirm_steps={self.confirm_steps} must be >= 1")
         if int(self.regress_after) < 1:
             raise UserError(f"regress_after={self.regress_after} must be >= 1")
+        if self.max_jump is not None and int(self.max_jump) < 1:
+            raise UserError(f"max_jump={self.max_jump} must be >= 1 or None")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,6 +66,8 @@ class SkillSwitcher:
         if predicted == self.active:
             self.candidate, self.run = None, 0
             return self.active
+        if self.rule.monotone and self.rule.max_jump is not None:
+            predicted = min(predicted, self.active + int(self.rule.max_jump))
         if predicted == self.candidate:
             self.run += 1
         else:
