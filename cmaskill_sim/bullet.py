@@ -67,9 +67,16 @@ class BulletSim:
         quat: np.ndarray = (0.0, 0.0, 0.0, 1.0),
         fixed: bool = False,
         self_collision: bool = False,
+        inertia_from_file: bool = True,
     ) -> int:
-        """Load ``assets/urdf/<urdf>`` as body ``name``; returns the body id."""
-        flags = p.URDF_ENABLE_CACHED_GRAPHICS_SHAPES | p.URDF_USE_INERTIA_FROM_FILE
+        """Load ``assets/urdf/<urdf>`` as body ``name``; returns the body id.
+
+        ``inertia_from_file=False`` lets PyBullet compute inertia from the collision shapes (the Panda
+        URDF's placeholder 0.1 kg m^2 per link makes the 12 N m wrist overshoot).
+        """
+        flags = p.URDF_ENABLE_CACHED_GRAPHICS_SHAPES
+        if inertia_from_file:
+            flags |= p.URDF_USE_INERTIA_FROM_FILE
         if self_collision:
             flags |= p.URDF_USE_SELF_COLLISION
         body = self.client.loadURDF(

@@ -32,10 +32,10 @@ class ControlConfig:
     """Gains of the end-effector tracker (see ``PandaRobot``)."""
 
     position_gain: float = 0.3  # PyBullet motor ERP-like gain per substep
-    damping: float = 0.05  # damped least squares lambda
+    damping: float = 0.01  # damped least squares lambda
     max_step_pos: float = 0.02  # m of Cartesian error fed to one IK update (keeps it linear)
     max_step_rot: float = 0.25  # rad, same for rotation
-    null_gain: float = 0.05  # pull of the redundant joint toward the reset posture
+    null_gain: float = 0.01  # pull of the redundant joint toward the reset posture
     finger_gain: float = 0.2
 
 
@@ -45,7 +45,9 @@ class PandaRobot:
     def __init__(self, sim: BulletSim, control: ControlConfig | None = None) -> None:
         self.sim = sim
         self.control = control or ControlConfig()
-        self.body = sim.load("panda", "panda/panda.urdf", (0.0, 0.0, 0.0), fixed=True)
+        self.body = sim.load(
+            "panda", "panda/panda.urdf", (0.0, 0.0, 0.0), fixed=True, inertia_from_file=False
+        )
         infos = [sim.joint_info(self.body, j) for j in ARM_JOINTS]
         self.lower = np.array([i["lower"] for i in infos])
         self.upper = np.array([i["upper"] for i in infos])

@@ -45,6 +45,10 @@ ENGAGE_OFFSET = 0.003  # stud tip to sleeve axis (bore clearance is 2.5 mm)
 H_MAX = SLEEVE_HEIGHT - ENGAGE_DEPTH  # highest thread level (the thread start)
 PIVOT_DEPTH = 0.04  # second pivot this far down the axis from the first
 MAX_FORCE = 60.0  # N per constraint: stronger than any grip friction
+# Thread friction stand-in: an engaged leg's spin decays (Bullet angularDamping, per second) so a
+# knock does not keep it turning; the gripper's twist still drives it. Free legs use Bullet's default.
+ENGAGED_ANGULAR_DAMPING = 0.95
+FREE_ANGULAR_DAMPING = 0.04
 STATE_PER_HOLE = 6
 
 
@@ -145,12 +149,15 @@ class ScrewCoupling:
                     MAX_FORCE,
                 ),
             ]
+        self.sim.change_dynamics(self.legs[c.leg], -1, angularDamping=ENGAGED_ANGULAR_DAMPING)
         self.couplings[hole] = c
 
     def _detach_all(self) -> None:
         for c in self.couplings.values():
             for cid in c.cids:
                 self.sim.remove_constraint(cid)
+        for leg in self.legs:
+            self.sim.change_dynamics(leg, -1, angularDamping=FREE_ANGULAR_DAMPING)
         self.couplings = {}
 
     # ---- per substep ------------------------------------------------------------------------------

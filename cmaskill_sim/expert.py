@@ -1,0 +1,425 @@
+"""Scripted expert for one_leg: a phase state machine over privileged state that labels every step.
+
+The script follows FurnitureBench's own leg expert (REFERENCE.md) in six primitives:
+
+1. ``reach_base``: above the table top's near rim, then down so the jaws straddle the rim wall.
+2. ``grip_move_base``: close on the rim, slide the top into the fixture's front / +y corner (measured
+   grasp offset, a few mm of overshoot into the walls), release, lift.
+3. ``reach_leg``: above the lying leg with the hand tilted back ~36 deg about the finger axis, then in
+   along the approach axis to its square body.
+4. ``grip_move_leg``: close, lift, rotate 90 deg about the finger axis so the leg hangs vertical, stud
+   down (the tilt leaves the hand pointing forward-down, well inside the Panda's wrist range), carry it
+   over the chosen sleeve.
+5. ``insert``: closed-loop alignment of the stud tip over the sleeve axis from the measured leg pose,
+   lower until the stud is inside the sleeve (where the coupling engages), release, back out.
+6. ``screw``: cycles of: hand down above the leg with the jaws square to its faces, close, yaw the hand
+   ~95 deg clockwise (seen from above) while following the thread down, open, turn back. Repeats until
+   the leg is seated.
+
+Inputs are only ``obs[parts_poses]``, ``obs[proprio]`` (and the part geometry the task defines); the
+actions are absolute end-effector targets (position 3 | rot6d 6 | gripper width 1, metres). Each
+episode varies approach offsets, heights, speeds and the twist angle from the expert's own seeded RNG;
+``noise`` adds Gaussian noise (m) to the commanded positions.
+
+The script is a Python generator: each ``yield`` is one action, and ``self.obs`` always holds the
+latest observation when it resumes, so every phase can re-measure the world.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Generator, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from cmaskill_sim import names
+from cmaskill_sim.assets_gen import LEG_BODY_LEN, TOP_HEIGHT, TOP_RIM, TOP_SIZE
+from cmaskill_sim.geometry import (
+    matrix_to_rot6d,
+    quat_from_axis_angle,
+    quat_to_matrix,
+    rot6d_to_matrix,
+    rotation_error,
+    wrap_angle,
+)
+from cmaskill_sim.screw import ASSEMBLED_Z, H_MAX, HOLES, LEAD, STUD_TIP_Z
+from cmaskill_sim.task import CORNER_XY
+
+GRIPPER_OPEN = 0.065  # m, the task's maximum opening
+GRIPPER_CLOSED = 0.0  # target width 0 = squeeze with the full finger force
+# Hand yaw range (rad, hand pointing down) that keeps joint 7 away from its limits; measured: the
+# reset yaw is ~53 deg and -110..240 deg are reachable.
+YAW_HI = math.radians(125.0)
+TOP_INDEX = names.PART_NAMES.index("table_top")
+LEG_INDEX = names.PART_NAMES.index("leg_0")  # the leg to assemble
+# The sleeve to use, in the top's frame: near the robot, on the +y side (closest to the leg's start).
+HOLE_LOCAL = np.array([-HOLES[0][0], HOLES[0][1]])
+RIM_LOCAL_X = -(TOP_SIZE - TOP_RIM) / 2  # centre line of the rim wall nearest the robot
+
+Action = np.ndarray
+Script = Generator[Action, None, None]
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Nominal parameters of the script (lengths in m, angles in rad, speeds per 0.1 s step)."""
+
+    speed: float = 0.03  # max commanded translation per step (free space)
+    slow_speed: float = 0.012  # max translation per step near parts
+    ang_speed: float = 0.22  # max commanded rotation per step
+    hover: float = 0.06  # height of pre-grasp poses above the grasp
+    leg_tilt: float = math.radians(36.0)  # hand tilt about the finger axis when grasping the leg
+    lift: float = 0.09  # lift of the leg before turning it vertical
+    twist: float = math.radians(95.0)  # hand yaw per screw cycle
+    twist_steps: int = 5
+    max_screw_cycles: int = 16
+    corner_overshoot: float = 0.003  # push this far into the fixture walls
+    pos_tol: float = 0.004
+    rot_tol: float = math.radians(4.0)
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    return quat_to_matrix(quat_from_axis_angle([0.0, 0.0, 1.0], angle))
+
+
+def hand_down(yaw: float) -> np.ndarray:
+    """Rotation of the hand pointing straight down with its x axis at ``yaw`` (finger travel = y axis)."""
+    return _rot_z(yaw) @ np.diag([1.0, -1.0, -1.0])
+
+
+def _axis_rot(axis: np.ndarray, angle: float) -> np.ndarray:
+    return quat_to_matrix(quat_from_axis_angle(axis, angle))
+
+
+def _yaw_of(r: np.ndarray) -> float:
+    return math.atan2(r[1, 0], r[0, 0])
+
+
+class ScriptedExpert:
+    """The scripted one_leg expert (see the module docstring).
+
+    ``reset(obs)`` plans a new episode from the first observation; ``act(obs)`` returns the next
+    action (float32 (10,)) and sets ``primitive`` (a name from ``names.PRIMITIVES``).
+    """
+
+    def __init__(self, seed: int = 0, noise: float = 0.0, config: ExpertConfig | None = None) -> None:
+        if not (isinstance(noise, (int, float)) and 0.0 <= noise <= 0.01):
+            raise ValueError(f"noise must be a float in [0, 0.01] m, got {noise!r}")
+        self.seed = int(seed)
+        self.noise = float(noise)
+        self.base_config = config or ExpertConfig()
+        self.rng = np.random.default_rng(self.seed)
+        self.primitive: str | None = None
+        self.obs: Mapping[str, np.ndarray] = {}
+        self._script: Script | None = None
+        self._last: Action | None = None
+        self.stats: dict[str, int] = {}
+
+    # ---- public API -------------------------------------------------------------------------------
+    def reset(self, obs: Mapping[str, np.ndarray]) -> None:
+        """Start a new episode from its first observation (re-seeds the per-episode variation)."""
+        self.rng = np.random.default_rng(self.seed)
+        self.obs = obs
+        self.primitive = names.PRIMITIVES[0]
+        self.stats = {"screw_cycles": 0, "base_attempts": 0, "insert_attempts": 0}
+        self.cfg = self._vary(self.base_config)
+        pos, rot = self._ee()
+        self.cmd_pos, self.cmd_rot, self.cmd_width = pos.copy(), rot.copy(), GRIPPER_OPEN
+        self._script = self._run()
+        self._last = None
+
+    def act(self, obs: Mapping[str, np.ndarray]) -> Action:
+        """The next action for ``obs``: float32 (10,) = ee position, rot6d, gripper width."""
+        if self._script is None:
+            self.reset(obs)
+        self.obs = obs
+        try:
+            action = next(self._script)
+        except StopIteration:
+            action = self._action()  # script finished: hold the last target
+        self._last = action
+        return action
+
+    def episode_stats(self) -> dict[str, int]:
+        """Counts for the episode record: screw cycles done, corner and insertion attempts."""
+        return dict(self.stats)
+
+    # ---- measurements -----------------------------------------------------------------------------
+    def _ee(self) -> tuple[np.ndarray, np.ndarray]:
+        p = np.asarray(self.obs[names.PROPRIO], dtype=np.float64)
+        return p[names.PROPRIO_SLICES["ee_pos"]].copy(), rot6d_to_matrix(p[names.PROPRIO_SLICES["ee_rot6d"]])
+
+    def _width(self) -> float:
+        return float(self.obs[names.PROPRIO][names.PROPRIO_SLICES["gripper_width"]][0])
+
+    def _part(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        pp = np.asarray(self.obs[names.PARTS_POSES], dtype=np.float64).reshape(-1, 7)[index]
+        return pp[:3].copy(), quat_to_matrix(pp[3:])
+
+    def _hole_world(self) -> tuple[np.ndarray, np.ndarray]:
+        """Sleeve axis point at the top's centre height (3,) and the top's rotation."""
+        tp, tr = self._part(TOP_INDEX)
+        return tp + tr @ np.array([HOLE_LOCAL[0], HOLE_LOCAL[1], 0.0]), tr
+
+    # ---- action helpers ---------------------------------------------------------------------------
+    def _vary(self, c: ExpertConfig) -> ExpertConfig:
+        """Per-episode variation of speeds, heights and angles (uniform, from the episode's RNG)."""
+        u = self.rng.uniform
+        return ExpertConfig(
+            speed=c.speed * u(0.8, 1.15),
+            slow_speed=c.slow_speed * u(0.8, 1.15),
+            ang_speed=c.ang_speed * u(0.85, 1.1),
+            hover=c.hover + u(-0.01, 0.015),
+            leg_tilt=c.leg_tilt + u(-math.radians(4), math.radians(4)),
+            lift=c.lift + u(-0.015, 0.015),
+            twist=c.twist + u(-math.radians(4), math.radians(4)),
+            twist_steps=c.twist_steps,
+            max_screw_cycles=c.max_screw_cycles,
+            corner_overshoot=c.corner_overshoot + u(0.0, 0.002),
+            pos_tol=c.pos_tol,
+            rot_tol=c.rot_tol,
+        )
+
+    def _action(self) -> Action:
+        pos = self.cmd_pos
+        if self.noise > 0.0:
+            pos = pos + self.rng.normal(0.0, self.noise, size=3)
+        return np.concatenate([pos, matrix_to_rot6d(self.cmd_rot), [self.cmd_width]]).astype(np.float32)
+
+    def _goto(
+        self,
+        pos: np.ndarray,
+        rot: np.ndarray | None = None,
+        speed: float | None = None,
+        settle: int = 6,
+        tol: float | None = None,
+    ) -> Script:
+        """Move the commanded pose to (pos, rot) at bounded speed, then wait (at most ``settle`` steps)
+        until the measured pose is within tolerance."""
+        cfg = self.cfg
+        speed = cfg.speed if speed is None else speed
+        tol = cfg.pos_tol if tol is None else tol
+        goal_rot = self.cmd_rot if rot is None else rot
+        goal_pos = np.asarray(pos, dtype=np.float64)
+        while True:
+            d = goal_pos - self.cmd_pos
+            e = rotation_error(goal_rot, self.cmd_rot)
+            dist, ang = float(np.linalg.norm(d)), float(np.linalg.norm(e))
+            # one shared fraction so position and rotation arrive together (straight, smooth paths)
+            frac = min(1.0, speed / max(dist, 1e-9), cfg.ang_speed / max(ang, 1e-9))
+            if dist < 1e-6 and ang < 1e-6:
+                break
+            self.cmd_pos = self.cmd_pos + frac * d
+            self.cmd_rot = _axis_rot(e, frac * ang) @ self.cmd_rot if ang > 1e-9 else goal_rot
+            if frac >= 1.0:
+                self.cmd_pos, self.cmd_rot = goal_pos.copy(), goal_rot.copy()
+            yield self._action()
+            if frac >= 1.0:
+                break
+        for _ in range(settle):
+            p, r = self._ee()
+            if (
+                np.linalg.norm(p - goal_pos) <= tol
+                and np.linalg.norm(rotation_error(goal_rot, r)) <= cfg.rot_tol
+            ):
+                break
+            yield self._action()
+
+    def _grip(self, width: float, min_steps: int = 2, max_steps: int = 8) -> Script:
+        """Set the gripper target and hold the pose until the fingers stop moving."""
+        self.cmd_width = width
+        prev = self._width()
+        for k in range(max_steps):
+            yield self._action()
+            w = self._width()
+            if k + 1 >= min_steps and abs(w - prev) < 5e-4:
+                break
+            prev = w
+
+    def _hold(self, steps: int) -> Script:
+        for _ in range(steps):
+            yield self._action()
+
+    # ---- the script -------------------------------------------------------------------------------
+    def _run(self) -> Script:
+        yield from self._base()
+        yield from self._leg()
+        yield from self._insert()
+        yield from self._screw()
+        # assembled (the env terminates on success); keep the hand open above the leg
+        self.cmd_width = GRIPPER_OPEN
+        while True:
+            yield self._action()
+
+    def _base(self) -> Script:
+        """reach_base + grip_move_base: grip the near rim, slide the top into the fixture corner."""
+        cfg = self.cfg
+        for attempt in range(3):
+            self.stats["base_attempts"] = attempt + 1
+            self.primitive = "reach_base"
+            tp, tr = self._part(TOP_INDEX)
+            # the top is square: use the rim whose outward normal points most toward the robot
+            yaw = _yaw_of(tr)
+            yaw90 = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+            r_top = _rot_z(yaw90)
+            local = np.array(
+                [RIM_LOCAL_X + self.rng.uniform(-0.0015, 0.0015), 0.010 + self.rng.uniform(-0.004, 0.004)]
+            )
+            grasp_xy = tp[:2] + r_top[:2, :2] @ local
+            rim_top = tp[2] + TOP_HEIGHT / 2
+            grasp = np.array([grasp_xy[0], grasp_xy[1], rim_top - 0.011])
+            rot = hand_down(yaw90 + math.pi / 2)  # finger travel across the rim wall
+            self.cmd_width = GRIPPER_OPEN
+            yield from self._goto(grasp + [0, 0, cfg.hover], rot)
+            yield from self._goto(grasp, rot, speed=cfg.slow_speed, settle=8, tol=0.003)
+
+            self.primitive = "grip_move_base"
+            yield from self._grip(GRIPPER_CLOSED, min_steps=3)
+            # measured top pose in the ee frame, then the ee goal that puts the top in the corner
+            ep, er = self._ee()
+            tp, tr = self._part(TOP_INDEX)
+            d_local = er.T @ (tp - ep)
+            m_local = er.T @ tr
+            yaw_now = _yaw_of(tr)
+            # target top yaw: the multiple of 90 deg nearest to its current yaw
+            target_yaw = yaw_now - ((yaw_now + math.pi / 4) % (math.pi / 2) - math.pi / 4)
+            r_goal_top = _rot_z(target_yaw) @ _rot_z(-yaw_now) @ tr
+            r_goal_ee = r_goal_top @ m_local.T
+            top_goal = np.array(
+                [CORNER_XY[0] + cfg.corner_overshoot, CORNER_XY[1] + cfg.corner_overshoot, tp[2] + 0.001]
+            )
+            ee_goal = top_goal - r_goal_ee @ d_local
+            yield from self._goto(ee_goal, r_goal_ee, speed=cfg.slow_speed, settle=4)
+            yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
+            yield from self._goto(self.cmd_pos + [0, 0, cfg.hover * 0.7], settle=0)
+            tp, tr = self._part(TOP_INDEX)
+            yaw = _yaw_of(tr)
+            yaw90 = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+            if (
+                abs(tp[0] - CORNER_XY[0]) < 0.006
+                and abs(tp[1] - CORNER_XY[1]) < 0.006
+                and abs(yaw90) < math.radians(4)
+            ):
+                return
+
+    def _leg(self) -> Script:
+        """reach_leg + grip_move_leg: grasp the lying leg tilted, lift, turn it vertical over the sleeve."""
+        cfg = self.cfg
+        self.primitive = "reach_leg"
+        lp, lr = self._part(LEG_INDEX)
+        u = lr[:, 2].copy()  # leg axis, toward the body's end (the stud is at -u)
+        u[2] = 0.0
+        u /= max(np.linalg.norm(u), 1e-9)
+        travel = np.array([-u[1], u[0], 0.0])
+        a = cfg.leg_tilt
+        approach = np.array([-math.sin(a) * u[0], -math.sin(a) * u[1], -math.cos(a)])
+        rot = np.stack([np.cross(travel, approach), travel, approach], axis=1)
+        along = self.rng.uniform(0.0, 0.008)  # grasp a little toward the body end, off the stud
+        grasp = lp + along * u + np.array([0.0, 0.0, 0.004])
+        yield from self._goto(grasp - cfg.hover * approach + [0, 0, 0.02], rot)
+        yield from self._goto(grasp, rot, speed=cfg.slow_speed, settle=8, tol=0.003)
+
+        self.primitive = "grip_move_leg"
+        yield from self._grip(GRIPPER_CLOSED, min_steps=3)
+        yield from self._goto(self.cmd_pos + [0, 0, cfg.lift], speed=cfg.slow_speed * 1.5, settle=0)
+        # turn the leg vertical: rotate the hand by the rotation that takes the measured leg axis to +z
+        ep, er = self._ee()
+        lp, lr = self._part(LEG_INDEX)
+        q = _min_rotation(lr[:, 2], np.array([0.0, 0.0, 1.0]))
+        rot_hold = q @ self.cmd_rot
+        d_local = er.T @ (lp - ep)
+        hole, _ = self._hole_world()
+        leg_goal = np.array([hole[0], hole[1], hole[2] + ASSEMBLED_Z + H_MAX + 0.03])
+        mid = 0.5 * (self.cmd_pos + (leg_goal - rot_hold @ d_local))
+        mid[2] = max(mid[2], self.cmd_pos[2])
+        yield from self._goto(mid, rot_hold, settle=0)
+        yield from self._goto(leg_goal - rot_hold @ d_local, rot_hold, settle=6)
+
+    def _insert(self) -> Script:
+        """insert: align the stud over the sleeve from the measured leg pose, lower, release, back out."""
+        cfg = self.cfg
+        self.primitive = "insert"
+        self.stats["insert_attempts"] += 1
+        z_up = np.array([0.0, 0.0, 1.0])
+        # height of the leg centre above the top's centre: start 25 mm above engagement, end with the
+        # stud tip ~5 mm inside the sleeve (the coupling engages once it is 1 mm in)
+        start_h = ASSEMBLED_Z + H_MAX + 0.02
+        end_h = ASSEMBLED_Z + H_MAX - 0.004
+        h = start_h
+        steps = 0
+        while steps < 40:
+            steps += 1
+            hole, tr = self._hole_world()
+            lp, lr = self._part(LEG_INDEX)
+            tip = lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z])
+            err_xy = hole[:2] - tip[:2]
+            tilt = rotation_error(np.eye(3), np.eye(3))  # placeholder for clarity
+            tilt = np.cross(lr[:, 2], tr[:, 2])  # small-angle axis that tips the leg onto the sleeve axis
+            aligned = np.linalg.norm(err_xy) < 0.0015 and np.linalg.norm(tilt) < math.radians(2.0)
+            if aligned or h > start_h - 0.012:
+                h = max(end_h, h - 0.004)
+            cur_h = float(tr[:, 2] @ (lp - (hole - tr[:, 2] * 0.0)))  # leg centre height above top centre
+            self.cmd_rot = (
+                _axis_rot(tilt, 0.8 * float(np.linalg.norm(tilt))) @ self.cmd_rot
+                if np.linalg.norm(tilt) > 1e-6
+                else self.cmd_rot
+            )
+            self.cmd_pos = self.cmd_pos + np.array([0.8 * err_xy[0], 0.8 * err_xy[1], h - cur_h])
+            yield self._action()
+            if h <= end_h and cur_h <= end_h + 0.002:
+                break
+        del z_up
+        yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
+        back = -self.cmd_rot[:, 2]  # out along the approach axis
+        yield from self._goto(self.cmd_pos + 0.06 * back + [0, 0, 0.02], speed=cfg.slow_speed * 1.5, settle=0)
+
+    def _screw(self) -> Script:
+        """screw: grasp from above, twist clockwise, release, turn back; repeat until seated."""
+        cfg = self.cfg
+        self.primitive = "screw"
+        lp, lr = self._part(LEG_INDEX)
+        top = lp[2] + LEG_BODY_LEN / 2
+        yaw0 = self._square_yaw(lr)
+        yield from self._goto(np.array([lp[0], lp[1], top + 0.05]), hand_down(yaw0), settle=3)
+        for cycle in range(cfg.max_screw_cycles):
+            lp, lr = self._part(LEG_INDEX)
+            tp, tr = self._part(TOP_INDEX)
+            if float(tr[:, 2] @ (lp - tp)) <= ASSEMBLED_Z + 0.0015:
+                break  # seated
+            top = lp[2] + LEG_BODY_LEN / 2
+            yaw0 = self._square_yaw(lr)
+            above = np.array([lp[0], lp[1], top + 0.012])
+            grasp = np.array([lp[0], lp[1], top - 0.016])
+            yield from self._goto(above, hand_down(yaw0), settle=2, tol=0.006)
+            yield from self._goto(grasp, hand_down(yaw0), speed=cfg.slow_speed * 1.5, settle=3)
+            yield from self._grip(GRIPPER_CLOSED, min_steps=2, max_steps=6)
+            self.stats["screw_cycles"] = cycle + 1
+            # twist clockwise (negative yaw) and follow the thread down
+            n = cfg.twist_steps
+            drop = LEAD * cfg.twist / (2 * math.pi) + 0.002
+            for k in range(1, n + 1):
+                self.cmd_rot = hand_down(yaw0 - cfg.twist * k / n)
+                self.cmd_pos = grasp - np.array([0.0, 0.0, drop * k / n])
+                yield self._action()
+            yield from self._hold(1)
+            yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
+            self.cmd_pos = self.cmd_pos + np.array([0.0, 0.0, 0.004])
+
+    @staticmethod
+    def _square_yaw(lr: np.ndarray) -> float:
+        """Hand yaw square to the leg's faces, as high as allowed so the clockwise twist has room."""
+        yaw = _yaw_of(lr)
+        k = math.floor((YAW_HI - yaw) / (math.pi / 2))
+        return wrap_angle(yaw + k * math.pi / 2) if False else yaw + k * math.pi / 2
+
+
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) taking unit vector ``a`` onto unit vector ``b``."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = float(np.linalg.norm(axis)), float(np.dot(a, b))
+    if s < 1e-9:
+        return np.eye(3)  # parallel (antiparallel never happens here: the leg lies flat)
+    return _axis_rot(axis, math.atan2(s, c))
