@@ -34,13 +34,14 @@ def run_expert_episode(seed: int, env_kwargs: dict[str, Any], expert_kwargs: dic
     obs t, state t (``env.get_state()`` before the action) and the expert's primitive label are recorded
     for each step t, then action t is applied; the episode ends on termination or truncation.
     """
-    from cmaskill_sim.env import OneLegEnv
-    from cmaskill_sim.expert import ScriptedExpert
+    # imported here: only workers that run the simulator pay for it (and the fake source needs neither)
+    from cmaskill_sim import env as sim_env
+    from cmaskill_sim import expert as sim_expert
 
-    env = OneLegEnv(**env_kwargs)
+    env = sim_env.OneLegEnv(**env_kwargs)
     try:
         obs, info = env.reset(seed=seed)
-        expert = ScriptedExpert(seed=seed, **expert_kwargs)
+        expert = sim_expert.ScriptedExpert(seed=seed, **expert_kwargs)
         expert.reset(obs)
         frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
         actions, rewards, dones, states, labels = [], [], [], [], []
@@ -134,8 +135,8 @@ class CollectConfig:
                     ) from None
         if not isinstance(self.workers, str) and self.workers < 1:
             raise UserError(f"workers must be 'auto' or an integer >= 1, got {self.workers!r}")
-        if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 1024:
-            raise UserError(f"image_size must be an integer in [16, 1024], got {self.image_size!r}")
+        if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 512:
+            raise UserError(f"image_size must be an integer in [16, 512], got {self.image_size!r}")
         bad = [c for c in self.cameras if c not in names.CAMERAS]
         if bad:
             raise UserError(f"cameras must be among {', '.join(names.CAMERAS)}, got {', '.join(bad)}")
@@ -247,9 +248,15 @@ def _diff(stored: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> s
     return "; ".join(parts)
 
 
-def _ignore_sigint() -> None:
+def _worker_init() -> None:
     # Ctrl-C goes to the whole process group: only the parent handles it and stops the pool.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:  # Linux: die with the parent, so a SIGKILLed collect leaves no orphan simulators running
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
 
 
 class _InProcess:
@@ -299,7 +306,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     start_successes, start_attempts = writer.num_success, writer.attempts
     t0 = time.perf_counter()
     pool: Any = (
-        _InProcess() if workers == 1 else mp.get_context("spawn").Pool(workers, initializer=_ignore_sigint)
+        _InProcess() if workers == 1 else mp.get_context("spawn").Pool(workers, initializer=_worker_init)
     )
     bar = tqdm(
         total=cfg.n,
@@ -308,7 +315,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         disable=not progress,
         dynamic_ncols=True,
     )
-    interrupted = False
+    interrupted = finished = False
     try:
         env_kwargs, expert_kwargs = cfg.env_kwargs(), cfg.expert_kwargs()
         next_attempt = writer.attempts
@@ -324,7 +331,13 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             if not pending:
                 break  # attempt budget spent
             attempt, result = pending.popleft()
-            episode: Episode = result.get()
+            try:
+                episode: Episode = result.get()
+            except Exception as exc:  # a bug in the sim or expert: say which episode, keep the file
+                raise RuntimeError(
+                    f"episode attempt {attempt} (seed {cfg.seed + attempt}) failed: {exc!r}; "
+                    f"{writer.num_demos} finished demos are kept in {writer.path}"
+                ) from exc
             if episode.success or cfg.keep_failures:
                 writer.append(episode, attempt)
             else:
@@ -332,13 +345,15 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             if episode.success:
                 bar.update(1)
             bar.set_postfix(attempts=writer.attempts, failed=writer.failures)
+        finished = True
     except KeyboardInterrupt:
         interrupted = True
     finally:
         bar.close()
         pool.terminate()
         pool.join()
-        kept = writer.close(publish=not interrupted)
+        # a new file replaces --out only once it holds a demo or the run finished normally
+        kept = writer.close(publish=finished)
     wall = time.perf_counter() - t0
     new = writer.num_success - start_successes
     return {

@@ -69,8 +69,11 @@ def fake_episode(seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str,
     """A deterministic random episode with the real shapes (no simulator).
 
     env_kwargs: ``image_size``, ``cameras``, optional ``fake_steps`` (default 20-40 by seed),
-    ``fake_fail_every`` (every k-th seed fails), ``fake_delay`` (seconds of sleep, to mimic work).
+    ``fake_fail_every`` (every k-th seed fails), ``fake_delay`` (seconds of sleep, to mimic work),
+    ``fake_raise_at`` (this seed raises RuntimeError, to test error paths).
     """
+    if env_kwargs.get("fake_raise_at") is not None and seed == int(env_kwargs["fake_raise_at"]):
+        raise RuntimeError(f"fake episode source: seed {seed} fails on purpose")
     rng = np.random.default_rng(seed)
     n = int(env_kwargs.get("fake_steps") or rng.integers(20, 41))
     size = int(env_kwargs.get("image_size", 96))

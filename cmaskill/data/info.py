@@ -121,7 +121,9 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
 
         masks: dict[str, int] = {}
         if schema.MASK in f:
-            for k, ds in f[schema.MASK].items():
+            order = {schema.TRAIN: 0, schema.VALID: 1}  # the usual two first, then the rest by name
+            for k in sorted(f[schema.MASK].keys(), key=lambda k: (order.get(k, 2), k)):
+                ds = f[schema.MASK][k]
                 masks[k] = int(ds.shape[0]) if isinstance(ds, h5py.Dataset) and ds.shape else 0
         attrs = {k: _attr(v) for k, v in data.attrs.items()}
         env_args = attrs.pop(schema.ENV_ARGS, None)
@@ -183,3 +185,43 @@ def format_description(desc: dict[str, Any]) -> str:
     for w in desc["warnings"]:
         lines.append(f"warning: {w}")
     return "\n".join(lines)
+
+
+def diff_files(
+    a: str | os.PathLike[str], b: str | os.PathLike[str], ignore_attrs: tuple[str, ...] = ()
+) -> list[str]:
+    """Differences between two demo files' ``data`` and ``mask`` trees (datasets bit-exact, attributes
+    equal); an empty list means the same demos. ``ignore_attrs``: attribute names not compared."""
+    diffs: list[str] = []
+    with open_demo_file(a) as fa, open_demo_file(b) as fb:
+
+        def attrs(x: Any, y: Any, where: str) -> None:
+            for k in sorted(set(x.attrs) | set(y.attrs)):
+                if k in ignore_attrs:
+                    continue
+                if k not in x.attrs or k not in y.attrs:
+                    diffs.append(f"{where}: attr {k} only in one file")
+                elif not np.array_equal(np.asarray(x.attrs[k]), np.asarray(y.attrs[k])):
+                    diffs.append(f"{where}: attr {k} differs")
+
+        def walk(x: h5py.Group, y: h5py.Group, where: str) -> None:
+            attrs(x, y, where)
+            for k in sorted(set(x.keys()) | set(y.keys())):
+                path = f"{where}/{k}"
+                if k not in x or k not in y:
+                    diffs.append(f"{path}: only in one file")
+                elif isinstance(x[k], h5py.Group) and isinstance(y[k], h5py.Group):
+                    walk(x[k], y[k], path)
+                elif isinstance(x[k], h5py.Dataset) and isinstance(y[k], h5py.Dataset):
+                    attrs(x[k], y[k], path)
+                    if x[k].dtype != y[k].dtype or not np.array_equal(x[k][()], y[k][()]):
+                        diffs.append(f"{path}: data differs")
+                else:
+                    diffs.append(f"{path}: group in one file, dataset in the other")
+
+        for top in (schema.DATA, schema.MASK):
+            if top in fa and top in fb:
+                walk(fa[top], fb[top], top)
+            elif (top in fa) != (top in fb):
+                diffs.append(f"{top}: only in one file")
+    return diffs
