@@ -111,10 +111,14 @@ def replay(
     typer.echo(f"{report['demo']}: {report['steps']} steps -> {report.get('video')}")
     if "state_restore_max_abs" in report:
         typer.echo(f"state restore: max |get_state - recorded| = {report['state_restore_max_abs']:.3g}")
-    ar = report.get("action_replay")
-    if ar:
-        typer.echo(
-            f"action replay: ee max err {ar['ee_pos_max_err_m'] * 1000:.3f} mm, parts max err "
-            f"{ar['parts_pos_max_err_m'] * 1000:.3f} mm, first step > 1 mm: {ar['first_step_over_1mm']}, "
-            f"success recorded {ar['success_recorded']} / replayed {ar['success_replayed']}"
-        )
+    for key, what in (
+        ("from_seed", "actions from reset(seed)"),
+        ("from_state", "actions from set_state(states[0])"),
+    ):
+        ar = report.get(key)
+        if ar:
+            typer.echo(
+                f"{what}: ee max err {ar['ee_pos_max_err_m'] * 1000:.3g} mm, parts max err "
+                f"{ar['parts_pos_max_err_m'] * 1000:.3g} mm, first step > 1 mm: {ar['first_step_over_1mm']}, "
+                f"success recorded {ar['success_recorded']} / replayed {ar['success_replayed']}"
+            )

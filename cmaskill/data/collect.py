@@ -28,47 +28,52 @@ from cmaskill_sim import names
 from cmaskill_sim.errors import UserError
 
 
-def run_expert_episode(seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any]) -> Episode:
-    """Run one scripted-expert episode in a fresh env and return every step's arrays.
+def record_episode(env: Any, policy: Any, seed: int) -> Episode:
+    """Run ``policy`` (``reset(obs)``, ``act(obs) -> (10,)``, attribute ``primitive``) in ``env`` from
+    ``env.reset(seed=seed)`` until termination or truncation, recording every step.
 
-    obs t, state t (``env.get_state()`` before the action) and the expert's primitive label are recorded
-    for each step t, then action t is applied; the episode ends on termination or truncation.
+    For each step t: obs t, state t (``env.get_state()`` before the action), the policy's primitive
+    label, then action t -> reward t, done t (1 when the episode terminated at t).
     """
+    obs, info = env.reset(seed=seed)
+    policy.reset(obs)
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+    actions, rewards, dones, states, labels = [], [], [], [], []
+    prim_index = {p: i for i, p in enumerate(names.PRIMITIVES)}
+    done = False
+    while not done:
+        for key, value in obs.items():
+            frames[key].append(np.asarray(value))
+        states.append(np.asarray(env.get_state(), dtype=np.float64))
+        action = np.asarray(policy.act(obs), dtype=np.float32)
+        labels.append(prim_index.get(getattr(policy, "primitive", None), -1))
+        obs, reward, terminated, truncated, info = env.step(action)
+        done = bool(terminated or truncated)
+        actions.append(action)
+        rewards.append(float(reward))
+        dones.append(int(terminated))
+    return Episode(
+        obs={k: np.stack(v) for k, v in frames.items()},
+        actions=np.stack(actions).astype(np.float32),
+        rewards=np.asarray(rewards, dtype=np.float32),
+        dones=np.asarray(dones, dtype=np.uint8),
+        states=np.stack(states),
+        primitive=np.asarray(labels, dtype=np.int64),
+        success=bool(info.get("success", False)),
+        seed=seed,
+        info={k: info[k] for k in ("stage", "stage_index", "screw_turns") if k in info},
+    )
+
+
+def run_expert_episode(seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any]) -> Episode:
+    """One scripted-expert episode in a fresh ``OneLegEnv(**env_kwargs)``; the expert gets the same seed."""
     # imported here: only workers that run the simulator pay for it (and the fake source needs neither)
     from cmaskill_sim import env as sim_env
     from cmaskill_sim import expert as sim_expert
 
     env = sim_env.OneLegEnv(**env_kwargs)
     try:
-        obs, info = env.reset(seed=seed)
-        expert = sim_expert.ScriptedExpert(seed=seed, **expert_kwargs)
-        expert.reset(obs)
-        frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
-        actions, rewards, dones, states, labels = [], [], [], [], []
-        prim_index = {p: i for i, p in enumerate(names.PRIMITIVES)}
-        done = False
-        while not done:
-            for key, value in obs.items():
-                frames[key].append(np.asarray(value))
-            states.append(np.asarray(env.get_state(), dtype=np.float64))
-            action = np.asarray(expert.act(obs), dtype=np.float32)
-            labels.append(prim_index[expert.primitive])
-            obs, reward, terminated, truncated, info = env.step(action)
-            done = bool(terminated or truncated)
-            actions.append(action)
-            rewards.append(float(reward))
-            dones.append(int(terminated))
-        return Episode(
-            obs={k: np.stack(v) for k, v in frames.items()},
-            actions=np.stack(actions).astype(np.float32),
-            rewards=np.asarray(rewards, dtype=np.float32),
-            dones=np.asarray(dones, dtype=np.uint8),
-            states=np.stack(states),
-            primitive=np.asarray(labels, dtype=np.int64),
-            success=bool(info.get("success", False)),
-            seed=seed,
-            info={k: info[k] for k in ("stage", "stage_index", "screw_turns") if k in info},
-        )
+        return record_episode(env, sim_expert.ScriptedExpert(seed=seed, **expert_kwargs), seed)
     finally:
         env.close()
 

@@ -1,5 +1,10 @@
 """`cmaskill replay`: restore a demo's recorded states in the simulator, render them to MP4, and check
-that replaying the recorded actions from the first state reproduces the recorded trajectory."""
+that replaying the recorded actions reproduces the recorded trajectory (how far it drifts).
+
+Two open-loop checks: from ``reset(seed)`` (the sim is deterministic, so a demo collected with that seed
+should replay exactly) and from ``set_state(states[0])`` (restoring does not include contact warm-start
+caches, so small solver-level differences can grow through contacts).
+"""
 
 from __future__ import annotations
 
@@ -21,9 +26,13 @@ DRIFT_TOLERANCE_M = 1e-3  # report the first step whose position error exceeds 1
 
 @dataclass
 class ReplayConfig:
-    """What to replay: ``demo`` index or name; ``out`` MP4 path (None: no video); ``frames`` "render"
-    (restore each state and render it) or "recorded" (the stored camera images, no simulator);
-    ``check_actions``: also step the recorded actions from state 0 and measure drift."""
+    """What to replay.
+
+    path: demo file; demo: index or name (3, "3" or "demo_3"); out: MP4 path (None: no video);
+    frames: "render" (restore each recorded state and render it) or "recorded" (the stored camera images,
+    no simulator); check_actions: also replay the actions open loop and measure drift;
+    fps: video frame rate; scale: nearest-neighbour upscaling of the frames in the video.
+    """
 
     path: str
     demo: int | str = 0
@@ -38,6 +47,8 @@ class ReplayConfig:
             raise UserError(f"frames must be one of {', '.join(FRAME_SOURCES)}, got {self.frames!r}")
         if self.fps < 1:
             raise UserError(f"fps must be >= 1, got {self.fps}")
+        if self.scale < 1:
+            raise UserError(f"scale must be >= 1, got {self.scale}")
         if self.out is not None and Path(self.out).is_dir():
             raise UserError(f"out {self.out} is a directory; give a file path such as demo.mp4")
 
@@ -47,134 +58,142 @@ class ReplayConfig:
         return str(self.demo)
 
 
-def _env_kwargs(env_args: dict[str, Any]) -> dict[str, Any]:
-    # the exact kwargs collect built the env with; fall back to the recorded env config
+def env_kwargs_from_args(env_args: dict[str, Any]) -> dict[str, Any]:
+    """The kwargs to rebuild the env a file was collected with (from its env_args)."""
     coll = env_args.get("collection", {}) if isinstance(env_args, dict) else {}
-    kw = coll.get("env_kwargs") or env_args.get("env_kwargs") or {}
-    kw = {k: v for k, v in kw.items() if not k.startswith("fake_")}
+    kw = dict(coll.get("env_kwargs") or env_args.get("env_kwargs") or {})
     if "cameras" in kw:
         kw["cameras"] = tuple(kw["cameras"])
-    return kw
+    return {k: v for k, v in kw.items() if not k.startswith("fake_")}
 
 
-def _positions(obs_parts: np.ndarray) -> np.ndarray:
+def _positions(parts_poses: np.ndarray) -> np.ndarray:
     """(..., 35) parts poses -> (..., 5, 3) positions."""
-    return obs_parts.reshape(*obs_parts.shape[:-1], len(names.PART_NAMES), 7)[..., :3]
+    return parts_poses.reshape(*parts_poses.shape[:-1], len(names.PART_NAMES), 7)[..., :3]
+
+
+def position_errors(obs: dict[str, np.ndarray], rec: dict[str, np.ndarray], t: int) -> tuple[float, float]:
+    """(ee, parts) max-abs position error in metres of ``obs`` against recorded step ``t``."""
+    ee = parts = 0.0
+    if names.PROPRIO in rec:
+        sl = names.PROPRIO_SLICES["ee_pos"]
+        ee = float(np.max(np.abs(obs[names.PROPRIO][sl] - rec[names.PROPRIO][t][sl])))
+    if names.PARTS_POSES in rec:
+        parts = float(
+            np.max(np.abs(_positions(obs[names.PARTS_POSES]) - _positions(rec[names.PARTS_POSES][t])))
+        )
+    return ee, parts
 
 
 def replay(cfg: ReplayConfig) -> dict[str, Any]:
     """Replay one demo (see ReplayConfig); returns a JSON-able report.
 
-    Report: demo, steps, video, frames, state_restore_max_abs (|get_state() - recorded| after
-    set_state, max over steps), and when checked ``action_replay``: max ee / parts position error (m)
-    against the recorded obs, the first step over 1 mm, recorded and replayed success.
+    Report: demo, steps, seed, video, frames; with frames="render" ``state_restore_max_abs``
+    (max |get_state() - recorded| right after set_state); with check_actions ``from_seed`` and
+    ``from_state``: max ee / parts position error (m) against the recorded obs, the first step over 1 mm,
+    recorded and replayed success.
     """
     with open_demo_file(cfg.path) as f:
         data = f[schema.DATA]
         name = cfg.demo_name()
         if name not in data:
             have = schema.sorted_demo_names(data.keys())
-            raise UserError(
-                f"{cfg.path} has no {name} (demos: {have[0] if have else 'none'} .. {have[-1] if have else ''})"
-            )
+            span = f"{have[0]} .. {have[-1]}" if have else "none"
+            raise UserError(f"{cfg.path} has no {name} (demos: {span}); pass --demo with one of them")
         grp = data[name]
-        env_args = _json_attr(data.attrs.get(schema.ENV_ARGS, "{}"))
-        need = [schema.ACTIONS] + ([schema.STATES] if (cfg.frames == "render" or cfg.check_actions) else [])
-        if cfg.frames == "recorded":
-            need += [f"{schema.OBS}/{c}" for c in names.CAMERAS if f"{schema.OBS}/{c}" in grp][:2] or [
-                f"{schema.OBS}/{names.FRONT_RGB}"
-            ]
+        cams = [c for c in names.CAMERAS if f"{schema.OBS}/{c}" in grp]
+        need = [schema.ACTIONS]
+        if cfg.frames == "render" or cfg.check_actions:
+            need.append(schema.STATES)
         for key in need:
             if key not in grp:
                 raise UserError(
-                    f"{cfg.path}/{name} has no '{key}', which replay with frames={cfg.frames} needs"
+                    f"{cfg.path}/{name} has no '{key}', which replay needs (try --frames recorded --no-check-actions)"
                 )
+        if cfg.frames == "recorded" and cfg.out is not None and not cams:
+            raise UserError(f"{cfg.path}/{name} has no camera images; use --frames render")
+        env_args = _json_attr(data.attrs.get(schema.ENV_ARGS, "{}"))
         actions = grp[schema.ACTIONS][()]
         states = grp[schema.STATES][()] if schema.STATES in grp else None
         prim = grp[schema.PRIMITIVE][()] if schema.PRIMITIVE in grp else None
-        rec_obs = {
+        rec = {
             k: grp[schema.OBS][k][()]
             for k in (names.PROPRIO, names.PARTS_POSES)
             if f"{schema.OBS}/{k}" in grp
         }
-        rec_frames = (
-            [grp[schema.OBS][c][()] for c in names.CAMERAS if f"{schema.OBS}/{c}" in grp]
-            if cfg.frames == "recorded"
-            else []
-        )
-        seed = int(grp.attrs.get(schema.DEMO_SEED, 0))
+        rec_frames = [grp[schema.OBS][c][()] for c in cams] if cfg.frames == "recorded" and cfg.out else []
+        seed = int(grp.attrs[schema.DEMO_SEED]) if schema.DEMO_SEED in grp.attrs else None
         rec_success = bool(grp.attrs.get(schema.DEMO_SUCCESS, True))
     n = int(actions.shape[0])
-    prim_names = list(names.PRIMITIVES)
     report: dict[str, Any] = {"demo": name, "steps": n, "seed": seed, "config": asdict(cfg)}
 
     env = None
     if cfg.frames == "render" or cfg.check_actions:
         from cmaskill_sim.env import OneLegEnv
 
-        env = OneLegEnv(**_env_kwargs(env_args))
-        env.reset(seed=seed)  # builds the scene; every step below is set from the recorded state
+        env = OneLegEnv(**env_kwargs_from_args(env_args))
+        env.reset(seed=seed)  # builds the scene; the states below overwrite it
     try:
         if cfg.out is not None:
-            from cmaskill.video import VideoWriter
-
-            restore_err = 0.0
-            with VideoWriter(cfg.out, fps=cfg.fps, scale=cfg.scale, bar_slots=0) as video:
-                for t in range(n):
-                    label = (
-                        prim_names[int(prim[t])]
-                        if prim is not None and 0 <= int(prim[t]) < len(prim_names)
-                        else ""
-                    )
-                    if cfg.frames == "render":
-                        env.set_state(states[t])  # type: ignore[union-attr]
-                        got = np.asarray(env.get_state(), dtype=np.float64)  # type: ignore[union-attr]
-                        restore_err = max(restore_err, float(np.max(np.abs(got - states[t]))))
-                        images = [np.asarray(env.render())]  # type: ignore[union-attr]
-                    else:
-                        images = [fr[t] for fr in rec_frames]
-                    video.add(images, text=f"{name} t={t} {label}")
-            report["video"] = os.fspath(cfg.out)
-            report["frames"] = n
-            if cfg.frames == "render":
-                report["state_restore_max_abs"] = restore_err
+            report.update(_write_video(cfg, env, states, prim, rec_frames, name, n))
         if cfg.check_actions:
-            report["action_replay"] = _replay_actions(env, states, actions, rec_obs, rec_success)  # type: ignore[arg-type]
+            assert env is not None and states is not None
+            if seed is not None:
+                env.reset(seed=seed)
+                report["from_seed"] = _drift(env, actions, rec, rec_success)
+            env.set_state(states[0])
+            report["from_state"] = _drift(env, actions, rec, rec_success)
     finally:
         if env is not None:
             env.close()
     return report
 
 
-def _replay_actions(
-    env: Any, states: np.ndarray, actions: np.ndarray, rec_obs: dict[str, np.ndarray], rec_success: bool
+def _write_video(
+    cfg: ReplayConfig,
+    env: Any,
+    states: np.ndarray | None,
+    prim: np.ndarray | None,
+    rec_frames: list[np.ndarray],
+    name: str,
+    n: int,
 ) -> dict[str, Any]:
-    """Set state 0, step every recorded action, compare positions with the recorded obs t+1."""
-    env.set_state(states[0])
-    ee_err = np.zeros(len(actions))
-    parts_err = np.zeros(len(actions))
-    success = False
-    steps = 0
+    from cmaskill.video import VideoWriter
+
+    out: dict[str, Any] = {"video": os.fspath(cfg.out), "frames": n}
+    restore_err = 0.0
+    with VideoWriter(cfg.out, fps=cfg.fps, scale=cfg.scale, bar_slots=0) as video:  # type: ignore[arg-type]
+        for t in range(n):
+            label = ""
+            if prim is not None and 0 <= int(prim[t]) < len(names.PRIMITIVES):
+                label = names.PRIMITIVES[int(prim[t])]
+            if cfg.frames == "render":
+                env.set_state(states[t])  # type: ignore[index]
+                got = np.asarray(env.get_state(), dtype=np.float64)
+                restore_err = max(restore_err, float(np.max(np.abs(got - states[t]))))  # type: ignore[index]
+                images = [np.asarray(env.render())]
+            else:
+                images = [fr[t] for fr in rec_frames]
+            video.add(images, text=f"{name} t={t} {label}")
+    if cfg.frames == "render":
+        out["state_restore_max_abs"] = restore_err
+    return out
+
+
+def _drift(env: Any, actions: np.ndarray, rec: dict[str, np.ndarray], rec_success: bool) -> dict[str, Any]:
+    """Step every recorded action from the env's current state; compare with recorded obs t+1."""
+    n = len(actions)
+    ee_err, parts_err = np.zeros(n), np.zeros(n)
+    success, steps = False, 0
     for t, action in enumerate(actions):
         obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
         steps = t + 1
         success = success or bool(info.get("success", False))
-        if t + 1 < len(actions):
-            if names.PROPRIO in rec_obs:
-                sl = names.PROPRIO_SLICES["ee_pos"]
-                ee_err[t] = float(np.max(np.abs(obs[names.PROPRIO][sl] - rec_obs[names.PROPRIO][t + 1][sl])))
-            if names.PARTS_POSES in rec_obs:
-                parts_err[t] = float(
-                    np.max(
-                        np.abs(
-                            _positions(obs[names.PARTS_POSES]) - _positions(rec_obs[names.PARTS_POSES][t + 1])
-                        )
-                    )
-                )
+        if t + 1 < n:
+            ee_err[t], parts_err[t] = position_errors(obs, rec, t + 1)
         if terminated or truncated:
             break
-    worst = np.maximum(ee_err, parts_err)
-    over = np.flatnonzero(worst > DRIFT_TOLERANCE_M)
+    over = np.flatnonzero(np.maximum(ee_err, parts_err) > DRIFT_TOLERANCE_M)
     return {
         "steps_replayed": steps,
         "ee_pos_max_err_m": float(ee_err.max()),
