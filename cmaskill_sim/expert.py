@@ -28,6 +28,7 @@ latest observation when it resumes, so every phase can re-measure the world.
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from collections.abc import Generator, Mapping
 from dataclasses import dataclass
 
@@ -43,6 +44,7 @@ from cmaskill_sim.geometry import (
     rotation_error,
     wrap_angle,
 )
+from cmaskill_sim.paths import urdf_path
 from cmaskill_sim.screw import ASSEMBLED_Z, H_MAX, HOLES, LEAD, STUD_TIP_Z
 from cmaskill_sim.task import CORNER_XY
 
@@ -59,6 +61,23 @@ RIM_LOCAL_X = -(TOP_SIZE - TOP_RIM) / 2  # centre line of the rim wall nearest t
 
 Action = np.ndarray
 Script = Generator[Action, None, None]
+
+
+def _inertial_offset(urdf: str) -> np.ndarray:
+    """The base link's centre-of-mass offset (3,) in its frame, read from the part's URDF."""
+    root = ET.parse(urdf_path(urdf)).getroot()
+    origin = root.find("link/inertial/origin")
+    xyz = origin.get("xyz", "0 0 0") if origin is not None else "0 0 0"
+    return np.array([float(v) for v in xyz.split()])
+
+
+# PyBullet reports a base's pose at its centre of mass, not at the URDF link frame; the parts'
+# COMs sit below their frames (table top 4 mm, leg 6 mm toward the stud). The expert converts back
+# to link frames (geometry is defined there) when ``reset`` detects COM poses (see _detect_com).
+_COM_OFFSETS = {
+    TOP_INDEX: _inertial_offset("table_top.urdf"),
+    LEG_INDEX: _inertial_offset("leg_0.urdf"),
+}
 
 
 @dataclass(frozen=True)
@@ -114,6 +133,7 @@ class ScriptedExpert:
         self.obs: Mapping[str, np.ndarray] = {}
         self._script: Script | None = None
         self._last: Action | None = None
+        self._com_poses = False
         self.stats: dict[str, int] = {}
 
     # ---- public API -------------------------------------------------------------------------------
@@ -121,6 +141,7 @@ class ScriptedExpert:
         """Start a new episode from its first observation (re-seeds the per-episode variation)."""
         self.rng = np.random.default_rng(self.seed)
         self.obs = obs
+        self._com_poses = self._detect_com()
         self.primitive = names.PRIMITIVES[0]
         self.stats = {"screw_cycles": 0, "base_attempts": 0, "insert_attempts": 0}
         self.cfg = self._vary(self.base_config)
@@ -154,8 +175,19 @@ class ScriptedExpert:
         return float(self.obs[names.PROPRIO][names.PROPRIO_SLICES["gripper_width"]][0])
 
     def _part(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """Link-frame pose of part ``index``: position (3,), rotation (3, 3)."""
         pp = np.asarray(self.obs[names.PARTS_POSES], dtype=np.float64).reshape(-1, 7)[index]
-        return pp[:3].copy(), quat_to_matrix(pp[3:])
+        pos, rot = pp[:3].copy(), quat_to_matrix(pp[3:])
+        if self._com_poses and index in _COM_OFFSETS:
+            pos = pos - rot @ _COM_OFFSETS[index]
+        return pos, rot
+
+    def _detect_com(self) -> bool:
+        """True when parts_poses are centre-of-mass poses: the top lies flat at reset, so its link
+        frame is at TOP_HEIGHT / 2 and its reported height tells the convention."""
+        pp = np.asarray(self.obs[names.PARTS_POSES], dtype=np.float64).reshape(-1, 7)[TOP_INDEX]
+        z_com = TOP_HEIGHT / 2 + float((quat_to_matrix(pp[3:]) @ _COM_OFFSETS[TOP_INDEX])[2])
+        return abs(pp[2] - z_com) < abs(pp[2] - TOP_HEIGHT / 2)
 
     def _hole_world(self) -> tuple[np.ndarray, np.ndarray]:
         """Sleeve axis point at the top's centre height (3,) and the top's rotation."""
@@ -194,12 +226,14 @@ class ScriptedExpert:
         speed: float | None = None,
         settle: int = 6,
         tol: float | None = None,
+        ang_speed: float | None = None,
     ) -> Script:
         """Move the commanded pose to (pos, rot) at bounded speed, then wait (at most ``settle`` steps)
         until the measured pose is within tolerance."""
         cfg = self.cfg
         speed = cfg.speed if speed is None else speed
         tol = cfg.pos_tol if tol is None else tol
+        ang_speed = cfg.ang_speed if ang_speed is None else ang_speed
         goal_rot = self.cmd_rot if rot is None else rot
         goal_pos = np.asarray(pos, dtype=np.float64)
         while True:
@@ -207,7 +241,7 @@ class ScriptedExpert:
             e = rotation_error(goal_rot, self.cmd_rot)
             dist, ang = float(np.linalg.norm(d)), float(np.linalg.norm(e))
             # one shared fraction so position and rotation arrive together (straight, smooth paths)
-            frac = min(1.0, speed / max(dist, 1e-9), cfg.ang_speed / max(ang, 1e-9))
+            frac = min(1.0, speed / max(dist, 1e-9), ang_speed / max(ang, 1e-9))
             if dist < 1e-6 and ang < 1e-6:
                 break
             self.cmd_pos = self.cmd_pos + frac * d
@@ -341,35 +375,29 @@ class ScriptedExpert:
         cfg = self.cfg
         self.primitive = "insert"
         self.stats["insert_attempts"] += 1
-        z_up = np.array([0.0, 0.0, 1.0])
-        # height of the leg centre above the top's centre: start 25 mm above engagement, end with the
-        # stud tip ~5 mm inside the sleeve (the coupling engages once it is 1 mm in)
+        # leg-centre height above the top's centre: start ~2 cm above the thread start, end with the
+        # stud ~5 mm inside the sleeve (the coupling engages once the tip is 1 mm in)
         start_h = ASSEMBLED_Z + H_MAX + 0.02
         end_h = ASSEMBLED_Z + H_MAX - 0.004
         h = start_h
-        steps = 0
-        while steps < 40:
-            steps += 1
+        for _ in range(40):
             hole, tr = self._hole_world()
             lp, lr = self._part(LEG_INDEX)
             tip = lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z])
             err_xy = hole[:2] - tip[:2]
-            tilt = rotation_error(np.eye(3), np.eye(3))  # placeholder for clarity
-            tilt = np.cross(lr[:, 2], tr[:, 2])  # small-angle axis that tips the leg onto the sleeve axis
+            # small-angle rotation that tips the leg's axis onto the sleeve axis
+            tilt = np.cross(lr[:, 2], tr[:, 2])
             aligned = np.linalg.norm(err_xy) < 0.0015 and np.linalg.norm(tilt) < math.radians(2.0)
-            if aligned or h > start_h - 0.012:
+            # lower only while aligned, except for the first centimetre (still well above the rim)
+            if aligned or h > start_h - 0.01:
                 h = max(end_h, h - 0.004)
-            cur_h = float(tr[:, 2] @ (lp - (hole - tr[:, 2] * 0.0)))  # leg centre height above top centre
-            self.cmd_rot = (
-                _axis_rot(tilt, 0.8 * float(np.linalg.norm(tilt))) @ self.cmd_rot
-                if np.linalg.norm(tilt) > 1e-6
-                else self.cmd_rot
-            )
+            cur_h = float(tr[:, 2] @ (lp - hole))
+            if np.linalg.norm(tilt) > 1e-6:
+                self.cmd_rot = _axis_rot(tilt, 0.8 * float(np.linalg.norm(tilt))) @ self.cmd_rot
             self.cmd_pos = self.cmd_pos + np.array([0.8 * err_xy[0], 0.8 * err_xy[1], h - cur_h])
             yield self._action()
             if h <= end_h and cur_h <= end_h + 0.002:
                 break
-        del z_up
         yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
         back = -self.cmd_rot[:, 2]  # out along the approach axis
         yield from self._goto(self.cmd_pos + 0.06 * back + [0, 0, 0.02], speed=cfg.slow_speed * 1.5, settle=0)
@@ -380,21 +408,18 @@ class ScriptedExpert:
         self.primitive = "screw"
         lp, lr = self._part(LEG_INDEX)
         top = lp[2] + LEG_BODY_LEN / 2
-        yaw0 = self._square_yaw(lr)
-        yield from self._goto(np.array([lp[0], lp[1], top + 0.05]), hand_down(yaw0), settle=3)
+        yield from self._goto(np.array([lp[0], lp[1], top + 0.03]), hand_down(self._square_yaw(lr)), settle=2)
+        stalls = 0
         for cycle in range(cfg.max_screw_cycles):
             lp, lr = self._part(LEG_INDEX)
-            tp, tr = self._part(TOP_INDEX)
-            if float(tr[:, 2] @ (lp - tp)) <= ASSEMBLED_Z + 0.0015:
-                break  # seated
             top = lp[2] + LEG_BODY_LEN / 2
             yaw0 = self._square_yaw(lr)
-            above = np.array([lp[0], lp[1], top + 0.012])
             grasp = np.array([lp[0], lp[1], top - 0.016])
-            yield from self._goto(above, hand_down(yaw0), settle=2, tol=0.006)
-            yield from self._goto(grasp, hand_down(yaw0), speed=cfg.slow_speed * 1.5, settle=3)
+            # turn back (jaws open clear the leg's diagonal) and settle square to its faces
+            yield from self._goto(grasp, hand_down(yaw0), speed=cfg.slow_speed * 2, settle=3, ang_speed=0.35)
             yield from self._grip(GRIPPER_CLOSED, min_steps=2, max_steps=6)
             self.stats["screw_cycles"] = cycle + 1
+            leg_yaw = _yaw_of(self._part(LEG_INDEX)[1])
             # twist clockwise (negative yaw) and follow the thread down
             n = cfg.twist_steps
             drop = LEAD * cfg.twist / (2 * math.pi) + 0.002
@@ -403,15 +428,19 @@ class ScriptedExpert:
                 self.cmd_pos = grasp - np.array([0.0, 0.0, drop * k / n])
                 yield self._action()
             yield from self._hold(1)
+            turned = -wrap_angle(_yaw_of(self._part(LEG_INDEX)[1]) - leg_yaw)
             yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
-            self.cmd_pos = self.cmd_pos + np.array([0.0, 0.0, 0.004])
+            self.cmd_pos = self.cmd_pos + np.array([0.0, 0.0, 0.003])
+            # a seated leg no longer turns (the thread jams): two stalled twists end the phase
+            stalls = stalls + 1 if turned < math.radians(20.0) else 0
+            if stalls >= 2:
+                break
 
     @staticmethod
     def _square_yaw(lr: np.ndarray) -> float:
         """Hand yaw square to the leg's faces, as high as allowed so the clockwise twist has room."""
         yaw = _yaw_of(lr)
-        k = math.floor((YAW_HI - yaw) / (math.pi / 2))
-        return wrap_angle(yaw + k * math.pi / 2) if False else yaw + k * math.pi / 2
+        return yaw + math.floor((YAW_HI - yaw) / (math.pi / 2)) * (math.pi / 2)
 
 
 def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
