@@ -204,25 +204,20 @@ class TrainResult:
 # ---- data helpers ---------------------------------------------------------------------------------
 def file_modalities(path: str | Path) -> tuple[list[str], dict[str, Any]]:
     """(policy modalities stored in a demo file, env_args); UserError for a missing/non-demo file."""
+    from cmaskill.data.dataset import open_demo_file
+
     path = Path(path)
     if not path.is_file():
         raise UserError(f"--data {path}: file not found (make one with `cmaskill collect`)")
-    try:
-        with h5py.File(path, "r") as f:
-            if schema.DATA not in f:
-                raise UserError(
-                    f"--data {path}: no '{schema.DATA}' group; not a demo file from `cmaskill collect`"
-                )
-            data = f[schema.DATA]
-            demos = schema.sorted_demo_names(data.keys())
-            if not demos:
-                raise UserError(f"--data {path}: holds no demos")
-            obs = data[demos[0]][schema.OBS]
-            have = [m for m in names.MODALITIES if m in obs]
-            raw = data.attrs.get(schema.ENV_ARGS, "{}")
-            env_args = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
-    except OSError:
-        raise UserError(f"--data {path}: not an HDF5 file") from None
+    with open_demo_file(path) as f:  # UserError for a non-HDF5 or non-demo file
+        data = f[schema.DATA]
+        demos = schema.sorted_demo_names(data.keys())
+        if not demos:
+            raise UserError(f"--data {path}: holds no demos")
+        obs = data[demos[0]][schema.OBS]
+        have = [m for m in names.MODALITIES if m in obs]
+        raw = data.attrs.get(schema.ENV_ARGS, "{}")
+        env_args = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
     return have, env_args
 
 
@@ -538,7 +533,7 @@ def train(
         if not cfg.r3m_weights:
             raise UserError("--image-encoder r3m needs --r3m-weights PATH (the official R3M model.pt)")
         r3m_state = load_r3m_state_dict(cfg.r3m_weights)
-        with h5py.File(cfg.data, "r") as f:
+        with h5py.File(cfg.data, "r", locking=False) as f:
             first = schema.sorted_demo_names(f[schema.DATA].keys())[0]
             for cam in cameras:
                 shape_meta[cam] = list(f[schema.DATA][first][schema.OBS][cam].shape[1:])
@@ -724,6 +719,10 @@ def train(
         world_size=world_size,
         policy=policy,
     )
+    for ds in (train_ds, valid_ds):  # release the HDF5 handles the datasets opened lazily
+        close = getattr(getattr(ds, "base", ds), "close", None)
+        if callable(close):
+            close()
     if is_main:
         if steps_done == 0:  # resumed a run whose steps were all done: final files only
             _write_metrics(metrics_path, rows)

@@ -81,7 +81,7 @@ def build_feature_cache(
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     device = next(extractor.parameters()).device
-    with h5py.File(data_path, "r") as src, h5py.File(tmp, "w") as dst:
+    with h5py.File(data_path, "r", locking=False) as src, h5py.File(tmp, "w") as dst:
         demos = schema.sorted_demo_names(src[schema.DATA].keys())
         bar = None
         if progress:

@@ -1,0 +1,214 @@
+"""`cmaskill train` / cmaskill.train.train on a tiny synthetic demo file (no simulator)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from test_models import official_r3m_file
+from test_train_fakes import FakeWindowDataset, write_demo_file
+
+from cli.main import run
+from cmaskill.errors import UserError
+from cmaskill.policy import DiffusionPolicy
+from cmaskill.train import TrainConfig, train
+from cmaskill_sim import names
+
+TINY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
+
+
+@pytest.fixture(scope="module")
+def demo_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_demo_file(tmp_path_factory.mktemp("data") / "demo.h5")
+
+
+def tiny_cfg(data: Path, out: Path, **kw: object) -> TrainConfig:
+    values = dict(
+        data=str(data),
+        out=str(out),
+        steps=6,
+        batch_size=8,
+        eval_every=3,
+        log_every=1,
+        val_items=16,
+        mse_items=4,
+        policy=TINY,
+    )
+    values.update(kw)
+    return TrainConfig(**values)
+
+
+def metrics(out: Path) -> list[dict[str, str]]:
+    with (out / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_cli_train_end_to_end(demo_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    torch.set_num_threads(1)
+    out = tmp_path / "run"
+    code = run(
+        [
+            "train",
+            "--data",
+            str(demo_file),
+            "--steps",
+            "3",
+            "--batch-size",
+            "4",
+            "--out",
+            str(out),
+            "--no-progress",
+            "--modalities",
+            "wrist_rgb,proprio,tactile",
+        ]
+    )
+    assert code == 0, capsys.readouterr().err
+    assert "trained 3 steps (cpu preset" in capsys.readouterr().out
+    for name in ("config.json", "metrics.csv", "loss.png", "done.json", "policy/model.safetensors"):
+        assert (out / name).is_file(), name
+    run_cfg = json.loads((out / "config.json").read_text())
+    assert run_cfg["preset"] == "cpu" and run_cfg["policy"]["down_dims"] == [64, 128, 256]
+    rows = metrics(out)
+    assert rows[-1]["step"] == "3" and rows[-1]["val_loss"] and rows[-1]["action_mse"]
+    policy = DiffusionPolicy.load(out)
+    assert policy.config.modalities == (names.WRIST_RGB, names.PROPRIO, names.TACTILE)
+    assert policy.metadata["steps_trained"] == 3 and policy.metadata["preset"] == "cpu"
+    assert policy.metadata["env_args"]["env_name"] == names.ENV_ID
+
+
+def test_tiny_overfit_loss_falls(demo_file: Path, tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    small = {"down_dims": [32, 64, 128], "token_dim": 32, "step_embed_dim": 32}
+    cfg = tiny_cfg(
+        demo_file,
+        tmp_path / "fit",
+        steps=200,
+        lr=3e-3,
+        eval_every=0,
+        log_every=40,
+        modalities="proprio",
+        batch_size=16,
+        policy=small,
+    )
+    result = train(cfg, progress=False)
+    rows = metrics(tmp_path / "fit")
+    first, last = float(rows[0]["train_loss"]), float(rows[-1]["train_loss"])
+    assert last < 0.75 * first, (first, last)
+    assert result.val_loss is not None and result.val_loss < 0.9 * first
+
+
+def test_fake_and_real_dataset_agree(demo_file: Path) -> None:
+    from cmaskill.data.dataset import WindowDataset
+
+    real = WindowDataset(demo_file, [names.PROPRIO, names.FRONT_RGB], mask="train")
+    fake = FakeWindowDataset(demo_file, [names.PROPRIO, names.FRONT_RGB], mask="train")
+    assert len(real) == len(fake) and real.demo_keys == fake.demo_keys
+    for i in (0, 5, len(real) - 1):
+        a, b = real[i], fake[i]
+        assert torch.equal(a["action"], b["action"]) and int(a["t"]) == int(b["t"])
+        assert all(torch.equal(a["obs"][m], b["obs"][m]) for m in a["obs"])
+
+
+def test_resume_continues_and_checks_the_checkpoint(demo_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "res"
+    train(tiny_cfg(demo_file, out, steps=4, checkpoint_every=2), progress=False)
+    first = DiffusionPolicy.load(out).state_dict()
+    result = train(tiny_cfg(demo_file, out, steps=6, checkpoint_every=2, resume=True), progress=False)
+    assert result.steps == 6
+    assert [r["step"] for r in metrics(out)] == [str(s) for s in range(1, 7)]
+    assert DiffusionPolicy.load(out).metadata["steps_trained"] == 6
+    assert not all(torch.equal(v, DiffusionPolicy.load(out).state_dict()[k]) for k, v in first.items())
+    # a finished run with the same target is returned as is
+    again = train(tiny_cfg(demo_file, out, steps=6, resume=True), progress=False)
+    assert again.steps == 6
+    with pytest.raises(UserError, match="modalities"):
+        train(tiny_cfg(demo_file, out, steps=8, resume=True, modalities="proprio"), progress=False)
+    with pytest.raises(UserError, match="already holds a run"):
+        train(tiny_cfg(demo_file, out, steps=8), progress=False)
+
+
+def test_bad_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = write_demo_file(
+        tmp_path / "no_tactile.h5", n_demos=2, steps=20, modalities=(names.FRONT_RGB, names.PROPRIO)
+    )
+    base = ["train", "--data", str(data), "--no-progress"]
+    cases = [
+        (["--out", str(tmp_path / "a")], "lacks wrist_rgb,tactile"),
+        (["--steps", "0", "--out", str(tmp_path / "b")], "steps=0"),
+        (["--modalities", "sonar", "--out", str(tmp_path / "c")], "sonar"),
+        (
+            [
+                "--image-encoder",
+                "r3m",
+                "--r3m-weights",
+                str(tmp_path / "none.pt"),
+                "--modalities",
+                "front_rgb",
+                "--out",
+                str(tmp_path / "d"),
+            ],
+            "not found",
+        ),
+        (["--data", str(tmp_path / "nope.h5"), "--out", str(tmp_path / "e")], "not found"),
+    ]
+    for extra, message in cases:
+        assert run(base + extra) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error:") and message in err and "\n" not in err, err
+    assert "it has front_rgb,proprio" in run_err(base + ["--out", str(tmp_path / "f")], capsys)
+    for name in "abcdef":
+        assert not (tmp_path / name / "done.json").exists()
+
+
+def run_err(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    assert run(argv) == 2
+    return capsys.readouterr().err
+
+
+def test_r3m_end_to_end_with_feature_cache(demo_file: Path, tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    weights = official_r3m_file(tmp_path / "r3m.pt")
+    cache = tmp_path / "cache"
+    kw = dict(
+        image_encoder="r3m",
+        r3m_weights=str(weights),
+        feature_cache_dir=str(cache),
+        modalities="front_rgb,proprio",
+        steps=3,
+    )
+    t0 = time.perf_counter()
+    first = train(tiny_cfg(demo_file, tmp_path / "r1", **kw), progress=False)
+    t_first = time.perf_counter() - t0
+    assert len(list(cache.glob("demo.r3m-*.h5"))) == 1
+    second = train(tiny_cfg(demo_file, tmp_path / "r2", **kw), progress=False)
+    m1, m2 = first.policy.metadata["feature_cache"], second.policy.metadata["feature_cache"]
+    assert not m1["reused"] and m2["reused"] and m2["seconds"] < m1["seconds"]
+    assert t_first > 0
+    # the saved policy runs the frozen trunk itself on raw pixels at inference
+    policy = DiffusionPolicy.load(tmp_path / "r2")
+    assert policy.config.image_encoder == "r3m"
+    from cmaskill.data.dataset import WindowDataset
+
+    item = WindowDataset(demo_file, [names.FRONT_RGB, names.PROPRIO], mask="valid")[0]
+    chunk = policy.predict_action_chunk({m: v[None] for m, v in item["obs"].items()})
+    assert chunk.shape == (1, 16, 10) and torch.isfinite(chunk).all()
+    # cached features equal what the saved trunk computes from pixels
+    feats = policy.ema_net.encoders[names.FRONT_RGB].features(item["obs"][names.FRONT_RGB])
+    cached = first.policy.net.encoders[names.FRONT_RGB].features(item["obs"][names.FRONT_RGB])
+    assert torch.allclose(feats, cached, atol=1e-5)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(UserError, match="preset"):
+        TrainConfig(data="x.h5", preset="gpu")
+    with pytest.raises(UserError, match="device"):
+        TrainConfig(data="x.h5", device="tpu")
+    with pytest.raises(UserError, match="unknown PolicyConfig"):
+        TrainConfig(data="x.h5", policy={"depth": 3})
+    cfg = TrainConfig(data="x.h5", modalities="tactile,proprio")
+    assert cfg.policy_config().modalities == (names.PROPRIO, names.TACTILE)
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
