@@ -568,6 +568,7 @@ def train(
     else:
         shape_meta = {m: list(train_ds.shape_meta[m]) for m in policy_cfg.modalities}
 
+    torch.manual_seed(cfg.seed)  # the same initial weights (and EMA copy) on every rank
     policy = DiffusionPolicy(policy_cfg, shape_meta, meta)
     policy.fit_normalizer(stats)
     if r3m_state is not None:
@@ -595,6 +596,7 @@ def train(
         _load_optimizer(opt, ckpt)
         start_step = int(json.loads((ckpt / "train_state.json").read_text())["step"])
         del loaded
+    torch.manual_seed(cfg.seed + rank + start_step)  # diffusion noise: different per rank and resume
     net: torch.nn.Module = policy.net
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(
