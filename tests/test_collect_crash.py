@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import h5py
@@ -18,8 +19,9 @@ import pytest
 from cmaskill.data import schema
 from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.data.episode import fake_episode
-from cmaskill.data.info import diff_files
+from cmaskill.data.info import describe, diff_files
 from cmaskill.data.writer import tmp_path_for
+from cmaskill_sim.errors import UserError
 
 OPTIONS = {"fake_steps": 60, "fake_fail_every": 5}
 SIZE = 64
@@ -40,7 +42,13 @@ collect(CollectConfig(n={N}, out=sys.argv[1], source="fake", workers=int(sys.arg
 """
 
 
-def _start_and_kill(out: Path, delay: float, workers: int = 1, sig: int = signal.SIGKILL) -> int:
+def _start_and_kill(
+    out: Path,
+    delay: float,
+    workers: int = 1,
+    sig: int = signal.SIGKILL,
+    while_running: Callable[[], None] | None = None,
+) -> int:
     proc = subprocess.Popen(
         [sys.executable, "-c", CHILD, str(out), str(workers)], cwd=Path(__file__).parents[1]
     )
@@ -50,6 +58,8 @@ def _start_and_kill(out: Path, delay: float, workers: int = 1, sig: int = signal
         assert time.monotonic() < deadline
         time.sleep(0.01)
     time.sleep(delay)
+    if while_running is not None:
+        while_running()
     assert proc.poll() is None, "collect finished before the kill; make the run longer"
     os.kill(proc.pid, sig)
     return proc.wait(timeout=30)
@@ -83,7 +93,14 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path: Path, reference: Path) -> None:
     out = tmp_path / "killed.h5"
-    assert _start_and_kill(out, delay=0.3) == -signal.SIGKILL
+
+    def refused_while_open() -> None:  # a live file is locked: no reader sees a half-written commit
+        with pytest.raises(UserError, match="open for writing in another process"):
+            describe(out)
+        with pytest.raises(UserError, match="open for writing in another process"):
+            collect(_cfg(out, resume=True), progress=False)
+
+    assert _start_and_kill(out, delay=0.3, while_running=refused_while_open) == -signal.SIGKILL
     kept = _check_intact(out)
     assert 1 <= kept < N
     summary = collect(_cfg(out, resume=True), progress=False)

@@ -27,7 +27,9 @@ ACTION_KEY = "action"
 def open_demo_file(path: str | os.PathLike[str]) -> h5py.File:
     """Open a robomimic-layout file read-only (UserError if missing, not HDF5, or without ``data``).
 
-    File locking is off so a file can be read while ``collect`` is still appending to it.
+    A file that a running ``collect`` holds open for writing is refused (HDF5 file lock): a reader
+    without SWMR could see a half-written commit. Locking is best-effort, so file systems without
+    locks still work.
     """
     p = os.fspath(path)
     if not os.path.exists(p):
@@ -35,7 +37,12 @@ def open_demo_file(path: str | os.PathLike[str]) -> h5py.File:
     if os.path.isdir(p) or not h5py.is_hdf5(p):
         raise UserError(f"{p} is not an HDF5 file; give a demo file written by cmaskill collect or robomimic")
     try:
-        f = h5py.File(p, "r", locking=False)
+        f = h5py.File(p, "r", locking="best-effort")
+    except BlockingIOError:
+        raise UserError(
+            f"{p} is open for writing in another process (a running cmaskill collect?); wait for it to "
+            "finish or read a copy"
+        ) from None
     except OSError as exc:
         raise UserError(f"cannot read {p} ({exc})") from None
     if schema.DATA not in f or not isinstance(f[schema.DATA], h5py.Group):
@@ -194,7 +201,7 @@ class WindowDataset(Dataset):
     def _h5(self) -> h5py.File:
         # one handle per process: a handle inherited through fork must not be shared
         if self._file is None or self._pid != os.getpid():
-            self._file = h5py.File(self.path, "r", locking=False)
+            self._file = h5py.File(self.path, "r", locking="best-effort")
             self._pid = os.getpid()
         return self._file
 

@@ -57,8 +57,10 @@ def tmp_path_for(path: Path) -> Path:
 def _open_for_write(path: Path, mode: str) -> h5py.File:
     try:
         if mode == "w":
-            return h5py.File(path, "w", fs_strategy="none", libver=("earliest", "v110"))
-        return h5py.File(path, mode)
+            return h5py.File(
+                path, "w", fs_strategy="none", libver=("earliest", "v110"), locking="best-effort"
+            )
+        return h5py.File(path, mode, locking="best-effort")
     except BlockingIOError as exc:  # HDF5 file lock held by another writer
         raise UserError(
             f"{path} is open for writing in another process; wait for it or use another --out"
