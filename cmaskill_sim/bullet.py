@@ -123,6 +123,9 @@ class BulletSim:
         self.client.resetBasePositionAndOrientation(body, list(map(float, pos)), list(map(float, quat)))
         self.client.resetBaseVelocity(body, list(map(float, lin)), list(map(float, ang)))
 
+    def set_base_velocity(self, body: int, lin: np.ndarray, ang: np.ndarray) -> None:
+        self.client.resetBaseVelocity(body, list(map(float, lin)), list(map(float, ang)))
+
     def change_dynamics(self, body: int, link: int, **kwargs: float) -> None:
         self.client.changeDynamics(body, link, **kwargs)
 

@@ -265,7 +265,14 @@ class OneLegEnv(gym.Env):
                 stage = max(stage, 2)
             if self.screw.engaged_leg(li):
                 stage = max(stage, 3)
-            if task.is_assembled(top_pos, top_quat, pos, quat):
+            # The pose test alone could be met by pressing an unscrewed leg down at the right yaw
+            # (the thread constraint yields a few mm under a hard push): the thread must agree.
+            thread_h = self.screw.thread_height(li)
+            if (
+                thread_h is not None
+                and thread_h <= task.SUCCESS_POS_TOL
+                and task.is_assembled(top_pos, top_quat, pos, quat)
+            ):
                 success = True
         if self.screw.turns() >= 0.5:
             stage = max(stage, 4)

@@ -44,11 +44,11 @@ ENGAGE_ANGLE_DEG = 5.0
 ENGAGE_OFFSET = 0.003  # stud tip to sleeve axis (bore clearance is 2.5 mm)
 H_MAX = SLEEVE_HEIGHT - ENGAGE_DEPTH  # highest thread level (the thread start)
 PIVOT_DEPTH = 0.04  # second pivot this far down the axis from the first
-MAX_FORCE = 60.0  # N per constraint: stronger than any grip friction
-# Thread friction stand-in: an engaged leg's spin decays (Bullet angularDamping, per second) so a
-# knock does not keep it turning; the gripper's twist still drives it. Free legs use Bullet's default.
-ENGAGED_ANGULAR_DAMPING = 0.95
-FREE_ANGULAR_DAMPING = 0.04
+MAX_FORCE = 200.0  # N per constraint: the thread holds against the arm pushing down
+# Thread friction stand-in: each substep an engaged leg keeps only this fraction of its spin about the
+# sleeve axis, so a released or knocked leg stops turning at once while the gripper's twist (a contact
+# constraint, re-solved every substep) still drives it.
+SPIN_KEEP = 0.3
 STATE_PER_HOLE = 6
 
 
@@ -94,6 +94,13 @@ class ScrewCoupling:
         return (
             max((c.phi0 - c.phi) / (2 * math.pi) for c in self.couplings.values()) if self.couplings else 0.0
         )
+
+    def thread_height(self, leg_index: int) -> float | None:
+        """Height (m) above the assembled pose that the thread allows the leg, None if not engaged."""
+        for c in self.couplings.values():
+            if c.leg == leg_index:
+                return LEAD * c.phi / (2 * math.pi)
+        return None
 
     def height(self, hole: int) -> float:
         c = self.couplings[hole]
@@ -149,15 +156,12 @@ class ScrewCoupling:
                     MAX_FORCE,
                 ),
             ]
-        self.sim.change_dynamics(self.legs[c.leg], -1, angularDamping=ENGAGED_ANGULAR_DAMPING)
         self.couplings[hole] = c
 
     def _detach_all(self) -> None:
         for c in self.couplings.values():
             for cid in c.cids:
                 self.sim.remove_constraint(cid)
-        for leg in self.legs:
-            self.sim.change_dynamics(leg, -1, angularDamping=FREE_ANGULAR_DAMPING)
         self.couplings = {}
 
     # ---- per substep ------------------------------------------------------------------------------
@@ -179,8 +183,16 @@ class ScrewCoupling:
                 self._attach(hole, c)
                 continue
             h = LEAD * c.phi / (2 * math.pi)
+            self._brake_spin(c.leg)
             self.sim.move_child_pivot(c.cids[0], (0.0, 0.0, -h), MAX_FORCE)
             self.sim.move_child_pivot(c.cids[1], (0.0, 0.0, -PIVOT_DEPTH - h), MAX_FORCE)
+
+    def _brake_spin(self, leg_index: int) -> None:
+        leg = self.legs[leg_index]
+        lin, ang = self.sim.base_velocity(leg)
+        axis = quat_to_matrix(self.sim.base_pose(self.top)[1])[:, 2]
+        spin = float(ang @ axis)
+        self.sim.set_base_velocity(leg, lin, ang - (1.0 - SPIN_KEEP) * spin * axis)
 
     # ---- state ------------------------------------------------------------------------------------
     def reset(self) -> None:
