@@ -50,9 +50,12 @@ from cmaskill_sim.task import CORNER_XY
 
 GRIPPER_OPEN = 0.065  # m, the task's maximum opening
 GRIPPER_CLOSED = 0.0  # target width 0 = squeeze with the full finger force
-# Hand yaw range (rad, hand pointing down) that keeps joint 7 away from its limits; measured: the
-# reset yaw is ~53 deg and -110..240 deg are reachable.
-YAW_HI = math.radians(125.0)
+# Hand yaws (rad, hand pointing down) at the start of a screw twist. Measured: the reset yaw is
+# ~53 deg and about -110..240 deg are reachable before joint 7 hits its limit; a start in this window
+# leaves room for the ~95 deg clockwise twist.
+SCREW_YAW_MIN = math.radians(-5.0)
+SCREW_YAW_MAX = math.radians(170.0)
+SCREW_YAW_START = math.radians(100.0)
 TOP_INDEX = names.PART_NAMES.index("table_top")
 LEG_INDEX = names.PART_NAMES.index("leg_0")  # the leg to assemble
 # The sleeve to use, in the top's frame: near the robot, on the +y side (closest to the leg's start).
@@ -92,6 +95,7 @@ class ExpertConfig:
     lift: float = 0.09  # lift of the leg before turning it vertical
     twist: float = math.radians(95.0)  # hand yaw per screw cycle
     twist_steps: int = 5
+    return_speed: float = 0.45  # rad per step when turning back with open jaws
     max_screw_cycles: int = 16
     corner_overshoot: float = 0.003  # push this far into the fixture walls
     pos_tol: float = 0.004
@@ -207,6 +211,7 @@ class ScriptedExpert:
             lift=c.lift + u(-0.015, 0.015),
             twist=c.twist + u(-math.radians(4), math.radians(4)),
             twist_steps=c.twist_steps,
+            return_speed=c.return_speed * u(0.85, 1.1),
             max_screw_cycles=c.max_screw_cycles,
             corner_overshoot=c.corner_overshoot + u(0.0, 0.002),
             pos_tol=c.pos_tol,
@@ -408,25 +413,28 @@ class ScriptedExpert:
         self.primitive = "screw"
         lp, lr = self._part(LEG_INDEX)
         top = lp[2] + LEG_BODY_LEN / 2
-        yield from self._goto(np.array([lp[0], lp[1], top + 0.03]), hand_down(self._square_yaw(lr)), settle=2)
+        yaw = self._square_yaw(_yaw_of(lr), SCREW_YAW_START)
+        yield from self._goto(np.array([lp[0], lp[1], top + 0.03]), hand_down(yaw), settle=2)
         stalls = 0
         for cycle in range(cfg.max_screw_cycles):
             lp, lr = self._part(LEG_INDEX)
             top = lp[2] + LEG_BODY_LEN / 2
-            yaw0 = self._square_yaw(lr)
             grasp = np.array([lp[0], lp[1], top - 0.016])
-            # turn back (jaws open clear the leg's diagonal) and settle square to its faces
-            yield from self._goto(grasp, hand_down(yaw0), speed=cfg.slow_speed * 2, settle=3, ang_speed=0.35)
+            # turn back counter-clockwise by about one twist, square to the leg's faces (open jaws
+            # clear the leg's diagonal), and come down to the grasp height
+            prev = yaw
+            yaw = self._square_yaw(_yaw_of(lr), prev + cfg.twist if cycle > 0 else prev)
+            yield from self._yaw_move(grasp, prev, yaw, cfg.return_speed)
+            yield from self._goto(grasp, hand_down(yaw), speed=cfg.slow_speed * 2, settle=3)
             yield from self._grip(GRIPPER_CLOSED, min_steps=2, max_steps=6)
             self.stats["screw_cycles"] = cycle + 1
             leg_yaw = _yaw_of(self._part(LEG_INDEX)[1])
             # twist clockwise (negative yaw) and follow the thread down
-            n = cfg.twist_steps
             drop = LEAD * cfg.twist / (2 * math.pi) + 0.002
-            for k in range(1, n + 1):
-                self.cmd_rot = hand_down(yaw0 - cfg.twist * k / n)
-                self.cmd_pos = grasp - np.array([0.0, 0.0, drop * k / n])
-                yield self._action()
+            yield from self._yaw_move(
+                grasp - np.array([0.0, 0.0, drop]), yaw, yaw - cfg.twist, cfg.twist / cfg.twist_steps
+            )
+            yaw -= cfg.twist
             yield from self._hold(1)
             turned = -wrap_angle(_yaw_of(self._part(LEG_INDEX)[1]) - leg_yaw)
             yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
@@ -436,11 +444,28 @@ class ScriptedExpert:
             if stalls >= 2:
                 break
 
+    def _yaw_move(self, pos: np.ndarray, yaw_from: float, yaw_to: float, rate: float) -> Script:
+        """Hand pointing down: turn its yaw from ``yaw_from`` to ``yaw_to`` (the given way round, at
+        ``rate`` rad per step) while moving the target linearly to ``pos``."""
+        n = max(1, math.ceil(abs(yaw_to - yaw_from) / rate))
+        start = self.cmd_pos.copy()
+        for k in range(1, n + 1):
+            f = k / n
+            self.cmd_rot = hand_down(yaw_from + f * (yaw_to - yaw_from))
+            self.cmd_pos = start + f * (np.asarray(pos) - start)
+            yield self._action()
+
     @staticmethod
-    def _square_yaw(lr: np.ndarray) -> float:
-        """Hand yaw square to the leg's faces, as high as allowed so the clockwise twist has room."""
-        yaw = _yaw_of(lr)
-        return yaw + math.floor((YAW_HI - yaw) / (math.pi / 2)) * (math.pi / 2)
+    def _square_yaw(leg_yaw: float, near: float) -> float:
+        """The hand yaw square to the leg's faces (leg_yaw + k * 90 deg) nearest to ``near``, kept in
+        the window where a full clockwise twist stays inside the wrist's range."""
+        k = round((near - leg_yaw) / (math.pi / 2))
+        yaw = leg_yaw + k * math.pi / 2
+        while yaw > SCREW_YAW_MAX:
+            yaw -= math.pi / 2
+        while yaw < SCREW_YAW_MIN:
+            yaw += math.pi / 2
+        return yaw
 
 
 def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
