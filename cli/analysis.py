@@ -65,6 +65,7 @@ def segment(
     data: str = typer.Option(
         None, help="Demo file to check the attention file against (refused if another)."
     ),
+    tsne_points: int = typer.Option(1500, help="Frames subsampled for the t-SNE figure (0: no t-SNE)."),
     seed: int = typer.Option(0, help="Seed of k-means, PCA and t-SNE."),
 ) -> None:
     """Segment demos into skills without labels; score against the expert's primitives."""
@@ -80,6 +81,7 @@ def segment(
             out=out,
             figures=figures,
             data=data,
+            tsne_points=tsne_points,
             seed=seed,
         )
     )

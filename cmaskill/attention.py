@@ -376,9 +376,12 @@ def classify_primitives(
         model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=300))
         return float(np.mean(cross_val_score(model, x, labels, groups=g, cv=cv)))
 
-    result["accuracy_attention"] = round(score(x_att, y), 4)
-    result["accuracy_modality_importance"] = round(score(x_mod, y), 4)
-    result["accuracy_shuffled_labels"] = round(score(x_att, rng.permutation(y)), 4)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1):  # small fits: one thread is faster than OpenMP/BLAS start-up on 2 cores
+        result["accuracy_attention"] = round(score(x_att, y), 4)
+        result["accuracy_modality_importance"] = round(score(x_mod, y), 4)
+        result["accuracy_shuffled_labels"] = round(score(x_att, rng.permutation(y)), 4)
     result["features"] = {"attention": int(x_att.shape[1]), "modality_importance": int(x_mod.shape[1])}
     result["cv"] = (
         f"GroupKFold(n_splits={cv.get_n_splits()}) by demo, logistic regression on standardised features"

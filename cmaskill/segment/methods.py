@@ -96,6 +96,38 @@ def _standardise(x: np.ndarray) -> np.ndarray:
     return (x - mean) / std
 
 
+# PCA is fitted on at most this many frames (then applied to all): the components of 20k highly
+# correlated frames are estimated as well from 6k, at a third of the cost.
+PCA_FIT_FRAMES = 6000
+
+
+def prepare_block(
+    block: Sequence[np.ndarray], pca_dim: int | None = DEFAULT_PCA_DIM, seed: int = 0
+) -> list[np.ndarray]:
+    """Standardise one feature block over all demos, reduce it by PCA, scale to unit total variance.
+
+    block[i]: (T_i, F) (any trailing shape is flattened). Returns per-demo float64 (T_i, min(F, pca_dim)).
+    """
+    lengths = [len(f) for f in block]
+    # float32: halves memory traffic on 20k x 1024 embeddings; the result is only used for clustering
+    x = _standardise(np.concatenate([np.asarray(f, dtype=np.float32).reshape(len(f), -1) for f in block]))
+    if pca_dim is not None and x.shape[1] > pca_dim:
+        n_comp = min(pca_dim, x.shape[0])
+        rng = np.random.default_rng(seed)
+        fit_rows = rng.choice(len(x), size=min(len(x), max(PCA_FIT_FRAMES, n_comp)), replace=False)
+        pca = PCA(n_components=n_comp, svd_solver="randomized", random_state=seed).fit(x[np.sort(fit_rows)])
+        x = pca.transform(x)
+    x = x.astype(np.float64)
+    total = float(x.var(axis=0).sum())
+    x = x / np.sqrt(total) if total > 0 else x
+    return np.split(x, np.cumsum(lengths)[:-1])
+
+
+def combine(prepared_blocks: Sequence[Sequence[np.ndarray]]) -> list[np.ndarray]:
+    """Concatenate prepared blocks (each from ``prepare_block``) per demo: blocks weigh equally."""
+    return [np.concatenate(parts, axis=1) for parts in zip(*prepared_blocks, strict=True)]
+
+
 def prepare(
     blocks: Sequence[Sequence[np.ndarray]], pca_dim: int | None = DEFAULT_PCA_DIM, seed: int = 0
 ) -> list[np.ndarray]:
@@ -108,18 +140,10 @@ def prepare(
     if not blocks:
         raise ValueError("prepare needs at least one feature block")
     lengths = [len(f) for f in blocks[0]]
-    out = []
     for b, block in enumerate(blocks):
         if [len(f) for f in block] != lengths:
             raise ValueError(f"feature block {b} has different demo lengths")
-        x = _standardise(np.concatenate([np.asarray(f, dtype=np.float64).reshape(len(f), -1) for f in block]))
-        if pca_dim is not None and x.shape[1] > pca_dim:
-            n_comp = min(pca_dim, x.shape[0])
-            x = PCA(n_components=n_comp, svd_solver="randomized", random_state=seed).fit_transform(x)
-        total = float(x.var(axis=0).sum())
-        out.append(x / np.sqrt(total) if total > 0 else x)
-    x_all = np.concatenate(out, axis=1)
-    return np.split(x_all, np.cumsum(lengths)[:-1])
+    return combine([prepare_block(block, pca_dim, seed) for block in blocks])
 
 
 # ---- label bookkeeping --------------------------------------------------------------------------

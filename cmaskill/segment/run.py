@@ -55,7 +55,11 @@ class SegmentConfig:
     select_ks: tuple[int, ...] = tuple(range(2, 13))  # k values tried by model selection ([] = skip)
     split_ks: tuple[int, ...] = (7, 8)  # k values for the Screw split analysis (frame-wise k-means)
     tolerance: int = 5  # boundary precision/recall tolerance, steps
-    tsne_points: int = 2000  # frames subsampled for t-SNE (0 = no t-SNE)
+    tsne_points: int = 1500  # frames subsampled for t-SNE (0 = no t-SNE); its cost grows ~linearly
+    tsne_iter: int = 500  # t-SNE iterations (>= 250, of which the first 250 are early exaggeration)
+    # BLAS/OpenMP threads for scikit-learn/numpy. 1 by default: every call here is small (k-means on
+    # <= 20k x 32), and on a loaded 2-core machine one thread measured 4-14x faster than the default.
+    threads: int | None = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.k, int) or self.k < 2:
@@ -68,6 +72,8 @@ class SegmentConfig:
             raise UserError(f"tolerance={self.tolerance} must be >= 0")
         if self.tsne_points < 0:
             raise UserError(f"tsne_points={self.tsne_points} must be >= 0")
+        if self.tsne_iter < 250:
+            raise UserError(f"tsne_iter={self.tsne_iter} must be >= 250 (scikit-learn's minimum)")
         self.select_ks = tuple(int(k) for k in self.select_ks)
         self.split_ks = tuple(int(k) for k in self.split_ks)
 
@@ -87,6 +93,7 @@ class SegmentResults:
     screw_split: list[dict[str, object]]
     files: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -98,9 +105,18 @@ def _composite(row: dict[str, object]) -> float:
 
 def segment(config: SegmentConfig) -> SegmentResults:
     """Run every chosen method on every chosen feature set; write labels, tables and figures."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(config.threads):
+        return _segment(config)
+
+
+def _segment(config: SegmentConfig) -> SegmentResults:
     t_start = time.perf_counter()
     needed = sorted({f for s in config.feature_list for f in FEATURE_SETS[s]} | {"primitive", "proprio"})
+    timings: dict[str, float] = {}
     att = io.read_attention(config.attention, fields=needed, data_path=config.data)
+    timings["read"] = time.perf_counter() - t_start
     for s in config.feature_list:
         missing = [f for f in FEATURE_SETS[s] if f not in att.arrays or len(att.arrays[f]) != len(att.demos)]
         if missing:
@@ -112,12 +128,15 @@ def segment(config: SegmentConfig) -> SegmentResults:
     figures.mkdir(parents=True, exist_ok=True)
 
     prepared: dict[str, list[np.ndarray]] = {}
+    blocks_done: dict[str, list[np.ndarray]] = {}  # per attention-file field, shared by feature sets
     rows: list[dict[str, object]] = []
     found: dict[tuple[str, str], list[np.ndarray]] = {}
     for feat in config.feature_list:
         t0 = time.perf_counter()
-        blocks = [[a.reshape(len(a), -1) for a in att.get(f)] for f in FEATURE_SETS[feat]]
-        prepared[feat] = methods.prepare(blocks, pca_dim=config.pca_dim, seed=config.seed)
+        for f in FEATURE_SETS[feat]:
+            if f not in blocks_done:
+                blocks_done[f] = methods.prepare_block(att.get(f), pca_dim=config.pca_dim, seed=config.seed)
+        prepared[feat] = methods.combine([blocks_done[f] for f in FEATURE_SETS[feat]])
         t_prep = time.perf_counter() - t0
         for name in config.method_list:
             t0 = time.perf_counter()
@@ -171,6 +190,8 @@ def segment(config: SegmentConfig) -> SegmentResults:
         )
     )
 
+    timings["methods"] = time.perf_counter() - t_start - timings["read"]
+    t0 = time.perf_counter()
     selection = None
     ks = [k for k in config.select_ks if 2 <= k <= min(lengths)]
     if ks:
@@ -178,6 +199,8 @@ def segment(config: SegmentConfig) -> SegmentResults:
         selection["features"] = best_key[1]
         selection["k_given"] = config.k
 
+    timings["select_k"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     split = []
     if gt is not None and "proprio" in att.arrays:
         for k_split in config.split_ks:
@@ -185,6 +208,8 @@ def segment(config: SegmentConfig) -> SegmentResults:
                 lab = methods.fit("kmeans", prepared[best_key[1]], k_split, seed=config.seed, prepared=True)
                 split.append(screw_split(lab, gt, att.get("proprio"), k_split, best_key[1]))
 
+    timings["screw_split"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     results = SegmentResults(config.to_dict(), rows, best, selection, split, files)
     _write_reports(results, figures, files)
     if config.tsne_points and "embedding" in prepared:
@@ -195,6 +220,8 @@ def segment(config: SegmentConfig) -> SegmentResults:
         )
     if gt is not None:
         files["ribbons"] = str(plot_ribbons(att.demos, gt, found, best_key[1], config.method_list, figures))
+    timings["figures"] = time.perf_counter() - t0
+    results.timings = {k: round(v, 2) for k, v in timings.items()}
     results.seconds = round(time.perf_counter() - t_start, 2)
     (figures / "segment_results.json").write_text(json.dumps(results.to_dict(), indent=2))
     return results
