@@ -126,25 +126,19 @@ def _policy_spec(policy: Any) -> tuple[list[str], int]:
     return list(cfg.modalities), int(cfg.obs_steps)
 
 
-def iter_windows(
-    f: h5py.File, demo: str, modalities: Sequence[str], obs_steps: int, batch_size: int
-) -> Iterator[dict[str, np.ndarray]]:
-    """Observation windows of every step of one demo, in batches: {modality: (B, To, ...)}.
+def iter_windows(dataset: Any, demo: str, batch_size: int) -> Iterator[dict[str, Any]]:
+    """Observation windows of every step of one demo, in step order and batches: {modality: (B, To, ...)}.
 
-    Window t holds obs steps t-To+1..t, clamped at 0 (repeat-padding), the convention of
-    ``WindowDataset`` and of the policy's own observation queue at episode start.
+    dataset: a ``WindowDataset`` opened with ``mask=None`` (window t holds obs steps t-To+1..t,
+    clamped at 0: the repeat-padding the policy's own observation queue uses at episode start).
     """
-    g = f["data"][demo]["obs"]
-    missing = [m for m in modalities if m not in g]
-    if missing:
-        raise UserError(f"{demo} lacks observations {missing} that the policy uses")
-    arrays = {m: g[m][()] for m in modalities}  # whole demo at once: one decompression per chunk
-    n = len(next(iter(arrays.values())))
-    offsets = np.arange(-obs_steps + 1, 1)
-    for start in range(0, n, batch_size):
-        t = np.arange(start, min(n, start + batch_size))
-        idx = np.clip(t[:, None] + offsets[None, :], 0, n - 1)  # (B, To)
-        yield {m: a[idx] for m, a in arrays.items()}
+    from torch.utils.data import DataLoader, Subset
+
+    i = dataset.demo_keys.index(demo)
+    idx = np.flatnonzero(dataset.steps[:, 0] == i)  # items of demo i, t ascending
+    loader = DataLoader(Subset(dataset, idx.tolist()), batch_size=batch_size, shuffle=False, num_workers=0)
+    for batch in loader:
+        yield batch["obs"]
 
 
 def _np(x: Any) -> np.ndarray:
@@ -246,9 +240,12 @@ def attend(
         per_demo: dict[str, dict[str, np.ndarray]] = {}
         try:
             tokens_meta: tuple[list[str], list[int]] | None = None
+            from cmaskill.data.dataset import WindowDataset
+
+            dataset = WindowDataset(data_path, modalities, mask=None, obs_steps=obs_steps, horizon=obs_steps)
             for demo in chosen:
                 parts: dict[str, list[np.ndarray]] = {"attention": [], "embedding": []}
-                for window in iter_windows(f, demo, modalities, obs_steps, batch_size):
+                for window in iter_windows(dataset, demo, batch_size):
                     att = policy.attention(window)
                     w, e = _np(att.weights).astype(np.float32), _np(att.embedding).astype(np.float32)
                     parts["attention"].append(w)

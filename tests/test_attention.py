@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from cmaskill.attention import attend, importance, iter_windows, load_attention, select_demos
+from cmaskill.data.dataset import WindowDataset
 from cmaskill.data.episode import Episode
 from cmaskill.data.writer import DemoWriter
 from cmaskill.errors import UserError
@@ -113,10 +114,11 @@ def test_importance_sums_to_one_and_follows_tokens() -> None:
 
 
 def test_windows_are_repeat_padded(demo_file) -> None:
+    ds = WindowDataset(demo_file, [names.PROPRIO], mask=None, obs_steps=2, horizon=2)
+    batches = list(iter_windows(ds, "demo_1", 7))
     with h5py.File(demo_file, "r") as f:
-        batches = list(iter_windows(f, "demo_0", [names.PROPRIO], 2, 7))
-        raw = f["data/demo_0/obs/proprio"][()]
-    win = np.concatenate([b[names.PROPRIO] for b in batches])
+        raw = f["data/demo_1/obs/proprio"][()]
+    win = np.concatenate([np.asarray(b[names.PROPRIO]) for b in batches])
     assert win.shape == (len(raw), 2, names.PROPRIO_DIM)
     np.testing.assert_array_equal(win[0, 0], raw[0])  # step -1 clamps to 0
     np.testing.assert_array_equal(win[5], raw[4:6])
@@ -178,3 +180,75 @@ def test_attention_file_of_other_dataset_is_refused(attended, tmp_path) -> None:
     other = write_demo_file(tmp_path / "other.hdf5", n_demos=3, seed=5)
     with pytest.raises(UserError, match="another dataset"):
         load_attention(out / "attention.h5", data_path=other)
+
+
+def test_real_policy_through_cli_attend_then_segment(demo_file, tmp_path, capsys) -> None:
+    """A tiny untrained DiffusionPolicy, saved and loaded as `cmaskill attend` does, then `segment`."""
+    from cli.main import run
+    from cmaskill.policy import DiffusionPolicy, PolicyConfig
+    from cmaskill.segment import io
+
+    ds = WindowDataset(demo_file, list(MODS), mask=None)
+    cfg = PolicyConfig(
+        modalities=MODS, token_dim=16, cma_heads=2, down_dims=(16, 32), conv_width=8, step_embed_dim=16
+    )
+    policy = DiffusionPolicy(cfg, ds.shape_meta)
+    policy.fit_normalizer({k: ds.stats(k) for k in (names.PROPRIO, names.TACTILE, "action")})
+    policy.save(tmp_path / "run" / "policy")
+    att = tmp_path / "attention.h5"
+    code = run(
+        [
+            "attend",
+            "--policy",
+            str(tmp_path / "run"),
+            "--data",
+            str(demo_file),
+            "--demos",
+            "0,2,4",
+            "--out",
+            str(att),
+            "--figures",
+            str(tmp_path / "fig"),
+        ]
+    )
+    assert code == 0, capsys.readouterr()
+    a = io.read_attention(att, data_path=demo_file)
+    assert a.demos == ["demo_0", "demo_2", "demo_4"]
+    w = a.arrays["attention"]["demo_0"]
+    assert w.shape == (30, 6, 6)
+    np.testing.assert_allclose(w.sum(-1), 1.0, rtol=1e-4)  # rows of a softmax
+    assert a.arrays["embedding"]["demo_0"].shape == (30, 6 * 16)
+    code = run(
+        [
+            "segment",
+            "--attention",
+            str(att),
+            "--k",
+            "6",
+            "--data",
+            str(demo_file),
+            "--out",
+            str(tmp_path / "s.h5"),
+            "--figures",
+            str(tmp_path / "fig2"),
+            "--tsne-points",
+            "100",
+        ]
+    )
+    assert code == 0, capsys.readouterr()
+    labels = io.load_labels(tmp_path / "s.h5", data_path=demo_file)
+    assert sorted(labels) == ["demo_0", "demo_2", "demo_4"]
+    # the label file is accepted by the dataset reader for exactly the demos it covers
+    assert (
+        len(WindowDataset(demo_file, [names.PROPRIO], mask=None, labels=labels | _rest(demo_file, labels)))
+        > 0
+    )
+
+
+def _rest(demo_file: Path, labels: dict) -> dict:
+    with h5py.File(demo_file, "r") as f:
+        return {
+            d: np.zeros(int(f["data"][d].attrs["num_samples"]), np.int64)
+            for d in f["data"]
+            if d not in labels
+        }
