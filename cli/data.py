@@ -29,6 +29,9 @@ def collect(
     cameras: str = typer.Option(",".join(names.CAMERAS), help="Comma-separated cameras to record."),
     noise: float | None = typer.Option(None, help="Expert action noise (default: the expert's own)."),
     keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
+    live_images: bool = typer.Option(
+        False, help="Render cameras during the run (default: re-render successes from states)."
+    ),
     max_attempts: int | None = typer.Option(None, help="Give up after this many attempts (default 2n+20)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted file up to --n."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing file."),
@@ -50,6 +53,7 @@ def collect(
         cameras=_split(cameras),
         noise=noise,
         keep_failures=keep_failures,
+        live_images=live_images,
         max_attempts=max_attempts,
         resume=resume,
         overwrite=overwrite,

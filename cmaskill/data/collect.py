@@ -65,15 +65,50 @@ def record_episode(env: Any, policy: Any, seed: int) -> Episode:
     )
 
 
-def run_expert_episode(seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any]) -> Episode:
-    """One scripted-expert episode in a fresh ``OneLegEnv(**env_kwargs)``; the expert gets the same seed."""
+def render_from_states(env: Any, states: np.ndarray, cameras: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Camera images of every recorded state: ``set_state`` then ``render()`` (front | wrist side by side).
+
+    Returns {camera: (N, H, W, 3) uint8} for ``cameras``. Rendering reads only body and link poses, which
+    set_state restores exactly, so the images equal those rendered live (checked in the tests).
+    """
+    out: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+    for state in states:
+        env.set_state(state)
+        frame = np.asarray(env.render())
+        width = frame.shape[1] // len(names.CAMERAS)
+        for i, cam in enumerate(names.CAMERAS):
+            if cam in out:
+                out[cam].append(frame[:, i * width : (i + 1) * width])
+    return {c: np.stack(v) for c, v in out.items()}
+
+
+IMAGE_MODES = ("after_success", "after", "live")
+
+
+def run_expert_episode(
+    seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any], images: str = "after_success"
+) -> Episode:
+    """One scripted-expert episode in a fresh ``OneLegEnv(**env_kwargs)``; the expert gets the same seed.
+
+    ``images``: "live" renders the cameras at every step; "after" runs with no cameras (the expert never
+    looks at images) and renders the images afterwards from the recorded states; "after_success" does
+    that only for a successful episode (a failed one comes back without camera images). Rendering after
+    is about 2x faster and gives the same images.
+    """
+    if images not in IMAGE_MODES:
+        raise ValueError(f"images must be one of {IMAGE_MODES}, got {images!r}")
     # imported here: only workers that run the simulator pay for it (and the fake source needs neither)
     from cmaskill_sim import env as sim_env
     from cmaskill_sim import expert as sim_expert
 
-    env = sim_env.OneLegEnv(**env_kwargs)
+    cameras = tuple(env_kwargs.get("cameras", names.CAMERAS))
+    later = images != "live"
+    env = sim_env.OneLegEnv(**(dict(env_kwargs, cameras=()) if later else env_kwargs))
     try:
-        return record_episode(env, sim_expert.ScriptedExpert(seed=seed, **expert_kwargs), seed)
+        episode = record_episode(env, sim_expert.ScriptedExpert(seed=seed, **expert_kwargs), seed)
+        if later and cameras and (episode.success or images == "after"):
+            episode.obs = {**render_from_states(env, episode.states, cameras), **episode.obs}
+        return episode
     finally:
         env.close()
 
@@ -85,18 +120,34 @@ def _expert_env_settings(env_kwargs: dict[str, Any]) -> dict[str, Any]:
     return EnvConfig(**env_kwargs).to_dict()
 
 
+def _check_expert(expert_kwargs: dict[str, Any]) -> None:
+    """Build one expert in this process so bad settings fail here, before any worker starts."""
+    from cmaskill_sim.expert import ScriptedExpert
+
+    try:
+        ScriptedExpert(seed=0, **expert_kwargs)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"bad expert settings {expert_kwargs}: {exc}") from None
+
+
+def _no_check(expert_kwargs: dict[str, Any]) -> None:
+    return None
+
+
 @dataclass(frozen=True)
 class EpisodeSource:
-    """Where episodes come from: ``run(seed, env_kwargs, expert_kwargs)`` (module-level, picklable) and
-    ``env_settings(env_kwargs)`` (the full env config recorded in env_args)."""
+    """Where episodes come from: ``run(seed, env_kwargs, expert_kwargs, images)`` (module-level,
+    picklable), ``env_settings(env_kwargs)`` (the full env config recorded in env_args, raising
+    UserError for bad settings) and ``check(expert_kwargs)`` (UserError for bad expert settings)."""
 
-    run: Callable[[int, dict[str, Any], dict[str, Any]], Episode]
+    run: Callable[..., Episode]
     env_settings: Callable[[dict[str, Any]], dict[str, Any]]
+    check: Callable[[dict[str, Any]], None] = _no_check
 
 
 # "fake" makes random arrays with the real shapes: tests, benchmarks and smoke runs without the sim.
 SOURCES: dict[str, EpisodeSource] = {
-    "expert": EpisodeSource(run_expert_episode, _expert_env_settings),
+    "expert": EpisodeSource(run_expert_episode, _expert_env_settings, _check_expert),
     "fake": EpisodeSource(fake_episode, dict),
 }
 
@@ -116,6 +167,7 @@ class CollectConfig:
     max_steps: int = names.MAX_EPISODE_STEPS
     noise: float | None = None  # expert action noise; None = the expert's default
     keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
+    live_images: bool = False  # render cameras during the run (default: afterwards from the states)
     max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
     resume: bool = False
     overwrite: bool = False
@@ -188,6 +240,7 @@ class CollectConfig:
             "env_kwargs": env,
             "expert_kwargs": self.expert_kwargs(),
             "keep_failures": self.keep_failures,
+            "live_images": self.live_images,
             "format_version": schema.FORMAT_VERSION,
         }
 
@@ -292,16 +345,17 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     """
     from tqdm import tqdm
 
-    out = _check_out_path(cfg)
     source = SOURCES[cfg.source]
+    env_settings = _json_norm(source.env_settings(cfg.env_kwargs()))  # UserError on bad env settings
+    source.check(cfg.expert_kwargs())
+    out = _check_out_path(cfg)
     if cfg.resume and out.exists():
         writer = _open_resume(out, cfg)
     else:
-        env_kwargs = cfg.env_kwargs()
         env_args = {
             "env_name": names.ENV_ID,
             "type": schema.ROBOMIMIC_GYM_TYPE,
-            "env_kwargs": _json_norm(source.env_settings(env_kwargs)),
+            "env_kwargs": env_settings,
             "collection": cfg.settings(),
         }
         writer = DemoWriter.create(out, _json_norm(env_args), _json_norm(cfg.settings()))
@@ -323,6 +377,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     interrupted = finished = False
     try:
         env_kwargs, expert_kwargs = cfg.env_kwargs(), cfg.expert_kwargs()
+        images = "live" if cfg.live_images else ("after" if cfg.keep_failures else "after_success")
         next_attempt = writer.attempts
         pending: deque[tuple[int, Any]] = deque()
         while writer.num_success < cfg.n:
@@ -330,7 +385,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             while len(pending) < 2 * workers and next_attempt < max_attempts:
                 seed = cfg.seed + next_attempt
                 pending.append(
-                    (next_attempt, pool.apply_async(source.run, (seed, env_kwargs, expert_kwargs)))
+                    (next_attempt, pool.apply_async(source.run, (seed, env_kwargs, expert_kwargs, images)))
                 )
                 next_attempt += 1
             if not pending:

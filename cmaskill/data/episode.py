@@ -65,12 +65,15 @@ class Episode:
                 )
 
 
-def fake_episode(seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any]) -> Episode:
+def fake_episode(
+    seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any], images: str = "live"
+) -> Episode:
     """A deterministic random episode with the real shapes (no simulator).
 
     env_kwargs: ``image_size``, ``cameras``, optional ``fake_steps`` (default 20-40 by seed),
     ``fake_fail_every`` (every k-th seed fails), ``fake_delay`` (seconds of sleep, to mimic work),
-    ``fake_raise_at`` (this seed raises RuntimeError, to test error paths).
+    ``fake_raise_at`` (this seed raises RuntimeError, to test error paths). ``images`` is accepted for
+    the source signature and ignored (images are always made).
     """
     if env_kwargs.get("fake_raise_at") is not None and seed == int(env_kwargs["fake_raise_at"]):
         raise RuntimeError(f"fake episode source: seed {seed} fails on purpose")
