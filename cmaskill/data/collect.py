@@ -101,6 +101,7 @@ def run_expert_episode(
     from cmaskill_sim import env as sim_env
     from cmaskill_sim import expert as sim_expert
 
+    cpu0 = time.process_time()
     cameras = tuple(env_kwargs.get("cameras", names.CAMERAS))
     later = images != "live"
     env = sim_env.OneLegEnv(**(dict(env_kwargs, cameras=()) if later else env_kwargs))
@@ -108,6 +109,7 @@ def run_expert_episode(
         episode = record_episode(env, sim_expert.ScriptedExpert(seed=seed, **expert_kwargs), seed)
         if later and cameras and (episode.success or images == "after"):
             episode.obs = {**render_from_states(env, episode.states, cameras), **episode.obs}
+        episode.cpu_s = time.process_time() - cpu0
         return episode
     finally:
         env.close()
@@ -375,6 +377,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         dynamic_ncols=True,
     )
     interrupted = finished = False
+    cpu_s = 0.0  # worker CPU time of the attempts consumed (a load-independent cost measure)
     try:
         env_kwargs, expert_kwargs = cfg.env_kwargs(), cfg.expert_kwargs()
         images = "live" if cfg.live_images else ("after" if cfg.keep_failures else "after_success")
@@ -398,6 +401,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                     f"episode attempt {attempt} (seed {cfg.seed + attempt}) failed: {exc!r}; "
                     f"{writer.num_demos} finished demos are kept in {writer.path}"
                 ) from exc
+            cpu_s += episode.cpu_s
             if episode.success or cfg.keep_failures:
                 writer.append(episode, attempt)
             else:
@@ -431,4 +435,6 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         "wall_s": round(wall, 3),
         "demos_per_s": round(new / wall, 4) if wall > 0 else None,
         "file_bytes": kept.stat().st_size if kept and kept.exists() else 0,
+        "episode_cpu_s": round(cpu_s, 2),
+        "episode_cpu_s_per_demo": round(cpu_s / new, 2) if new else None,
     }

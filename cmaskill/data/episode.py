@@ -33,6 +33,7 @@ class Episode:
     success: bool
     seed: int
     info: dict[str, Any] = field(default_factory=dict)  # JSON-able extras (e.g. final stage)
+    cpu_s: float = 0.0  # CPU seconds the source spent (for the summary; never written to the file)
 
     @property
     def num_samples(self) -> int:
