@@ -96,6 +96,11 @@ class PolicyKind:
 
 _POLICY_KINDS: dict[str, PolicyKind] = {
     "expert": PolicyKind(make="cmaskill.rollout:make_expert_policy"),
+    # a flat policy from `cmaskill train` (issue 5)
+    "checkpoint": PolicyKind(
+        make="cmaskill.checkpoint_policy:make_checkpoint_policy",
+        env_kwargs="cmaskill.checkpoint_policy:checkpoint_env_kwargs",
+    ),
     # selector + per-skill policies from `cmaskill train-skills` (issue 7)
     "hierarchical": PolicyKind(
         make="cmaskill.skills.hierarchical:make_hierarchical_policy",
@@ -103,7 +108,7 @@ _POLICY_KINDS: dict[str, PolicyKind] = {
     ),
 }
 # Kinds that later issues provide; named here so the error says what is missing.
-_PLANNED_KINDS = ("checkpoint", "hierarchical")
+_PLANNED_KINDS: tuple[str, ...] = ()
 
 
 def register_policy_kind(kind: str, make: str, env_kwargs: str | None = None) -> None:
@@ -542,7 +547,18 @@ class RolloutConfig:
 
 
 def run_rollout(config: RolloutConfig) -> dict[str, Any]:
-    """Evaluate ``config.policy`` as configured; write the JSON result if asked; return the result."""
+    """Evaluate ``config.policy`` as configured; write the JSON result if asked; return the result.
+
+    For a learned policy whose training demos are known, episodes at a training seed are reported in
+    ``seed_overlap`` and warned about on stderr (they are not unseen configurations).
+    """
+    overlap = _training_seed_overlap(config)
+    if overlap:
+        print(
+            f"warning: {len(overlap)} rollout seed(s) were training demo seeds (e.g. {overlap[:5]}); "
+            "pass --seed above them for an unseen-seed evaluation",
+            file=sys.stderr,
+        )
     result = evaluate(
         config.policy,
         episodes=config.episodes,
@@ -553,11 +569,33 @@ def run_rollout(config: RolloutConfig) -> dict[str, Any]:
         video_dir=config.video_dir,
         progress=config.progress,
     )
+    result["seed_overlap"] = overlap
     if config.json_path is not None:
         path = Path(config.json_path)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def _training_seed_overlap(config: RolloutConfig) -> list[int]:
+    """Rollout seeds that were also training-demo seeds (empty when unknown or for the expert)."""
+    if config.policy.kind == "expert" or config.policy.path is None:
+        return []
+    from cmaskill.checkpoint_policy import training_seeds
+
+    path = Path(config.policy.path)
+    if config.policy.kind == "hierarchical":  # a skills run: its first skill's checkpoint knows the data
+        skill_dirs = sorted(path.glob("skill_*"))
+        if not skill_dirs:
+            return []
+        path = skill_dirs[0]
+    try:
+        seeds = training_seeds(path)
+    except UserError:
+        return []
+    if not seeds:
+        return []
+    return sorted(set(range(config.seed, config.seed + config.episodes)) & seeds)
 
 
 def format_summary(result: Mapping[str, Any]) -> str:
