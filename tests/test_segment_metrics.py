@@ -112,3 +112,18 @@ def test_mismatched_shapes_raise() -> None:
         metrics.mof([np.zeros(3, int)], [np.zeros(4, int)])
     with pytest.raises(ValueError):
         metrics.mof([np.zeros(3, int)], [])
+
+
+def test_levenshtein_matches_textbook_dp() -> None:
+    def ref(a: list[int], b: list[int]) -> int:
+        d = [[i + j if i * j == 0 else 0 for j in range(len(b) + 1)] for i in range(len(a) + 1)]
+        for i in range(1, len(a) + 1):
+            for j in range(1, len(b) + 1):
+                d[i][j] = min(d[i - 1][j] + 1, d[i][j - 1] + 1, d[i - 1][j - 1] + (a[i - 1] != b[j - 1]))
+        return d[-1][-1]
+
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        a = list(rng.integers(0, 4, rng.integers(0, 12)))
+        b = list(rng.integers(0, 4, rng.integers(0, 12)))
+        assert metrics.levenshtein(a, b) == ref(a, b), (a, b)

@@ -32,6 +32,7 @@ import numpy as np
 from scipy import sparse
 from sklearn.cluster import AgglomerativeClustering, KMeans
 from sklearn.decomposition import PCA
+from threadpoolctl import threadpool_limits
 
 from cmaskill.errors import UserError
 
@@ -40,6 +41,9 @@ MethodFn = Callable[[list[np.ndarray], int, int], Labels]
 
 # Share of the total feature variance given to the normalised-time column in tw_kmeans.
 TIME_WEIGHT = 0.5
+# BLAS/OpenMP threads inside fit/select_k: the calls are small (k-means on <= 20k x 32), and on the
+# loaded 2-core machine one thread measured 4-14x faster than scikit-learn's default.
+SKLEARN_THREADS = 1
 # PCA dimensions kept by default: enough for 6-12 skills, and keeps every method fast on 20k frames.
 DEFAULT_PCA_DIM = 32
 
@@ -329,8 +333,9 @@ def fit(
     """
     method = check_method(name)
     check_k(features, k)
-    x = list(features) if prepared else prepare([features], pca_dim=pca_dim, seed=seed)
-    return order_by_start(method.fn([np.asarray(f, dtype=np.float64) for f in x], k, seed))
+    with threadpool_limits(SKLEARN_THREADS):
+        x = list(features) if prepared else prepare([features], pca_dim=pca_dim, seed=seed)
+        return order_by_start(method.fn([np.asarray(f, dtype=np.float64) for f in x], k, seed))
 
 
 def select_k(
@@ -340,9 +345,13 @@ def select_k(
     BIC (isotropic Gaussian, shared variance; frames treated as independent, so it favours large k)
     and the k-means silhouette (on a subsample); best k by BIC, by the elbow of the error curve
     (largest distance below the chord between the first and last k), and by silhouette."""
+    with threadpool_limits(SKLEARN_THREADS):
+        return _select_k(list(features) if prepared else prepare([features], seed=seed), ks, seed)
+
+
+def _select_k(x: list[np.ndarray], ks: Sequence[int], seed: int) -> dict[str, object]:
     from sklearn.metrics import silhouette_score
 
-    x = list(features) if prepared else prepare([features], seed=seed)
     flat = np.concatenate(x)
     n, d = flat.shape
     rng = np.random.default_rng(seed)

@@ -86,14 +86,17 @@ def segments(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def levenshtein(a: Sequence[int], b: Sequence[int]) -> int:
-    """Edit distance (insert, delete, substitute all cost 1)."""
-    prev = np.arange(len(b) + 1)
+    """Edit distance (insert, delete, substitute all cost 1); one numpy pass per element of ``a``."""
+    b_arr = np.asarray(b)
+    j = np.arange(len(b_arr) + 1)
+    prev = j.copy()
     for i, x in enumerate(a, start=1):
-        cur = np.empty_like(prev)
-        cur[0] = i
-        for j, y in enumerate(b, start=1):
-            cur[j] = min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (x != y))
-        prev = cur
+        # without insertions: deletion from prev[j], substitution from prev[j-1]
+        tmp = np.empty_like(prev)
+        tmp[0] = i
+        tmp[1:] = np.minimum(prev[1:] + 1, prev[:-1] + (b_arr != x))
+        # insertions chain left to right: cur[j] = min_{l <= j} tmp[l] + (j - l)
+        prev = np.minimum.accumulate(tmp - j) + j
     return int(prev[-1])
 
 
