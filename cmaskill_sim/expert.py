@@ -149,6 +149,7 @@ class ScriptedExpert:
         self.primitive = names.PRIMITIVES[0]
         self.stats = {"screw_cycles": 0, "base_attempts": 0, "insert_attempts": 0}
         self.cfg = self._vary(self.base_config)
+        self.hold_yaw = self.rng.uniform(-math.radians(8), math.radians(8))
         pos, rot = self._ee()
         self.cmd_pos, self.cmd_rot, self.cmd_width = pos.copy(), rot.copy(), GRIPPER_OPEN
         self._script = self._run()
@@ -367,6 +368,11 @@ class ScriptedExpert:
         lp, lr = self._part(LEG_INDEX)
         q = _min_rotation(lr[:, 2], np.array([0.0, 0.0, 1.0]))
         rot_hold = q @ self.cmd_rot
+        # then turn about the vertical so the hand points forward (+x) and down whatever the leg's
+        # initial yaw: that wrist pose is far from the joint limits (joint 6 hits its limit when
+        # a leg lying at +-45 deg is held pointing sideways)
+        app = rot_hold[:, 2]
+        rot_hold = _rot_z(self.hold_yaw - math.atan2(app[1], app[0])) @ rot_hold
         d_local = er.T @ (lp - ep)
         hole, _ = self._hole_world()
         leg_goal = np.array([hole[0], hole[1], hole[2] + ASSEMBLED_Z + H_MAX + 0.03])

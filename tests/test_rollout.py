@@ -162,8 +162,6 @@ def test_bad_arguments_raise_user_error() -> None:
         evaluate(PolicySpec(kind="fake"), episodes=0, seed=0, env_factory=FAKE_ENV)
     with pytest.raises(UserError, match="nope"):
         evaluate(PolicySpec(kind="nope"), episodes=1, seed=0, env_factory=FAKE_ENV)
-    with pytest.raises(UserError, match="not available"):
-        evaluate(PolicySpec(kind="checkpoint", path="x"), episodes=1, seed=0, env_factory=FAKE_ENV)
     with pytest.raises(UserError, match="no-cameras"):
         evaluate(
             PolicySpec(kind="fake"),

@@ -1,0 +1,101 @@
+"""The scripted expert: it assembles the leg, labels steps with the six primitives in order, regrasps
+during the screw, and varies between episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmaskill.rollout import PolicySpec, evaluate, primitives_in_order
+from cmaskill_sim import names
+from cmaskill_sim.env import OneLegEnv
+from cmaskill_sim.expert import ScriptedExpert
+
+
+def _episode(seed: int, randomness: str = "low", noise: float = 0.0) -> dict:
+    env = OneLegEnv(randomness=randomness, cameras=(), tactile=False)
+    try:
+        obs, info = env.reset(seed=seed)
+        expert = ScriptedExpert(seed=seed, noise=noise)
+        expert.reset(obs)
+        labels, actions = [], []
+        for _ in range(env.config.max_steps):
+            action = expert.act(obs)
+            assert action.shape == (names.ACTION_DIM,) and action.dtype == np.float32
+            labels.append(expert.primitive)
+            actions.append(action)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        return {"info": info, "labels": labels, "actions": np.array(actions), "stats": expert.episode_stats()}
+    finally:
+        env.close()
+
+
+def _collapse(labels: list[str]) -> list[str]:
+    out: list[str] = []
+    for label in labels:
+        if not out or out[-1] != label:
+            out.append(label)
+    return out
+
+
+def _check_success(ep: dict) -> None:
+    assert ep["info"]["success"], ep["info"]
+    assert ep["info"]["stage"] == names.STAGES[-1]
+    assert primitives_in_order(_collapse(ep["labels"])), _collapse(ep["labels"])
+    assert ep["stats"]["screw_cycles"] >= 2
+    assert len(ep["labels"]) < 400  # well inside the 700-step limit
+
+
+def test_expert_assembles_one_seed_low() -> None:
+    _check_success(_episode(3))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("seed", "randomness"), [(0, "low"), (7, "low"), (11, "med"), (42, "med")])
+def test_expert_assembles_fixed_seeds(seed: int, randomness: str) -> None:
+    _check_success(_episode(seed, randomness))
+
+
+def test_expert_is_deterministic_and_seeds_differ() -> None:
+    # the first 40 steps cover reach_base and grip_move_base: cheap, and already seed-dependent
+    def first_actions(seed: int) -> np.ndarray:
+        env = OneLegEnv(randomness="low", cameras=(), tactile=False)
+        obs, _ = env.reset(seed=0)  # same world for both expert seeds
+        expert = ScriptedExpert(seed=seed)
+        expert.reset(obs)
+        out = []
+        for _ in range(40):
+            a = expert.act(obs)
+            out.append(a)
+            obs, *_ = env.step(a)
+        env.close()
+        return np.array(out)
+
+    a0, a0_again, a1 = first_actions(5), first_actions(5), first_actions(6)
+    np.testing.assert_array_equal(a0, a0_again)
+    assert np.abs(a0 - a1).max() > 1e-3  # per-episode variation: different expert seeds, other demos
+
+
+def test_expert_rejects_bad_noise() -> None:
+    with pytest.raises(ValueError, match="noise"):
+        ScriptedExpert(seed=0, noise=-1.0)
+
+
+def test_runner_with_real_env_same_for_1_and_2_workers() -> None:
+    kwargs = dict(
+        episodes=3,
+        seed=20,
+        randomness="low",
+        env_overrides={"cameras": (), "tactile": False, "max_steps": 12},
+        progress=False,
+    )
+    one = evaluate(PolicySpec(kind="expert"), workers=1, **kwargs)
+    two = evaluate(PolicySpec(kind="expert"), workers=2, **kwargs)
+    assert one["seeds"] == two["seeds"] == [20, 21, 22]
+    strip = ("wall_s", "policy_ms_per_step")
+    recs1 = [{k: v for k, v in r.items() if k not in strip} for r in one["per_episode"]]
+    recs2 = [{k: v for k, v in r.items() if k not in strip} for r in two["per_episode"]]
+    assert recs1 == recs2
+    assert all(r["steps"] == 12 and r["primitives_visited"][0] == names.PRIMITIVES[0] for r in recs1)
