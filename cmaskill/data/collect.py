@@ -282,17 +282,23 @@ def _check_out_path(cfg: CollectConfig) -> Path:
 def _open_resume(out: Path, cfg: CollectConfig) -> DemoWriter:
     if not h5py.is_hdf5(out):
         raise UserError(f"{out} is not an HDF5 file; cannot --resume it (use --overwrite to replace it)")
-    writer = DemoWriter.append_to(out)
-    stored = writer.settings()
+    from cmaskill.data.dataset import open_demo_file
+
+    # compare settings read-only first, so a refused resume never opens the file for writing
+    with open_demo_file(out) as f:
+        raw = f[schema.DATA].attrs.get(schema.COLLECT_SETTINGS)
+        if raw is None:
+            raise UserError(
+                f"--resume: {out} was not written by cmaskill collect (no {schema.COLLECT_SETTINGS})"
+            )
+        stored = json.loads(raw)
     wanted = _json_norm(cfg.settings())
     if stored != wanted:
-        writer.close()
-        diffs = _diff(stored, wanted)
         raise UserError(
-            f"--resume: {out} was collected with other settings ({diffs}); rerun with the same settings "
-            f"or use --overwrite"
+            f"--resume: {out} was collected with other settings ({_diff(stored, wanted)}); rerun with the "
+            f"same settings or use --overwrite"
         )
-    return writer
+    return DemoWriter.append_to(out)
 
 
 def _diff(stored: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> str:

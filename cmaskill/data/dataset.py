@@ -195,26 +195,34 @@ class WindowDataset(Dataset):
     def _read_frames(self, i: int, key: str, idx: np.ndarray) -> np.ndarray:
         # read the contiguous in-range block once, then repeat rows for the padding
         lo, hi = int(idx.min()), int(idx.max()) + 1
-        block = self._h5()[schema.DATA][self.demo_keys[i]][schema.OBS][key][lo:hi]
+        block = self._dataset(i, key)[lo:hi]
         return np.ascontiguousarray(block[idx - lo])
 
-    def _h5(self) -> h5py.File:
-        # one handle per process: a handle inherited through fork must not be shared
+    def _dataset(self, i: int, key: str) -> h5py.Dataset:
+        # one file handle per process (a handle inherited through fork must not be shared); dataset
+        # handles are cached because h5py path look-ups cost more than reading a small chunk
         if self._file is None or self._pid != os.getpid():
             self._file = h5py.File(self.path, "r", locking="best-effort")
             self._pid = os.getpid()
-        return self._file
+            self._handles: dict[tuple[int, str], h5py.Dataset] = {}
+        handle = self._handles.get((i, key))
+        if handle is None:
+            handle = self._file[schema.DATA][self.demo_keys[i]][schema.OBS][key]
+            self._handles[(i, key)] = handle
+        return handle
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_file"] = None
         state["_pid"] = None
+        state.pop("_handles", None)
         return state
 
     def close(self) -> None:
         if self._file is not None:
             self._file.close()
             self._file = None
+            self._handles = {}
 
     # ---- metadata ----------------------------------------------------------------------------
     @property
