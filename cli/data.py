@@ -63,10 +63,14 @@ def collect(
     if as_json:
         typer.echo(json.dumps(s, indent=2))
     else:
+        where = s["path"] or f"{out} (nothing written)"
+        cpu = s["episode_cpu_s_per_demo"]
         typer.echo(
-            f"{s['path']}: {s['successful_demos']}/{s['wanted']} demos from {s['attempts']} attempts "
-            f"({s['failures']} failed); this run {s['new_demos']} demos in {s['wall_s']:.1f} s "
-            f"with {s['workers']} workers; {s['file_bytes'] / 1e6:.1f} MB"
+            f"{where}: {s['successful_demos']}/{s['wanted']} demos from {s['attempts']} attempts "
+            f"({s['failures']} failed); this run {s['new_demos']} demos in {s['wall_s']:.1f} s with "
+            f"{s['workers']} workers"
+            + (f" ({cpu:.1f} worker CPU s per demo)" if cpu else "")
+            + f"; {s['file_bytes'] / 1e6:.1f} MB"
         )
     if s["interrupted"]:
         typer.echo(f"interrupted: finished demos kept; continue with --resume --out {out}", err=True)
