@@ -156,6 +156,10 @@ def policy_spec_from_arg(policy: str, hierarchical: bool = False, device: str = 
     return PolicySpec(kind="hierarchical" if hierarchical else "checkpoint", path=policy, device=device)
 
 
+# Default first seed for learned policies: far above any collect seed (collect uses seed + attempt).
+UNSEEN_SEED_BASE = 100_000
+
+
 class ExpertPolicy:
     """The scripted expert behind the policy protocol: a fresh, seeded ``ScriptedExpert`` per episode.
 
@@ -278,6 +282,8 @@ def _attention_weights(policy: Policy) -> dict[str, float] | None:
 
 def _run_episode(index: int) -> dict[str, Any]:
     job: _Job = _WORKER["job"]
+    if _WORKER.get("env") is None:  # the previous episode crashed the simulator: start afresh
+        _WORKER["env"] = _resolve(job.env_factory)(**job.env_kwargs)
     env = _WORKER["env"]
     policy: Policy = _WORKER["policy"]
     seed = job.seed + index
@@ -300,6 +306,7 @@ def _run_episode(index: int) -> dict[str, Any]:
     steps = 0
     success = bool(info.get("success", False))
     stage = str(info.get("stage", names.STAGES[0]))
+    error: str | None = None
     try:
         while steps < _HARD_STEP_CAP:
             t0 = time.perf_counter()
@@ -320,6 +327,15 @@ def _run_episode(index: int) -> dict[str, Any]:
                 writer.add(camera_images(obs), text, _attention_weights(policy))
             if terminated or truncated:
                 break
+    except UserError:
+        raise  # bad input (e.g. a policy emitting NaN actions) must surface, not count as a failure
+    except Exception as exc:  # noqa: BLE001 - one simulator crash must not lose a long evaluation
+        # the episode counts as a failure at the stage it reached; the env is rebuilt for the next one
+        error = f"{type(exc).__name__}: {exc}"
+        try:
+            env.close()
+        finally:
+            _WORKER["env"] = None
     finally:
         if writer is not None:
             writer.close()
@@ -335,6 +351,7 @@ def _run_episode(index: int) -> dict[str, Any]:
         "screw_turns": float(info.get("screw_turns", 0.0)),
         "policy_ms_per_step": 1000.0 * policy_s / max(steps, 1),
         "wall_s": time.perf_counter() - t_start,
+        "error": error,
     }
     stats = getattr(policy, "episode_stats", None)
     if callable(stats):
@@ -392,6 +409,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "primitives_in_order_success": sum(1 for r in succ if primitives_in_order(r["primitives_visited"])),
         "policy_ms_per_step": float(np.mean([r["policy_ms_per_step"] for r in records])) if n else 0.0,
         "seeds": [r["seed"] for r in records],
+        "errors": sum(1 for r in records if r.get("error")),
     }
 
 
@@ -614,6 +632,8 @@ def format_summary(result: Mapping[str, Any]) -> str:
         "furthest stage " + "  ".join(f"{k}:{v}" for k, v in result["stage_reached"].items()),
         f"policy         {result['policy_ms_per_step']:.2f} ms/step",
     ]
+    if result.get("errors"):
+        lines.append(f"errors         {result['errors']} episodes crashed the simulator (see per_episode)")
     if result.get("episodes_per_min") is not None:
         lines.append(f"throughput     {result['episodes_per_min']:.1f} episodes/min")
     return "\n".join(lines)

@@ -20,8 +20,15 @@ from cmaskill_sim.errors import UserError
 class FakeEnv:
     """Stands in for OneLegEnv: episode length and success are functions of the seed and the actions."""
 
-    def __init__(self, randomness: str = "low", cameras: tuple[str, ...] = names.CAMERAS, **_: object):
+    def __init__(
+        self,
+        randomness: str = "low",
+        cameras: tuple[str, ...] = names.CAMERAS,
+        crash_seed: int | None = None,
+        **_: object,
+    ):
         self.cameras = tuple(cameras)
+        self.crash_seed = crash_seed
         self.closed = False
 
     def _obs(self) -> dict[str, np.ndarray]:
@@ -38,6 +45,8 @@ class FakeEnv:
         return self._obs(), {"success": False, "stage": names.STAGES[0]}
 
     def step(self, action: np.ndarray):
+        if self.seed == self.crash_seed and self.t == 2:
+            raise RuntimeError("simulated physics crash")
         self.t += 1
         self.acc += float(action[0])
         done = self.t >= self.length
@@ -145,6 +154,24 @@ def test_wilson_interval(k: int, n: int, lo: float, hi: float) -> None:
     got = wilson_interval(k, n)
     assert got[0] == pytest.approx(lo, abs=1e-4)
     assert got[1] == pytest.approx(hi, abs=1e-4)
+
+
+def test_crashed_episode_is_a_recorded_failure() -> None:
+    res = evaluate(
+        PolicySpec(kind="fake"),
+        episodes=4,
+        seed=0,
+        env_overrides={"crash_seed": 1},
+        progress=False,
+        env_factory=FAKE_ENV,
+    )
+    crashed = res["per_episode"][1]
+    assert crashed["success"] is False and crashed["steps"] == 2
+    assert "simulated physics crash" in crashed["error"]
+    assert res["errors"] == 1
+    # the env is rebuilt: the later episodes run normally
+    assert [r["error"] for r in res["per_episode"][2:]] == [None, None]
+    assert res["per_episode"][2]["steps"] == 4 + 2 % 5
 
 
 def test_wilson_interval_edges() -> None:
