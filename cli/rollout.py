@@ -11,7 +11,11 @@ from cli.app import app
 def rollout(
     policy: str = typer.Option("expert", help="'expert', or a trained run / checkpoint path."),
     episodes: int = typer.Option(10, help="Number of episodes; episode i uses env seed SEED + i."),
-    seed: int = typer.Option(0, help="Env seed of the first episode."),
+    seed: int = typer.Option(
+        None,
+        help="Env seed of the first episode (default: 0 for the expert; for a learned policy "
+        "100000, far above the collect seeds, so its episodes are unseen configurations).",
+    ),
     randomness: str = typer.Option("low", help="Initial-state randomness: low or med."),
     workers: int = typer.Option(1, help="Worker processes (results do not depend on it)."),
     no_cameras: bool = typer.Option(False, "--no-cameras", help="Camera-free env (fast; no video)."),
@@ -23,10 +27,19 @@ def rollout(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Run episodes, print a summary table, optionally write JSON and videos."""
-    from cmaskill.rollout import RolloutConfig, format_summary, policy_spec_from_arg, run_rollout
+    from cmaskill.rollout import (
+        UNSEEN_SEED_BASE,
+        RolloutConfig,
+        format_summary,
+        policy_spec_from_arg,
+        run_rollout,
+    )
 
+    spec = policy_spec_from_arg(policy, hierarchical=hierarchical, device=device)
+    if seed is None:
+        seed = 0 if spec.kind == "expert" else UNSEEN_SEED_BASE
     config = RolloutConfig(
-        policy=policy_spec_from_arg(policy, hierarchical=hierarchical, device=device),
+        policy=spec,
         episodes=episodes,
         seed=seed,
         randomness=randomness,
