@@ -4,6 +4,9 @@ cmaskill_sim.assets_gen``). The written files are committed; a test checks they 
 All parts are compounds of boxes and cylinders: PyBullet cannot collide two moving concave meshes, and
 primitives keep contacts stable and TinyRenderer fast. Lengths in metres, masses in kg.
 
+Centres of mass sit at the link origins: PyBullet reports and sets base poses, and reads constraint
+pivots, in the centre-of-mass frame, so this keeps every pose in the part's own frame.
+
 Friction: PyBullet multiplies the two bodies' lateral coefficients, so the per-body values below are
 chosen for the products the original uses: part-part 0.15 (sqrt 0.15 = 0.387 each), part-table
 0.10 (0.258 for the table), finger pad-part 0.387 (pads 1.0).
@@ -35,6 +38,10 @@ STUD_R = 0.010
 LEG_MASS = 0.0231
 # Leg frame origin = centre of the square body, +z toward the body end, stud along -z.
 STUD_CENTER_Z = -(LEG_BODY_LEN / 2 + STUD_LEN / 2)
+# Collision clearance at the assembled pose: the stud's collision cylinder is this much shorter at the
+# tip and the sleeve ring's collision this much lower at the rim, so a seated leg touches neither
+# (contact margins would otherwise hold it ~1 mm proud); the coupling holds it instead.
+SEAT_CLEARANCE = 0.0015
 
 FIXTURE_HEIGHT = 0.03
 FIXTURE_THICK = 0.02
@@ -125,7 +132,7 @@ def table_top() -> ET.Element:
         "base",
         m,
         (m / 12 * (s * s + h * h), m / 12 * (s * s + h * h), m / 6 * s * s),
-        (0, 0, -0.004),
+        (0, 0, 0),
         PART_FRICTION,
     )
     color = COLORS["table_top"]
@@ -133,8 +140,11 @@ def table_top() -> ET.Element:
     for tag in ("visual", "collision"):
         _box(link, tag, (0, 0, floor_z), (s, s, TOP_FLOOR), color if tag == "visual" else None)
         for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            xyz = (sx * (s - TOP_RIM) / 2, sy * (s - TOP_RIM) / 2, 0)
-            size = (TOP_RIM, s, h) if sx else (s, TOP_RIM, h)
+            # The rim stands on the floor plate (not beside it): only the plate touches the table,
+            # which keeps the top's resting contact to 4 points.
+            rim_h = h - TOP_FLOOR
+            xyz = (sx * (s - TOP_RIM) / 2, sy * (s - TOP_RIM) / 2, TOP_FLOOR / 2)
+            size = (TOP_RIM, s, rim_h) if sx else (s, TOP_RIM, rim_h)
             _box(link, tag, xyz, size, color if tag == "visual" else None)
     sleeve_z = -h / 2 + TOP_FLOOR + SLEEVE_HEIGHT / 2
     wall = SLEEVE_OUTER_R - BORE_R
@@ -147,8 +157,8 @@ def table_top() -> ET.Element:
                 _box(
                     link,
                     "collision",
-                    (hx + rc * math.cos(a), hy + rc * math.sin(a), sleeve_z),
-                    (wall, tangential, SLEEVE_HEIGHT),
+                    (hx + rc * math.cos(a), hy + rc * math.sin(a), sleeve_z - SEAT_CLEARANCE / 2),
+                    (wall, tangential, SLEEVE_HEIGHT - SEAT_CLEARANCE),
                     rpy=(0, 0, a),
                 )
             # Visuals: a solid sleeve plus a dark disc at the rim showing the bore (cheap to render).
@@ -166,13 +176,16 @@ def leg(name: str) -> ET.Element:
         "base",
         m,
         (m / 12 * (a * a + L * L), m / 12 * (a * a + L * L), m / 6 * a * a),
-        (0, 0, -0.006),
+        (0, 0, 0),
         PART_FRICTION,
     )
     for tag in ("visual", "collision"):
         rgba = COLORS[name] if tag == "visual" else None
         _box(link, tag, (0, 0, 0), (a, a, LEG_BODY_LEN), rgba)
-        _cyl(link, tag, (0, 0, STUD_CENTER_Z), STUD_R, STUD_LEN, "0.6 0.6 0.6 1" if tag == "visual" else None)
+        if tag == "visual":
+            _cyl(link, tag, (0, 0, STUD_CENTER_Z), STUD_R, STUD_LEN, "0.6 0.6 0.6 1")
+        else:
+            _cyl(link, tag, (0, 0, STUD_CENTER_Z + SEAT_CLEARANCE / 2), STUD_R, STUD_LEN - SEAT_CLEARANCE)
     return robot
 
 

@@ -47,7 +47,16 @@ class BulletSim:
         c.setTimeStep(self.timestep)
         c.setGravity(0.0, 0.0, self.gravity)
         # Deterministic pair ordering: bit-identical runs for the same seed and actions.
-        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1, numSolverIterations=50)
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+
+    def save_state(self) -> int:
+        """In-memory snapshot of the world (bodies, velocities, contact caches)."""
+        return self.client.saveState()
+
+    def restore_state(self, state_id: int) -> None:
+        """Back to a ``save_state`` snapshot, then re-issue the engine parameters it does not keep."""
+        self.client.restoreState(stateId=state_id)
+        self.configure()
 
     def step(self) -> None:
         self.client.stepSimulation()
@@ -68,11 +77,13 @@ class BulletSim:
         fixed: bool = False,
         self_collision: bool = False,
         inertia_from_file: bool = True,
+        maximal: bool = False,
     ) -> int:
         """Load ``assets/urdf/<urdf>`` as body ``name``; returns the body id.
 
         ``inertia_from_file=False`` lets PyBullet compute inertia from the collision shapes (the Panda
-        URDF's placeholder 0.1 kg m^2 per link makes the 12 N m wrist overshoot).
+        URDF's placeholder 0.1 kg m^2 per link makes the 12 N m wrist overshoot). ``maximal`` loads a
+        single free body as a plain rigid body (cheaper than a multibody, and it can sleep).
         """
         flags = p.URDF_ENABLE_CACHED_GRAPHICS_SHAPES
         if inertia_from_file:
@@ -80,7 +91,12 @@ class BulletSim:
         if self_collision:
             flags |= p.URDF_USE_SELF_COLLISION
         body = self.client.loadURDF(
-            urdf_path(urdf), list(map(float, pos)), list(map(float, quat)), useFixedBase=fixed, flags=flags
+            urdf_path(urdf),
+            list(map(float, pos)),
+            list(map(float, quat)),
+            useFixedBase=fixed,
+            flags=flags,
+            useMaximalCoordinates=maximal,
         )
         self.bodies[name] = body
         return body
@@ -147,10 +163,20 @@ class BulletSim:
         velocity_gain: float = 1.0,
         max_velocity: float | None = None,
     ) -> None:
-        c = self.client
+        n = len(joints)
+        if max_velocity is None:
+            self.client.setJointMotorControlArray(
+                body,
+                joints,
+                p.POSITION_CONTROL,
+                targetPositions=[float(v) for v in targets],
+                forces=[float(v) for v in forces],
+                positionGains=[position_gain] * n,
+                velocityGains=[velocity_gain] * n,
+            )
+            return
         for j, q, f in zip(joints, targets, forces, strict=True):
-            kwargs = {"maxVelocity": float(max_velocity)} if max_velocity is not None else {}
-            c.setJointMotorControl2(
+            self.client.setJointMotorControl2(
                 body,
                 j,
                 p.POSITION_CONTROL,
@@ -158,7 +184,7 @@ class BulletSim:
                 force=float(f),
                 positionGain=position_gain,
                 velocityGain=velocity_gain,
-                **kwargs,
+                maxVelocity=float(max_velocity),
             )
 
     def disable_velocity_motors(self, body: int, joints: list[int]) -> None:
@@ -169,6 +195,11 @@ class BulletSim:
         """World pose (link frame) and world linear/angular velocity of ``link``."""
         s = self.client.getLinkState(body, link, computeLinkVelocity=1, computeForwardKinematics=1)
         return np.array(s[4]), np.array(s[5]), np.array(s[6]), np.array(s[7])
+
+    def link_pose(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and rotation matrix (3, 3) of ``link``'s frame (no velocities: cheaper)."""
+        s = self.client.getLinkState(body, link, computeForwardKinematics=1)
+        return np.array(s[4]), np.array(self.client.getMatrixFromQuaternion(s[5])).reshape(3, 3)
 
     def jacobian(self, body: int, link: int, q_movable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(3, n) linear and (3, n) angular Jacobians of ``link``'s frame origin (n movable joints).

@@ -134,6 +134,8 @@ class OneLegEnv(gym.Env):
         self.parts: list[int] = []
         for name in names.PART_NAMES:
             urdf = "table_top.urdf" if name == "table_top" else f"{name}.urdf"
+            # Multibodies (not maximal coordinates): the screw coupling moves constraint pivots,
+            # which PyBullet supports on multibody constraints only.
             self.parts.append(self.sim.load(name, urdf, (0, 0, -1.0 - len(self.parts))))
         self.top, self.legs = self.parts[0], self.parts[1:]
         self.screw = ScrewCoupling(self.sim, self.top, self.legs)
@@ -142,6 +144,15 @@ class OneLegEnv(gym.Env):
             cam: Camera(self.sim, cfg.camera_spec(cam), size, size, self.robot) for cam in names.CAMERAS
         }
         self.tactile = Tactile(self.sim, self.robot)
+        # Snapshot of the freshly built world: every reset starts from it, so an episode never
+        # inherits contact caches or sleep timers from the one before (bit-identical resets).
+        self._fresh = self.sim.save_state()
+        self._steps = 0
+        self._stage = 0
+        self._success = False
+        # One throw-away reset: the very first reset after building differs from later ones in the
+        # last bits (state the snapshot does not hold); after this one, every reset is identical.
+        self._reset_world(np.random.default_rng(0))
 
         spaces: dict[str, gym.Space] = {}
         for cam in cfg.cameras:
@@ -163,19 +174,25 @@ class OneLegEnv(gym.Env):
     # ---- Gymnasium API ----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        self.screw.reset()
+        self._reset_world(self.np_random)
+        return self._obs(), self._info()
+
+    def _reset_world(self, rng: np.random.Generator) -> None:
+        self.screw.reset()  # user constraints are not part of a snapshot: remove them first
+        self.sim.restore_state(self._fresh)
         self.robot.reset()
-        poses = task.sample_initial_poses(self.np_random, self.config.randomness)
+        poses = task.sample_initial_poses(rng, self.config.randomness)
         for name, body in zip(names.PART_NAMES, self.parts, strict=True):
             self.sim.reset_base(body, *poses[name])
-        # Let the parts settle onto the table (they start DROP_CLEARANCE above it).
+        # Let the parts settle onto the table (they start DROP_CLEARANCE above it). (Sleeping resting
+        # parts saved little for multibodies and broke bit-identical episodes: sleep timers are not
+        # part of a snapshot.)
         for _ in range(6):
             self.sim.step()
         self._steps = 0
         self._stage = 0
         self._success = False
         self._update_task()
-        return self._obs(), self._info()
 
     def step(self, action: np.ndarray):
         a = self._check_action(action)

@@ -12,8 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from cmaskill_sim.bullet import BulletSim
-from cmaskill_sim.geometry import quat_to_matrix, rotation_error
+from cmaskill_sim.geometry import rotation_error
 
+_EYE6 = np.eye(6)
+_EYE7 = np.eye(7)
 RESET_JOINTS = np.array([-0.0263, 0.3759, 0.1249, -2.1383, -0.0943, 2.4965, 0.0192])
 EE_LOW = np.array([0.3, -0.55, 0.005])
 EE_HIGH = np.array([0.8, 0.55, 0.4])
@@ -37,6 +39,16 @@ class ControlConfig:
     max_step_rot: float = 0.25  # rad, same for rotation
     null_gain: float = 0.01  # pull of the redundant joint toward the reset posture
     finger_gain: float = 0.2
+
+
+def _axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rodrigues: rotation of ``angle`` about the unit ``axis``."""
+    x, y, z = axis
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return _EYE3 + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+_EYE3 = np.eye(3)
 
 
 class PandaRobot:
@@ -74,12 +86,12 @@ class PandaRobot:
         pos, rot = self.ee_pose()
         self._start_pos, self._start_rot = pos, rot
         self._goal_pos, self._goal_rot = pos, rot
+        self._set_axis_angle()
         self.apply_motors()
 
     def ee_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position (3,) and rotation matrix (3, 3), world frame."""
-        pos, quat, _, _ = self.sim.link_state(self.body, EE_LINK)
-        return pos, quat_to_matrix(quat)
+        return self.sim.link_pose(self.body, EE_LINK)
 
     def ee_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Position (3,), quaternion xyzw (4,), linear (3,) and angular (3,) velocity, world frame."""
@@ -131,6 +143,7 @@ class PandaRobot:
         self._start_rot = state[29:38].reshape(3, 3).copy()
         self._goal_pos = state[38:41].copy()
         self._goal_rot = state[41:50].reshape(3, 3).copy()
+        self._set_axis_angle()
         self.apply_motors()  # resetJointState / restoreState do not restore motor targets
 
     # ---- control ----------------------------------------------------------------------------------
@@ -140,21 +153,26 @@ class PandaRobot:
         self._goal_pos = np.clip(np.asarray(pos, dtype=np.float64), EE_LOW, EE_HIGH)
         self._goal_rot = np.asarray(rot, dtype=np.float64)
         self.width_des = float(np.clip(width, 0.0, GRIPPER_MAX))
+        self._set_axis_angle()
+        self.apply_fingers()
+
+    def _set_axis_angle(self) -> None:
+        # The step's rotation, start -> goal, as a world-frame axis and angle (interpolated per update).
+        full = rotation_error(self._goal_rot, self._start_rot)
+        self._rot_angle = float(np.linalg.norm(full))
+        self._rot_axis = full / self._rot_angle if self._rot_angle > 1e-9 else np.zeros(3)
 
     def ik_update(self, frac: float) -> None:
         """One differential-IK update toward the target interpolated at ``frac`` in [0, 1] of the step."""
         cfg = self.control
         tgt_pos = self._start_pos + frac * (self._goal_pos - self._start_pos)
-        full = rotation_error(self._goal_rot, self._start_rot)
-        ang = np.linalg.norm(full)
-        if ang > 1e-9:
-            from cmaskill_sim.geometry import quat_from_axis_angle
-
-            tgt_rot = quat_to_matrix(quat_from_axis_angle(full, frac * ang)) @ self._start_rot
+        if self._rot_angle > 1e-9:
+            tgt_rot = _axis_angle_matrix(self._rot_axis, frac * self._rot_angle) @ self._start_rot
         else:
             tgt_rot = self._goal_rot
-        q, qf = self.joint_positions()
-        pos, rot = self.ee_pose()
+        q_all, _ = self.sim.joint_states(self.body, ARM_JOINTS + FINGER_JOINTS)
+        q = q_all[:7]
+        pos, rot = self.sim.link_pose(self.body, EE_LINK)
         e_pos = tgt_pos - pos
         e_rot = rotation_error(tgt_rot, rot)
         n_pos, n_rot = np.linalg.norm(e_pos), np.linalg.norm(e_rot)
@@ -162,19 +180,25 @@ class PandaRobot:
             e_pos *= cfg.max_step_pos / n_pos
         if n_rot > cfg.max_step_rot:
             e_rot *= cfg.max_step_rot / n_rot
-        jl, ja = self.sim.jacobian(self.body, EE_LINK, np.concatenate([q, qf]))
+        jl, ja = self.sim.jacobian(self.body, EE_LINK, q_all)
         jac = np.vstack([jl[:, :7], ja[:, :7]])  # (6, 7): arm columns only
-        jjt = jac @ jac.T + (cfg.damping**2) * np.eye(6)
-        jpinv = jac.T @ np.linalg.solve(jjt, np.eye(6))
+        # Damped least squares: dq = J^T (J J^T + lambda^2 I)^-1 e.
+        jpinv = jac.T @ np.linalg.inv(jac @ jac.T + (cfg.damping**2) * _EYE6)
         dq = jpinv @ np.concatenate([e_pos, e_rot])
         # Null-space pull toward the reset posture keeps the elbow from drifting over an episode.
-        dq += (np.eye(7) - jpinv @ jac) @ (cfg.null_gain * (RESET_JOINTS - q))
+        dq += (_EYE7 - jpinv @ jac) @ (cfg.null_gain * (RESET_JOINTS - q))
         self.q_des = np.clip(q + dq, self.lower, self.upper)
-        self.apply_motors()
+        self.apply_arm()
 
     def apply_motors(self) -> None:
+        self.apply_arm()
+        self.apply_fingers()
+
+    def apply_arm(self) -> None:
+        self.sim.position_control(self.body, ARM_JOINTS, self.q_des, ARM_FORCES, self.control.position_gain)
+
+    def apply_fingers(self) -> None:
         cfg = self.control
-        self.sim.position_control(self.body, ARM_JOINTS, self.q_des, ARM_FORCES, cfg.position_gain)
         half = self.width_des / 2.0
         self.sim.position_control(
             self.body,

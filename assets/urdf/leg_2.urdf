@@ -6,7 +6,7 @@
       <lateral_friction value="0.387" />
     </contact>
     <inertial>
-      <origin xyz="0 0 -0.006" rpy="0 0 0" />
+      <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.0231" />
       <inertia ixx="1.64708e-05" ixy="0" ixz="0" iyy="1.64708e-05" iyz="0" izz="3.465e-06" />
     </inertial>
@@ -35,9 +35,9 @@
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0 0 -0.04375" rpy="0 0 0" />
+      <origin xyz="0 0 -0.043" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.01" length="0.025" />
+        <cylinder radius="0.01" length="0.0235" />
       </geometry>
     </collision>
   </link>

@@ -6,7 +6,7 @@
       <lateral_friction value="0.387" />
     </contact>
     <inertial>
-      <origin xyz="0 0 -0.004" rpy="0 0 0" />
+      <origin xyz="0 0 0" rpy="0 0 0" />
       <mass value="0.151" />
       <inertia ixx="0.000344567" ixy="0" ixz="0" iyy="0.000344567" iyz="0" izz="0.000664557" />
     </inertial>
@@ -20,36 +20,36 @@
       </material>
     </visual>
     <visual>
-      <origin xyz="0.078125 0 0" rpy="0 0 0" />
+      <origin xyz="0.078125 0 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.00625 0.1625 0.03125" />
+        <box size="0.00625 0.1625 0.025" />
       </geometry>
       <material name="rgba_0p20_0p45_0p85_1">
         <color rgba="0.20 0.45 0.85 1" />
       </material>
     </visual>
     <visual>
-      <origin xyz="-0.078125 0 0" rpy="0 0 0" />
+      <origin xyz="-0.078125 0 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.00625 0.1625 0.03125" />
+        <box size="0.00625 0.1625 0.025" />
       </geometry>
       <material name="rgba_0p20_0p45_0p85_1">
         <color rgba="0.20 0.45 0.85 1" />
       </material>
     </visual>
     <visual>
-      <origin xyz="0 0.078125 0" rpy="0 0 0" />
+      <origin xyz="0 0.078125 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.1625 0.00625 0.03125" />
+        <box size="0.1625 0.00625 0.025" />
       </geometry>
       <material name="rgba_0p20_0p45_0p85_1">
         <color rgba="0.20 0.45 0.85 1" />
       </material>
     </visual>
     <visual>
-      <origin xyz="0 -0.078125 0" rpy="0 0 0" />
+      <origin xyz="0 -0.078125 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.1625 0.00625 0.03125" />
+        <box size="0.1625 0.00625 0.025" />
       </geometry>
       <material name="rgba_0p20_0p45_0p85_1">
         <color rgba="0.20 0.45 0.85 1" />
@@ -62,75 +62,75 @@
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.078125 0 0" rpy="0 0 0" />
+      <origin xyz="0.078125 0 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.00625 0.1625 0.03125" />
+        <box size="0.00625 0.1625 0.025" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.078125 0 0" rpy="0 0 0" />
+      <origin xyz="-0.078125 0 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.00625 0.1625 0.03125" />
+        <box size="0.00625 0.1625 0.025" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0 0.078125 0" rpy="0 0 0" />
+      <origin xyz="0 0.078125 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.1625 0.00625 0.03125" />
+        <box size="0.1625 0.00625 0.025" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0 -0.078125 0" rpy="0 0 0" />
+      <origin xyz="0 -0.078125 0.003125" rpy="0 0 0" />
       <geometry>
-        <box size="0.1625 0.00625 0.03125" />
+        <box size="0.1625 0.00625 0.025" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.0706 0.05625 0.003125" rpy="0 0 0" />
+      <origin xyz="0.0706 0.05625 0.002375" rpy="0 0 0" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.066397 0.066397 0.003125" rpy="0 0 0.785398" />
+      <origin xyz="0.066397 0.066397 0.002375" rpy="0 0 0.785398" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.05625 0.0706 0.003125" rpy="0 0 1.5708" />
+      <origin xyz="0.05625 0.0706 0.002375" rpy="0 0 1.5708" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.046103 0.066397 0.003125" rpy="0 0 2.35619" />
+      <origin xyz="0.046103 0.066397 0.002375" rpy="0 0 2.35619" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.0419 0.05625 0.003125" rpy="0 0 3.14159" />
+      <origin xyz="0.0419 0.05625 0.002375" rpy="0 0 3.14159" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.046103 0.046103 0.003125" rpy="0 0 3.92699" />
+      <origin xyz="0.046103 0.046103 0.002375" rpy="0 0 3.92699" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.05625 0.0419 0.003125" rpy="0 0 4.71239" />
+      <origin xyz="0.05625 0.0419 0.002375" rpy="0 0 4.71239" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.066397 0.046103 0.003125" rpy="0 0 5.49779" />
+      <origin xyz="0.066397 0.046103 0.002375" rpy="0 0 5.49779" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <visual>
@@ -152,51 +152,51 @@
       </material>
     </visual>
     <collision>
-      <origin xyz="0.0706 -0.05625 0.003125" rpy="0 0 0" />
+      <origin xyz="0.0706 -0.05625 0.002375" rpy="0 0 0" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.066397 -0.046103 0.003125" rpy="0 0 0.785398" />
+      <origin xyz="0.066397 -0.046103 0.002375" rpy="0 0 0.785398" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.05625 -0.0419 0.003125" rpy="0 0 1.5708" />
+      <origin xyz="0.05625 -0.0419 0.002375" rpy="0 0 1.5708" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.046103 -0.046103 0.003125" rpy="0 0 2.35619" />
+      <origin xyz="0.046103 -0.046103 0.002375" rpy="0 0 2.35619" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.0419 -0.05625 0.003125" rpy="0 0 3.14159" />
+      <origin xyz="0.0419 -0.05625 0.002375" rpy="0 0 3.14159" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.046103 -0.066397 0.003125" rpy="0 0 3.92699" />
+      <origin xyz="0.046103 -0.066397 0.002375" rpy="0 0 3.92699" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.05625 -0.0706 0.003125" rpy="0 0 4.71239" />
+      <origin xyz="0.05625 -0.0706 0.002375" rpy="0 0 4.71239" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="0.066397 -0.066397 0.003125" rpy="0 0 5.49779" />
+      <origin xyz="0.066397 -0.066397 0.002375" rpy="0 0 5.49779" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <visual>
@@ -218,51 +218,51 @@
       </material>
     </visual>
     <collision>
-      <origin xyz="-0.0419 0.05625 0.003125" rpy="0 0 0" />
+      <origin xyz="-0.0419 0.05625 0.002375" rpy="0 0 0" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.046103 0.066397 0.003125" rpy="0 0 0.785398" />
+      <origin xyz="-0.046103 0.066397 0.002375" rpy="0 0 0.785398" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.05625 0.0706 0.003125" rpy="0 0 1.5708" />
+      <origin xyz="-0.05625 0.0706 0.002375" rpy="0 0 1.5708" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.066397 0.066397 0.003125" rpy="0 0 2.35619" />
+      <origin xyz="-0.066397 0.066397 0.002375" rpy="0 0 2.35619" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.0706 0.05625 0.003125" rpy="0 0 3.14159" />
+      <origin xyz="-0.0706 0.05625 0.002375" rpy="0 0 3.14159" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.066397 0.046103 0.003125" rpy="0 0 3.92699" />
+      <origin xyz="-0.066397 0.046103 0.002375" rpy="0 0 3.92699" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.05625 0.0419 0.003125" rpy="0 0 4.71239" />
+      <origin xyz="-0.05625 0.0419 0.002375" rpy="0 0 4.71239" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.046103 0.046103 0.003125" rpy="0 0 5.49779" />
+      <origin xyz="-0.046103 0.046103 0.002375" rpy="0 0 5.49779" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <visual>
@@ -284,51 +284,51 @@
       </material>
     </visual>
     <collision>
-      <origin xyz="-0.0419 -0.05625 0.003125" rpy="0 0 0" />
+      <origin xyz="-0.0419 -0.05625 0.002375" rpy="0 0 0" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.046103 -0.046103 0.003125" rpy="0 0 0.785398" />
+      <origin xyz="-0.046103 -0.046103 0.002375" rpy="0 0 0.785398" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.05625 -0.0419 0.003125" rpy="0 0 1.5708" />
+      <origin xyz="-0.05625 -0.0419 0.002375" rpy="0 0 1.5708" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.066397 -0.046103 0.003125" rpy="0 0 2.35619" />
+      <origin xyz="-0.066397 -0.046103 0.002375" rpy="0 0 2.35619" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.0706 -0.05625 0.003125" rpy="0 0 3.14159" />
+      <origin xyz="-0.0706 -0.05625 0.002375" rpy="0 0 3.14159" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.066397 -0.066397 0.003125" rpy="0 0 3.92699" />
+      <origin xyz="-0.066397 -0.066397 0.002375" rpy="0 0 3.92699" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.05625 -0.0706 0.003125" rpy="0 0 4.71239" />
+      <origin xyz="-0.05625 -0.0706 0.002375" rpy="0 0 4.71239" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <collision>
-      <origin xyz="-0.046103 -0.066397 0.003125" rpy="0 0 5.49779" />
+      <origin xyz="-0.046103 -0.066397 0.002375" rpy="0 0 5.49779" />
       <geometry>
-        <box size="0.0037 0.0134205 0.025" />
+        <box size="0.0037 0.0134205 0.0235" />
       </geometry>
     </collision>
     <visual>

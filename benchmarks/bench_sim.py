@@ -1,0 +1,112 @@
+"""Simulator speed: env steps per second on one core, with both cameras (96x96) + tactile and with
+cameras off, and the split between physics/control and rendering.
+
+Run: ``python benchmarks/bench_sim.py [--steps 300] [--image-size 96]``. Not a test: timings on a shared
+machine are noisy, so it reports the median of a few repeats. Reference point measured on this kind of
+machine (REFERENCE.md): panda-gym PandaPickAndPlace-v3 with one 96x96 TinyRenderer camera does 25.6
+env steps/s, 827 without rendering.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from cmaskill_sim import names
+from cmaskill_sim.env import OneLegEnv
+
+PANDA_GYM_ONE_CAMERA = 25.6
+PANDA_GYM_NO_CAMERA = 827.0
+
+
+def _actions(env: OneLegEnv, n: int, seed: int) -> list[np.ndarray]:
+    """A slow wander around the reset pose with the gripper opening and closing (contacts happen
+    when it nears the top), so the physics is not idle."""
+    obs, _ = env.reset(seed=seed)
+    start = obs[names.PROPRIO][:3].astype(np.float64)
+    rot = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    t = np.arange(n) / 10.0
+    out = []
+    for k in range(n):
+        pos = start + np.array(
+            [0.08 * np.sin(0.5 * t[k]), 0.1 * np.sin(0.3 * t[k]), -0.06 * (1 - np.cos(0.4 * t[k]))]
+        )
+        out.append(np.concatenate([pos, rot[:2].ravel(), [0.065 * (k // 20 % 2)]]).astype(np.float32))
+    return out
+
+
+def steps_per_second(env: OneLegEnv, n: int, repeats: int = 3) -> float:
+    rates = []
+    for r in range(repeats):
+        acts = _actions(env, n, seed=r)
+        t0 = time.perf_counter()
+        for a in acts:
+            env.step(a)
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def render_seconds(env: OneLegEnv, n: int) -> float:
+    """Seconds per observation spent rendering the enabled cameras."""
+    env.reset(seed=0)
+    cams = [env.cameras[c] for c in env.config.cameras]
+    t0 = time.perf_counter()
+    for _ in range(n):
+        for cam in cams:
+            cam.render()
+    return (time.perf_counter() - t0) / n
+
+
+def tactile_seconds(env: OneLegEnv, n: int) -> float:
+    env.reset(seed=0)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        env.tactile.read()
+    return (time.perf_counter() - t0) / n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--image-size", type=int, default=96)
+    args = ap.parse_args()
+
+    full = OneLegEnv(image_size=args.image_size, cameras=names.CAMERAS, tactile=True)
+    bare = OneLegEnv(cameras=(), tactile=False)
+    full_rate = steps_per_second(full, args.steps)
+    bare_rate = steps_per_second(bare, args.steps)
+    t_render = render_seconds(full, 200)
+    t_tactile = tactile_seconds(full, 200)
+    t_full = 1.0 / full_rate
+    t_physics = 1.0 / bare_rate
+    full.close()
+    bare.close()
+
+    print(
+        f"cmaskill_sim OneLeg-v0, one core, {full.config.substeps} substeps of {full.config.timestep:.5f} s per action"
+    )
+    print(f"{'configuration':52s} {'steps/s':>9s} {'ms/step':>9s} {'target':>8s}")
+    print(
+        f"{'both cameras ' + str(args.image_size) + 'x' + str(args.image_size) + ' + tactile':52s} {full_rate:9.1f} {1e3 * t_full:9.2f} {'>= 150':>8s}"
+    )
+    print(f"{'cameras off, tactile off':52s} {bare_rate:9.1f} {1e3 * t_physics:9.2f} {'>= 600':>8s}")
+    print(
+        f"{'panda-gym PickAndPlace, 1 camera 96x96 (REFERENCE)':52s} {PANDA_GYM_ONE_CAMERA:9.1f} {1e3 / PANDA_GYM_ONE_CAMERA:9.2f}"
+    )
+    print(
+        f"{'panda-gym PickAndPlace, no camera (REFERENCE)':52s} {PANDA_GYM_NO_CAMERA:9.1f} {1e3 / PANDA_GYM_NO_CAMERA:9.2f}"
+    )
+    print("split of one full step (ms):")
+    print(f"  physics + control (24 substeps, IK, coupling)  {1e3 * t_physics:7.2f}")
+    print(f"  rendering (2 cameras)                           {1e3 * t_render:7.2f}")
+    print(f"  tactile                                         {1e3 * t_tactile:7.2f}")
+    print(
+        f"  rest (observation assembly, task checks)        {1e3 * max(t_full - t_physics - t_render - t_tactile, 0):7.2f}"
+    )
+
+
+if __name__ == "__main__":
+    main()
