@@ -59,6 +59,9 @@ class PolicyConfig:
     film_scale: bool = True
     image_encoder: str = "conv"  # "conv" (small trainable CNN) or "r3m" (frozen ResNet-18 + Linear)
     conv_width: int = 32  # channels of the conv encoder's first layers
+    crop_ratio: float = (
+        1.0  # conv encoder: random crop of this side fraction in training, centre crop at eval
+    )
     r3m_input_size: int | None = None  # resize images to this square before R3M; None = native size
     num_train_timesteps: int = 100  # DDPM schedule length
     num_inference_steps: int = 10  # DDIM sampling steps
@@ -109,6 +112,8 @@ class PolicyConfig:
             raise UserError(
                 f"PolicyConfig.image_encoder={self.image_encoder!r} invalid; choose one of {list(IMAGE_ENCODERS)}"
             )
+        if not 0.5 <= self.crop_ratio <= 1.0:
+            raise UserError(f"PolicyConfig.crop_ratio={self.crop_ratio} must be in [0.5, 1]")
         if self.num_inference_steps > self.num_train_timesteps:
             raise UserError(
                 f"PolicyConfig.num_inference_steps={self.num_inference_steps} exceeds num_train_timesteps={self.num_train_timesteps}"
@@ -168,7 +173,7 @@ class PolicyNetwork(nn.Module):
                 if config.image_encoder == "r3m":
                     self.encoders[m] = R3MImageEncoder(d, config.r3m_input_size)
                 else:
-                    self.encoders[m] = ConvImageEncoder(d, config.conv_width)
+                    self.encoders[m] = ConvImageEncoder(d, config.conv_width, config.crop_ratio)
             else:
                 self.encoders[m] = LowDimEncoder(int(np.prod(shape_meta[m])), d)
         self.cma = CrossModalityAttention(

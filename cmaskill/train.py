@@ -47,7 +47,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 10_000,
     },
     "cpu": {
-        "policy": {"down_dims": (64, 128, 256), "conv_width": 32},
+        "policy": {"down_dims": (64, 128, 256), "conv_width": 32, "crop_ratio": 0.9},
         "steps": 6_000,
         "batch_size": 32,
         "eval_every": 500,

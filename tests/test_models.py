@@ -20,6 +20,9 @@ from cmaskill.models.unet import ConditionalUnet1D
 from cmaskill.normalizer import MinMaxNormalizer
 from cmaskill_sim import names
 
+# one intra-op thread: the CI box has 2 shared cores and oversubscription slows tiny ops 10x
+torch.set_num_threads(1)
+
 
 def n_params(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
@@ -135,3 +138,15 @@ def test_r3m_bad_files_are_user_errors(tmp_path: Path) -> None:
     torch.save({"r3m": {"module.convnet.conv1.weight": torch.zeros(64, 3, 7, 7)}}, tmp_path / "part.pt")
     with pytest.raises(UserError, match="missing"):
         load_r3m_state_dict(tmp_path / "part.pt")
+
+
+def test_conv_encoder_random_crop_in_training_centre_crop_in_eval() -> None:
+    torch.manual_seed(0)
+    enc = ConvImageEncoder(out_dim=16, width=8, crop_ratio=0.75)
+    img = torch.randint(0, 255, (4, 32, 32, 3), dtype=torch.uint8)
+    enc.eval()
+    assert torch.equal(enc(img), enc(img))  # centre crop: deterministic
+    x = enc._crop(torch.rand(4, 3, 32, 32))
+    assert x.shape == (4, 3, 24, 24)
+    enc.train()
+    assert not torch.equal(enc(img), enc(img))  # random crops differ

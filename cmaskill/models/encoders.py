@@ -44,11 +44,12 @@ class ConvImageEncoder(nn.Module):
     """Small trainable CNN: (..., H, W, 3) uint8 -> (..., out_dim).
 
     Four stride-2 conv layers with GroupNorm (batch-size independent, so DDP and batch-1 inference
-    behave the same), then a spatial-softmax-free global average pool and a Linear. About 0.1 M
-    parameters: cheap enough for CPU training at 96x96.
+    behave the same), a global average pool and a Linear; about 0.1 M parameters, cheap enough for
+    CPU training at 96x96. ``crop_ratio`` < 1: a random crop of that side fraction per image while
+    training (Diffusion Policy's augmentation), the centre crop in eval mode.
     """
 
-    def __init__(self, out_dim: int = 128, width: int = 32) -> None:
+    def __init__(self, out_dim: int = 128, width: int = 32, crop_ratio: float = 1.0) -> None:
         super().__init__()
         chans = [3, width, width, 2 * width, 2 * width]
         layers: list[nn.Module] = []
@@ -56,11 +57,26 @@ class ConvImageEncoder(nn.Module):
             layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GroupNorm(8, c_out), nn.Mish()]
         self.trunk = nn.Sequential(*layers)
         self.head = nn.Linear(chans[-1], out_dim)
+        self.crop_ratio = float(crop_ratio)
+
+    def _crop(self, x: torch.Tensor) -> torch.Tensor:
+        h, w = x.shape[-2:]
+        ch, cw = max(1, round(h * self.crop_ratio)), max(1, round(w * self.crop_ratio))
+        if (ch, cw) == (h, w):
+            return x
+        if not self.training:
+            top, left = (h - ch) // 2, (w - cw) // 2
+            return x[..., top : top + ch, left : left + cw]
+        tops = torch.randint(0, h - ch + 1, (x.shape[0],)).tolist()
+        lefts = torch.randint(0, w - cw + 1, (x.shape[0],)).tolist()
+        return torch.stack(
+            [img[:, t : t + ch, lf : lf + cw] for img, t, lf in zip(x, tops, lefts, strict=True)]
+        )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         lead = images.shape[:-3]
         x = _hwc_uint8_to_nchw(images.reshape(-1, *images.shape[-3:]))
-        x = self.trunk(x * 2.0 - 1.0)  # centre pixels at 0
+        x = self.trunk(self._crop(x) * 2.0 - 1.0)  # centre pixels at 0
         x = x.mean(dim=(2, 3))
         return self.head(x).reshape(*lead, -1)
 

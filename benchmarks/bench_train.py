@@ -1,0 +1,159 @@
+"""Training and inference speed of the CMA diffusion policy, against REFERENCE.md's figures.
+
+    python benchmarks/bench_train.py            # all figures (about 2 minutes on 2 cores)
+    python benchmarks/bench_train.py --quick    # fewer repetitions
+    python benchmarks/bench_train.py --json out.json
+
+Figures (batch 32, horizon 16, obs steps 2, AdamW step, torch's default thread count):
+- U-Net only (global cond 1024, as the reference measurement): s/step at [256,512,1024] and
+  [64,128,256], with the ratio to the reference (1.0 s and 94 ms measured here on the reference class).
+- Whole policy training step (encoders + CMA + U-Net + EMA update) on in-memory batches:
+  ``cpu`` preset (conv encoder on 96x96 images, U-Net [64,128,256]) and ``paper`` preset (cached
+  frozen R3M features + U-Net [256,512,1024]). Data loading is not included (see bench_data.py).
+- Inference: action-chunk latency at batch 1 with the default DDIM steps (target <= 60 ms at cpu).
+- R3M ResNet-18 feature extraction, frames/s at 96x96 (the one-off cost the feature cache saves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+
+from cmaskill.models.unet import ConditionalUnet1D
+from cmaskill.policy import DiffusionPolicy, PolicyConfig
+from cmaskill.train import PRESETS
+from cmaskill_sim import names
+
+REFERENCE_S_PER_STEP = {(256, 512, 1024): 1.0, (64, 128, 256): 0.094}
+IMAGE = 96
+BATCH = 32
+
+
+def timed(fn: Callable[[], None], reps: int, warmup: int = 2) -> float:
+    """Median seconds per call after ``warmup`` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def unet_step(down_dims: tuple[int, ...], reps: int) -> float:
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(10, 1024, 128, down_dims, 5, 8, True)
+    opt = torch.optim.AdamW(unet.parameters(), lr=1e-4)
+    x, cond = torch.randn(BATCH, 16, 10), torch.randn(BATCH, 1024)
+    t = torch.randint(0, 100, (BATCH,))
+
+    def step() -> None:
+        loss = torch.nn.functional.mse_loss(unet(x, t, cond), x)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    return timed(step, reps)
+
+
+def make_policy(preset: str) -> DiffusionPolicy:
+    torch.manual_seed(0)
+    values = dict(PRESETS[preset]["policy"])
+    cfg = PolicyConfig(**values)
+    shapes = {
+        names.FRONT_RGB: [IMAGE, IMAGE, 3],
+        names.WRIST_RGB: [IMAGE, IMAGE, 3],
+        names.PROPRIO: [16],
+        names.TACTILE: [38],
+    }
+    return DiffusionPolicy(cfg, shapes)
+
+
+def batch_for(policy: DiffusionPolicy, batch: int, features: bool) -> dict:
+    obs = {}
+    for m in policy.config.modalities:
+        if m in names.CAMERAS:
+            obs[m] = (
+                torch.randn(batch, 2, 512)
+                if features
+                else torch.randint(0, 256, (batch, 2, IMAGE, IMAGE, 3), dtype=torch.uint8)
+            )
+        else:
+            obs[m] = torch.randn(batch, 2, policy.shape_meta[m][0])
+    return {"obs": obs, "action": torch.randn(batch, 16, 10)}
+
+
+def policy_step(preset: str, reps: int) -> float:
+    policy = make_policy(preset)
+    features = policy.config.image_encoder == "r3m"
+    batch = batch_for(policy, BATCH, features)
+    opt = torch.optim.AdamW([p for p in policy.net.parameters() if p.requires_grad], lr=1e-4)
+    count = [0]
+
+    def step() -> None:
+        loss, _ = policy.compute_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        count[0] += 1
+        policy.update_ema(count[0])
+
+    return timed(step, reps)
+
+
+def inference_latency(preset: str, reps: int) -> float:
+    policy = make_policy(preset).eval()
+    window = batch_for(policy, 1, features=False)["obs"]  # raw pixels: the frozen trunk runs too
+    return timed(lambda: policy.predict_action_chunk(window), reps)
+
+
+def r3m_frames_per_s(reps: int) -> float:
+    from cmaskill.models.encoders import R3MFeatureExtractor
+
+    ext = R3MFeatureExtractor()
+    images = torch.randint(0, 256, (64, IMAGE, IMAGE, 3), dtype=torch.uint8)
+    return 64 / timed(lambda: ext(images), reps, warmup=1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions")
+    parser.add_argument("--json", help="also write the figures to this JSON file")
+    args = parser.parse_args()
+    reps = 3 if args.quick else 10
+    results: dict[str, object] = {"threads": torch.get_num_threads(), "batch": BATCH}
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {BATCH}, horizon 16")
+    for dims, ref in REFERENCE_S_PER_STEP.items():
+        s = unet_step(dims, max(2, reps // (3 if dims[0] == 256 else 1)))
+        results[f"unet_{'_'.join(map(str, dims))}_s_per_step"] = s
+        results[f"unet_{'_'.join(map(str, dims))}_ratio_to_reference"] = s / ref
+        print(
+            f"U-Net {list(dims)}: {s * 1000:8.1f} ms/step  ({s / ref:.2f}x the reference {ref * 1000:.0f} ms)"
+        )
+    for preset in ("cpu", "paper"):
+        s = policy_step(preset, max(2, reps // (3 if preset == "paper" else 1)))
+        results[f"train_{preset}_steps_per_s"] = 1 / s
+        print(f"policy train step [{preset}]: {s * 1000:8.1f} ms/step = {1 / s:.2f} steps/s")
+    for preset in ("cpu", "paper"):
+        s = inference_latency(preset, reps)
+        results[f"inference_{preset}_ms"] = s * 1000
+        target = " (target <= 60 ms)" if preset == "cpu" else ""
+        print(
+            f"inference [{preset}], batch 1, {PolicyConfig().num_inference_steps} DDIM steps: {s * 1000:6.1f} ms{target}"
+        )
+    fps = r3m_frames_per_s(max(2, reps // 3))
+    results["r3m_frames_per_s_96px"] = fps
+    print(f"R3M ResNet-18 features at {IMAGE}x{IMAGE}: {fps:.0f} frames/s")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
