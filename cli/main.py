@@ -13,12 +13,13 @@ from cmaskill_sim.errors import UserError
 
 # One module per pipeline stage; each defines its commands with @app.command().
 COMMAND_MODULES: tuple[str, ...] = (
-    "cli.info_version",
-    "cli.analysis",
-    "cli.data",
-    "cli.rollout",
-    "cli.skills",
-    "cli.train",
+    "cli.data",  # collect, info, replay
+    "cli.train",  # train
+    "cli.analysis",  # attend, segment
+    "cli.skills",  # train-skills
+    "cli.rollout",  # rollout [--hierarchical]
+    "cli.study",  # reproduce
+    "cli.info_version",  # version
 )
 
 
