@@ -163,12 +163,12 @@ def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
     return HierarchicalPolicy.load(spec.path, device=device)
 
 
-def needed_modalities(manifest: Mapping[str, Any]) -> list[str]:
-    """Every observation modality the skill policies and the selector read."""
+def needed_modalities(manifest: Mapping[str, Any], root: str | Path) -> list[str]:
+    """Every observation modality the skill policies and the selector of run ``root`` read."""
     from cmaskill_sim import names
 
     used = {m for s in manifest["skills"] for m in s["modalities"]}
-    sel_cfg = Path(manifest.get("_root", ".")) / manifest["selector"] / "selector.json"
+    sel_cfg = Path(root) / manifest["selector"] / "selector.json"
     if sel_cfg.is_file():
         used |= set(json.loads(sel_cfg.read_text())["config"]["features"])
     return [m for m in names.MODALITIES if m in used]
@@ -180,7 +180,6 @@ def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
 
     root = Path(spec.path)
     manifest = read_manifest(root)
-    manifest["_root"] = str(root)
     env_args = manifest.get("env_args") or {}
     kwargs = dict(env_args.get("env_kwargs", {})) if isinstance(env_args, Mapping) else {}
     try:
@@ -193,6 +192,6 @@ def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
     except (ImportError, TypeError):
         kwargs = {k: v for k, v in kwargs.items() if k in ("image_size", "tactile", "max_steps")}
     kwargs.pop("randomness", None)  # the rollout's --randomness decides
-    mods = needed_modalities(manifest)
+    mods = needed_modalities(manifest, root)
     kwargs["cameras"] = tuple(m for m in names.CAMERAS if m in mods)
     return kwargs

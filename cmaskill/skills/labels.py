@@ -21,29 +21,18 @@ from cmaskill_sim import names
 EXPERT = "expert"
 
 
-def _demo_sort_key(name: str) -> tuple[int, str]:
-    tail = name.rsplit("_", 1)[-1]
-    return (int(tail), name) if tail.isdigit() else (1 << 62, name)
-
-
 def open_demo_file(path: str | Path) -> h5py.File:
-    """Open a demo file read-only; a missing file or one without a ``data`` group is a UserError."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"demo file {p} does not exist; run `cmaskill collect` first")
-    try:
-        f = h5py.File(p, "r")
-    except OSError:
-        raise UserError(f"{p} is not an HDF5 file") from None
-    if "data" not in f:
-        f.close()
-        raise UserError(f"{p} has no 'data' group; not a robomimic-layout demo file")
-    return f
+    """Open a demo file read-only (the data package's checks: exists, HDF5, has ``data``)."""
+    from cmaskill.data.dataset import open_demo_file as _open
+
+    return _open(path)
 
 
 def demo_names(f: h5py.File) -> list[str]:
     """Demo group names sorted by their integer suffix (demo_2 before demo_10)."""
-    return sorted((k for k in f["data"] if k.startswith("demo_")), key=_demo_sort_key)
+    from cmaskill.data import schema
+
+    return schema.sorted_demo_names(k for k in f["data"] if k.startswith(schema.DEMO_PREFIX))
 
 
 def demo_lengths(f: h5py.File) -> dict[str, int]:
@@ -54,10 +43,9 @@ def mask(f: h5py.File, which: str) -> list[str]:
     """Demo names in ``mask/<which>`` (all demos when the file has no such mask)."""
     if "mask" not in f or which not in f["mask"]:
         return demo_names(f)
-    raw = f["mask"][which][()]
-    return sorted(
-        (x.decode() if isinstance(x, bytes) else str(x) for x in np.atleast_1d(raw)), key=_demo_sort_key
-    )
+    from cmaskill.data.dataset import mask_demos
+
+    return mask_demos(f, which)
 
 
 def read_arrays(f: h5py.File, demo: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
