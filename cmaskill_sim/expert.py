@@ -330,6 +330,10 @@ class ScriptedExpert:
                 [CORNER_XY[0] + cfg.corner_overshoot, CORNER_XY[1] + cfg.corner_overshoot, tp[2] + 0.001]
             )
             ee_goal = top_goal - r_goal_ee @ d_local
+            # square the top up short of the corner (a turning top sweeps its corners into the
+            # walls), then push it straight in
+            stand_off = np.array([0.025, 0.025, 0.0])
+            yield from self._goto(ee_goal - stand_off, r_goal_ee, speed=cfg.speed * 0.6, settle=0)
             yield from self._goto(ee_goal, r_goal_ee, speed=cfg.slow_speed, settle=4)
             yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
             yield from self._goto(self.cmd_pos + [0, 0, cfg.hover * 0.7], settle=0)
