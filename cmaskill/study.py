@@ -81,6 +81,7 @@ class StudyConfig:
     workers: int | str = "auto"  # collect/rollout worker processes
     device: str = "auto"  # torch device for training
     randomness: str = "low"
+    source: str = "expert"  # collect's episode source ("fake" = random arrays, for tests of the plumbing)
 
     def __post_init__(self) -> None:
         if self.budget not in BUDGETS:
@@ -155,6 +156,7 @@ def _collect(s: Study) -> dict[str, Any]:
             workers=s.config.workers,
             image_size=b.image_size,
             resume=s.data.exists(),
+            source=s.config.source,
         )
     )
     if not summary["complete"]:
@@ -393,8 +395,10 @@ def _rel(study: Study, path: str | Path | None) -> str | None:
 
 
 def _md_table_file(path: str | Path | None) -> Block | None:
+    """A Markdown file a tool wrote, its headings pushed two levels down to nest under the report's."""
     if path and Path(path).is_file():
-        return ("md", Path(path).read_text().strip())
+        lines = Path(path).read_text().strip().splitlines()
+        return ("md", "\n".join("##" + ln if ln.startswith("#") else ln for ln in lines))
     return None
 
 
@@ -466,10 +470,11 @@ def _report_blocks(study: Study) -> list[Block]:
             ("h", 2, "Where the policy looks (last-layer CMA attention, head-averaged)"),
             (
                 "p",
-                "Accuracy of predicting the primitive from the attention vector alone (grouped by demo): "
-                f"{_fmt(cls.get('accuracy', float('nan')))} vs majority chance "
-                f"{_fmt(cls.get('chance_majority', float('nan')))} and shuffled labels "
-                f"{_fmt(cls.get('shuffled_accuracy', float('nan')))}.",
+                "Accuracy of predicting the primitive from the attention matrix alone (cross-validated, "
+                f"grouped by demo): {_fmt(cls.get('accuracy_attention', float('nan')))}; from the 4 "
+                f"per-modality weights: {_fmt(cls.get('accuracy_modality_importance', float('nan')))}; "
+                f"majority chance {_fmt(cls.get('chance_majority', float('nan')))}; shuffled labels "
+                f"{_fmt(cls.get('accuracy_shuffled_labels', float('nan')))}.",
             ),
         ]
         files = a.get("files", {})
@@ -574,6 +579,10 @@ def _md_table_to_html(text: str) -> str:
     for line in text.splitlines():
         if line.strip().startswith("|"):
             rows.append([c.strip() for c in line.strip().strip("|").split("|")])
+        elif line.startswith("#"):
+            flush()
+            level = min(6, len(line) - len(line.lstrip("#")))
+            parts.append(f"<h{level}>{html.escape(line.lstrip('#').strip())}</h{level}>")
         else:
             flush()
             if line.strip():
