@@ -121,11 +121,48 @@ def r3m_frames_per_s(reps: int) -> float:
     return 64 / timed(lambda: ext(images), reps, warmup=1)
 
 
+def feature_cache_speedup(frames: int = 200) -> dict[str, float]:
+    """Seconds to build the R3M cache for 2 cameras x ``frames`` frames, then to reuse it."""
+    import tempfile
+    from pathlib import Path
+
+    import h5py
+    import numpy as np
+
+    from cmaskill.data import schema
+    from cmaskill.models.encoders import R3MFeatureExtractor, state_dict_hash
+    from cmaskill.models.r3m_cache import build_feature_cache
+
+    ext = R3MFeatureExtractor()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frames.h5"
+        rng = np.random.default_rng(0)
+        with h5py.File(path, "w") as f:
+            g = f.create_group(f"{schema.DATA}/{schema.demo_name(0)}")
+            g.create_dataset(schema.ACTIONS, data=np.zeros((frames, 10), np.float32))
+            for cam in names.CAMERAS:
+                g.create_dataset(
+                    f"{schema.OBS}/{cam}",
+                    data=rng.integers(0, 256, (frames, IMAGE, IMAGE, 3), dtype=np.uint8),
+                )
+        digest = state_dict_hash(ext.convnet.state_dict())
+        t0 = time.perf_counter()
+        _, reused_first = build_feature_cache(path, names.CAMERAS, ext, digest)
+        t1 = time.perf_counter()
+        _, reused_second = build_feature_cache(path, names.CAMERAS, ext, digest)
+        t2 = time.perf_counter()
+    assert not reused_first and reused_second
+    return {"frames": 2 * frames, "build_s": t1 - t0, "reuse_s": t2 - t1}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer repetitions")
     parser.add_argument("--json", help="also write the figures to this JSON file")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     reps = 3 if args.quick else 10
     results: dict[str, object] = {"threads": torch.get_num_threads(), "batch": BATCH}
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {BATCH}, horizon 16")
@@ -149,7 +186,16 @@ def main() -> None:
         )
     fps = r3m_frames_per_s(max(2, reps // 3))
     results["r3m_frames_per_s_96px"] = fps
-    print(f"R3M ResNet-18 features at {IMAGE}x{IMAGE}: {fps:.0f} frames/s")
+    print(
+        f"R3M ResNet-18 features at {IMAGE}x{IMAGE}: {fps:.0f} frames/s = {4 * BATCH / fps:.2f} s per training "
+        f"step if run per step (2 cameras x 2 obs steps x batch {BATCH}); cached: a table look-up"
+    )
+    cache = feature_cache_speedup(50 if args.quick else 200)
+    results["feature_cache"] = cache
+    print(
+        f"R3M feature cache, {cache['frames']} frames: first run {cache['build_s']:.2f} s, "
+        f"second run {cache['reuse_s'] * 1000:.1f} ms (x{cache['build_s'] / cache['reuse_s']:.0f})"
+    )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

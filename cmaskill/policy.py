@@ -58,7 +58,7 @@ class PolicyConfig:
     step_embed_dim: int = 128
     film_scale: bool = True
     image_encoder: str = "conv"  # "conv" (small trainable CNN) or "r3m" (frozen ResNet-18 + Linear)
-    conv_width: int = 32  # channels of the conv encoder's first layers
+    conv_width: int = 16  # channels of the conv encoder's first layer (then 2x, 4x)
     crop_ratio: float = (
         1.0  # conv encoder: random crop of this side fraction in training, centre crop at eval
     )
@@ -112,6 +112,8 @@ class PolicyConfig:
             raise UserError(
                 f"PolicyConfig.image_encoder={self.image_encoder!r} invalid; choose one of {list(IMAGE_ENCODERS)}"
             )
+        if self.conv_width < 4 or self.conv_width % 4:
+            raise UserError(f"PolicyConfig.conv_width={self.conv_width} must be a positive multiple of 4")
         if not 0.5 <= self.crop_ratio <= 1.0:
             raise UserError(f"PolicyConfig.crop_ratio={self.crop_ratio} must be in [0.5, 1]")
         if self.num_inference_steps > self.num_train_timesteps:

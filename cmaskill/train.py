@@ -47,7 +47,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 10_000,
     },
     "cpu": {
-        "policy": {"down_dims": (64, 128, 256), "conv_width": 32, "crop_ratio": 0.9},
+        "policy": {"down_dims": (64, 128, 256), "conv_width": 16, "crop_ratio": 0.9},
         "steps": 6_000,
         "batch_size": 32,
         "eval_every": 500,
@@ -113,7 +113,7 @@ class TrainConfig:
             raise UserError(f"TrainConfig.device={self.device!r} invalid; choose one of {list(DEVICES)}")
         if self.image_encoder not in (None, "conv", "r3m"):
             raise UserError(f"TrainConfig.image_encoder={self.image_encoder!r} invalid; choose conv or r3m")
-        if self.image_encoder == "r3m" and not self.r3m_weights and self.preset != "paper":
+        if self.image_encoder == "r3m" and not self.r3m_weights:
             raise UserError(
                 "TrainConfig.image_encoder='r3m' needs r3m_weights (path of the official R3M model.pt)"
             )

@@ -40,23 +40,48 @@ def _hwc_uint8_to_nchw(images: torch.Tensor) -> torch.Tensor:
     return images.permute(0, 3, 1, 2).float().div_(255.0)
 
 
+class SpatialSoftmax(nn.Module):
+    """Per channel, the softmax-weighted mean (x, y) position: (N, C, H, W) -> (N, 2C) in [-1, 1].
+
+    Keeps *where* features fire (what manipulation needs), unlike global average pooling.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, c, h, w = x.shape
+        attn = torch.softmax(x.flatten(2) / self.log_temperature.exp(), dim=-1)  # (N, C, HW)
+        ys = torch.linspace(-1.0, 1.0, h, device=x.device).repeat_interleave(w)
+        xs = torch.linspace(-1.0, 1.0, w, device=x.device).repeat(h)
+        return torch.cat((attn @ xs, attn @ ys), dim=-1)  # (N, 2C)
+
+
 class ConvImageEncoder(nn.Module):
     """Small trainable CNN: (..., H, W, 3) uint8 -> (..., out_dim).
 
-    Four stride-2 conv layers with GroupNorm (batch-size independent, so DDP and batch-1 inference
-    behave the same), a global average pool and a Linear; about 0.1 M parameters, cheap enough for
-    CPU training at 96x96. ``crop_ratio`` < 1: a random crop of that side fraction per image while
-    training (Diffusion Policy's augmentation), the centre crop in eval mode.
+    A stride-4 patchify conv, a stride-2 and a stride-1 conv (GroupNorm + Mish; batch-size
+    independent, so DDP and batch-1 inference behave the same), spatial-softmax keypoints and a
+    Linear. Sized for CPU training: at 96x96 the activations stay at <= 24x24. ``crop_ratio`` < 1:
+    a random crop of that side fraction per image while training (Diffusion Policy's augmentation),
+    the centre crop in eval mode.
     """
 
-    def __init__(self, out_dim: int = 128, width: int = 32, crop_ratio: float = 1.0) -> None:
+    def __init__(self, out_dim: int = 128, width: int = 16, crop_ratio: float = 1.0) -> None:
         super().__init__()
-        chans = [3, width, width, 2 * width, 2 * width]
-        layers: list[nn.Module] = []
-        for c_in, c_out in zip(chans[:-1], chans[1:], strict=True):
-            layers += [nn.Conv2d(c_in, c_out, 3, stride=2, padding=1), nn.GroupNorm(8, c_out), nn.Mish()]
-        self.trunk = nn.Sequential(*layers)
-        self.head = nn.Linear(chans[-1], out_dim)
+        w = width
+        self.trunk = nn.Sequential(
+            nn.Conv2d(3, w, 4, stride=4),
+            nn.GroupNorm(min(8, w), w),
+            nn.Mish(),
+            nn.Conv2d(w, 2 * w, 3, stride=2, padding=1),
+            nn.GroupNorm(8, 2 * w),
+            nn.Mish(),
+            nn.Conv2d(2 * w, 4 * w, 3, padding=1),
+        )
+        self.keypoints = SpatialSoftmax()
+        self.head = nn.Linear(8 * w, out_dim)
         self.crop_ratio = float(crop_ratio)
 
     def _crop(self, x: torch.Tensor) -> torch.Tensor:
@@ -77,8 +102,7 @@ class ConvImageEncoder(nn.Module):
         lead = images.shape[:-3]
         x = _hwc_uint8_to_nchw(images.reshape(-1, *images.shape[-3:]))
         x = self.trunk(self._crop(x) * 2.0 - 1.0)  # centre pixels at 0
-        x = x.mean(dim=(2, 3))
-        return self.head(x).reshape(*lead, -1)
+        return self.head(self.keypoints(x)).reshape(*lead, -1)
 
 
 class BasicBlock(nn.Module):
