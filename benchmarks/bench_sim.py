@@ -38,34 +38,36 @@ def _actions(env: OneLegEnv, n: int, seed: int) -> list[np.ndarray]:
     return out
 
 
-def steps_per_second(env: OneLegEnv, n: int, repeats: int = 3) -> float:
-    rates = []
+def steps_per_second(env: OneLegEnv, n: int, repeats: int = 3) -> tuple[float, float]:
+    """Median steps/s by CPU time of this process and by wall time (equal on an idle core)."""
+    cpu, wall = [], []
     for r in range(repeats):
         acts = _actions(env, n, seed=r)
-        t0 = time.perf_counter()
+        c0, w0 = time.process_time(), time.perf_counter()
         for a in acts:
             env.step(a)
-        rates.append(n / (time.perf_counter() - t0))
-    return statistics.median(rates)
+        cpu.append(n / (time.process_time() - c0))
+        wall.append(n / (time.perf_counter() - w0))
+    return statistics.median(cpu), statistics.median(wall)
 
 
 def render_seconds(env: OneLegEnv, n: int) -> float:
     """Seconds per observation spent rendering the enabled cameras."""
     env.reset(seed=0)
     cams = [env.cameras[c] for c in env.config.cameras]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(n):
         for cam in cams:
             cam.render()
-    return (time.perf_counter() - t0) / n
+    return (time.process_time() - t0) / n
 
 
 def tactile_seconds(env: OneLegEnv, n: int) -> float:
     env.reset(seed=0)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for _ in range(n):
         env.tactile.read()
-    return (time.perf_counter() - t0) / n
+    return (time.process_time() - t0) / n
 
 
 def main() -> None:
@@ -76,36 +78,35 @@ def main() -> None:
 
     full = OneLegEnv(image_size=args.image_size, cameras=names.CAMERAS, tactile=True)
     bare = OneLegEnv(cameras=(), tactile=False)
-    full_rate = steps_per_second(full, args.steps)
-    bare_rate = steps_per_second(bare, args.steps)
+    full_rate, full_wall = steps_per_second(full, args.steps)
+    bare_rate, bare_wall = steps_per_second(bare, args.steps)
     t_render = render_seconds(full, 200)
     t_tactile = tactile_seconds(full, 200)
     t_full = 1.0 / full_rate
     t_physics = 1.0 / bare_rate
+    substeps, timestep = full.config.substeps, full.config.timestep
     full.close()
     bare.close()
 
+    print(f"cmaskill_sim OneLeg-v0, one core, {substeps} substeps of {timestep:.5f} s per action")
+    print("steps/s by CPU time of this process (wall-clock in brackets; equal on an idle machine)")
+    print(f"{'configuration':52s} {'steps/s':>9s} {'(wall)':>9s} {'ms/step':>9s} {'target':>8s}")
+    label = f"both cameras {args.image_size}x{args.image_size} + tactile"
+    print(f"{label:52s} {full_rate:9.1f} {full_wall:9.1f} {1e3 * t_full:9.2f} {'>= 150':>8s}")
     print(
-        f"cmaskill_sim OneLeg-v0, one core, {full.config.substeps} substeps of {full.config.timestep:.5f} s per action"
+        f"{'cameras off, tactile off':52s} {bare_rate:9.1f} {bare_wall:9.1f} {1e3 * t_physics:9.2f} {'>= 600':>8s}"
     )
-    print(f"{'configuration':52s} {'steps/s':>9s} {'ms/step':>9s} {'target':>8s}")
-    print(
-        f"{'both cameras ' + str(args.image_size) + 'x' + str(args.image_size) + ' + tactile':52s} {full_rate:9.1f} {1e3 * t_full:9.2f} {'>= 150':>8s}"
-    )
-    print(f"{'cameras off, tactile off':52s} {bare_rate:9.1f} {1e3 * t_physics:9.2f} {'>= 600':>8s}")
-    print(
-        f"{'panda-gym PickAndPlace, 1 camera 96x96 (REFERENCE)':52s} {PANDA_GYM_ONE_CAMERA:9.1f} {1e3 / PANDA_GYM_ONE_CAMERA:9.2f}"
-    )
-    print(
-        f"{'panda-gym PickAndPlace, no camera (REFERENCE)':52s} {PANDA_GYM_NO_CAMERA:9.1f} {1e3 / PANDA_GYM_NO_CAMERA:9.2f}"
-    )
-    print("split of one full step (ms):")
-    print(f"  physics + control (24 substeps, IK, coupling)  {1e3 * t_physics:7.2f}")
+    for label, rate in (
+        ("panda-gym PickAndPlace, 1 camera 96x96 (REFERENCE)", PANDA_GYM_ONE_CAMERA),
+        ("panda-gym PickAndPlace, no camera (REFERENCE)", PANDA_GYM_NO_CAMERA),
+    ):
+        print(f"{label:52s} {rate:9.1f} {'':9s} {1e3 / rate:9.2f}")
+    print("split of one full step (ms of CPU):")
+    print(f"  physics + control ({substeps} substeps, IK, coupling)  {1e3 * t_physics:7.2f}")
     print(f"  rendering (2 cameras)                           {1e3 * t_render:7.2f}")
     print(f"  tactile                                         {1e3 * t_tactile:7.2f}")
-    print(
-        f"  rest (observation assembly, task checks)        {1e3 * max(t_full - t_physics - t_render - t_tactile, 0):7.2f}"
-    )
+    rest = max(t_full - t_physics - t_render - t_tactile, 0.0)
+    print(f"  rest (observation assembly, task checks)        {1e3 * rest:7.2f}")
 
 
 if __name__ == "__main__":

@@ -205,11 +205,14 @@ def fixture() -> ET.Element:
 
 
 def workspace_table() -> ET.Element:
-    """The workspace table: its surface is the plane z = 0 of the robot base frame."""
+    """The workspace table: its surface is the plane z = 0 of the robot base frame (no visual)."""
     robot = ET.Element("robot", name="workspace_table")
     link = _link(robot, "base", 0.0, (0, 0, 0), friction=TABLE_FRICTION)
-    for tag in ("visual", "collision"):
-        _box(link, tag, (0.35, 0.0, -0.025), (1.3, 1.4, 0.05), COLORS["table"] if tag == "visual" else None)
+    # Collision only: cameras paint the table colour where nothing else is drawn (much cheaper for
+    # TinyRenderer than rasterising a surface that covers most of every image).
+    _box(link, "collision", (0.35, 0.0, -0.025), (1.3, 1.4, 0.05))
+    # PyBullet draws the collision shape of a link that has no visual: give it a speck out of sight.
+    _box(link, "visual", (0.35, 0.0, -0.5), (0.001, 0.001, 0.001), COLORS["table"])
     return robot
 
 

@@ -35,6 +35,9 @@ class BulletSim:
 
     def __init__(self, timestep: float, gravity: float = -9.81) -> None:
         self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        # Hot paths call pybullet directly with this id: BulletClient's per-call attribute wrapping
+        # costs ~7 us a call, about a third of a control step's Python time.
+        self.cid: int = self.client._client
         self.timestep = float(timestep)
         self.gravity = float(gravity)
         self.bodies: dict[str, int] = {}
@@ -59,7 +62,7 @@ class BulletSim:
         self.configure()
 
     def step(self) -> None:
-        self.client.stepSimulation()
+        p.stepSimulation(physicsClientId=self.cid)
 
     def close(self) -> None:
         try:
@@ -121,11 +124,11 @@ class BulletSim:
         }
 
     def base_pose(self, body: int) -> tuple[np.ndarray, np.ndarray]:
-        pos, quat = self.client.getBasePositionAndOrientation(body)
+        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.cid)
         return np.array(pos), np.array(quat)
 
     def base_velocity(self, body: int) -> tuple[np.ndarray, np.ndarray]:
-        lin, ang = self.client.getBaseVelocity(body)
+        lin, ang = p.getBaseVelocity(body, physicsClientId=self.cid)
         return np.array(lin), np.array(ang)
 
     def reset_base(
@@ -140,14 +143,14 @@ class BulletSim:
         self.client.resetBaseVelocity(body, list(map(float, lin)), list(map(float, ang)))
 
     def set_base_velocity(self, body: int, lin: np.ndarray, ang: np.ndarray) -> None:
-        self.client.resetBaseVelocity(body, list(map(float, lin)), list(map(float, ang)))
+        p.resetBaseVelocity(body, list(map(float, lin)), list(map(float, ang)), physicsClientId=self.cid)
 
     def change_dynamics(self, body: int, link: int, **kwargs: float) -> None:
         self.client.changeDynamics(body, link, **kwargs)
 
     # ---- joints -----------------------------------------------------------------------------------
     def joint_states(self, body: int, joints: list[int]) -> tuple[np.ndarray, np.ndarray]:
-        states = self.client.getJointStates(body, joints)
+        states = p.getJointStates(body, joints, physicsClientId=self.cid)
         return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
     def reset_joint(self, body: int, joint: int, q: float, qd: float = 0.0) -> None:
@@ -165,7 +168,7 @@ class BulletSim:
     ) -> None:
         n = len(joints)
         if max_velocity is None:
-            self.client.setJointMotorControlArray(
+            p.setJointMotorControlArray(
                 body,
                 joints,
                 p.POSITION_CONTROL,
@@ -173,6 +176,7 @@ class BulletSim:
                 forces=[float(v) for v in forces],
                 positionGains=[position_gain] * n,
                 velocityGains=[velocity_gain] * n,
+                physicsClientId=self.cid,
             )
             return
         for j, q, f in zip(joints, targets, forces, strict=True):
@@ -193,13 +197,15 @@ class BulletSim:
 
     def link_state(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """World pose (link frame) and world linear/angular velocity of ``link``."""
-        s = self.client.getLinkState(body, link, computeLinkVelocity=1, computeForwardKinematics=1)
+        s = p.getLinkState(
+            body, link, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=self.cid
+        )
         return np.array(s[4]), np.array(s[5]), np.array(s[6]), np.array(s[7])
 
     def link_pose(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray]:
         """World position (3,) and rotation matrix (3, 3) of ``link``'s frame (no velocities: cheaper)."""
-        s = self.client.getLinkState(body, link, computeForwardKinematics=1)
-        return np.array(s[4]), np.array(self.client.getMatrixFromQuaternion(s[5])).reshape(3, 3)
+        s = p.getLinkState(body, link, computeForwardKinematics=1, physicsClientId=self.cid)
+        return np.array(s[4]), np.array(p.getMatrixFromQuaternion(s[5])).reshape(3, 3)
 
     def jacobian(self, body: int, link: int, q_movable: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(3, n) linear and (3, n) angular Jacobians of ``link``'s frame origin (n movable joints).
@@ -209,7 +215,7 @@ class BulletSim:
         """
         q = [float(v) for v in q_movable]
         zeros = [0.0] * len(q)
-        jl, ja = self.client.calculateJacobian(body, link, [0.0, 0.0, 0.0], q, zeros, zeros)
+        jl, ja = p.calculateJacobian(body, link, [0.0, 0.0, 0.0], q, zeros, zeros, physicsClientId=self.cid)
         return np.array(jl), np.array(ja)
 
     # ---- contacts and constraints -----------------------------------------------------------------
@@ -220,13 +226,13 @@ class BulletSim:
         if body_b is not None:
             kwargs["bodyB"] = body_b
         out = []
-        for c in self.client.getContactPoints(**kwargs):
+        for c in p.getContactPoints(**kwargs, physicsClientId=self.cid):
             fric = c[10] * np.array(c[11]) + c[12] * np.array(c[13])
             out.append(Contact(c[2], c[4], np.array(c[5]), np.array(c[7]), float(c[9]), fric))
         return out
 
     def has_contact(self, body_a: int, body_b: int) -> bool:
-        return len(self.client.getContactPoints(bodyA=body_a, bodyB=body_b)) > 0
+        return len(p.getContactPoints(bodyA=body_a, bodyB=body_b, physicsClientId=self.cid)) > 0
 
     def create_gear(
         self, body: int, link_a: int, link_b: int, ratio: float, max_force: float, erp: float
@@ -280,7 +286,9 @@ class BulletSim:
         return cid
 
     def move_child_pivot(self, cid: int, child_pivot: np.ndarray, max_force: float) -> None:
-        self.client.changeConstraint(cid, jointChildPivot=list(map(float, child_pivot)), maxForce=max_force)
+        p.changeConstraint(
+            cid, jointChildPivot=list(map(float, child_pivot)), maxForce=max_force, physicsClientId=self.cid
+        )
 
     def remove_constraint(self, cid: int) -> None:
         self.client.removeConstraint(cid)
@@ -294,15 +302,32 @@ class BulletSim:
     def projection_matrix(self, fov_deg: float, aspect: float, near: float, far: float) -> list[float]:
         return self.client.computeProjectionMatrixFOV(fov_deg, aspect, near, far)
 
-    def render(self, width: int, height: int, view: list[float], proj: list[float]) -> np.ndarray:
-        """(height, width, 3) uint8 RGB through TinyRenderer (CPU, no display), no shadows."""
-        _, _, rgba, _, _ = self.client.getCameraImage(
+    def render(
+        self,
+        width: int,
+        height: int,
+        view: list[float],
+        proj: list[float],
+        background: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(height, width, 3) uint8 RGB through TinyRenderer (CPU, no display), no shadows.
+
+        ``background`` (3,) uint8 fills the pixels where no body was drawn (read from the segmentation
+        mask): the workspace table has no visual shape and is painted this way, because TinyRenderer's
+        cost grows with covered pixels and the table would cover most of every image.
+        """
+        flags = p.ER_NO_SEGMENTATION_MASK if background is None else 0
+        _, _, rgba, _, seg = p.getCameraImage(
             width,
             height,
             view,
             proj,
             shadow=0,
             renderer=p.ER_TINY_RENDERER,
-            flags=p.ER_NO_SEGMENTATION_MASK,
+            flags=flags,
+            physicsClientId=self.cid,
         )
-        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        if background is not None:
+            rgb[np.asarray(seg).reshape(height, width) < 0] = background
+        return rgb

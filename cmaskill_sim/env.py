@@ -53,7 +53,7 @@ class EnvConfig:
     max_steps: int = names.MAX_EPISODE_STEPS
     timestep: float = 1.0 / 240.0
     substeps: int = 24
-    ik_every: int = 4
+    ik_every: int = 8
     camera_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -21,8 +21,26 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     return np.where(n > _EPS, q / np.maximum(n, _EPS), ident)
 
 
+def _quat_to_matrix_1(q) -> np.ndarray:
+    # Scalar fast path (called many times per env step): plain floats, no array broadcasting.
+    x, y, z, w = (float(v) for v in q)
+    n = x * x + y * y + z * z + w * w
+    if n < _EPS:
+        return np.eye(3)
+    s = 2.0 / n
+    return np.array(
+        [
+            [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+            [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+            [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
+        ]
+    )
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """(..., 4) xyzw quaternion -> (..., 3, 3) rotation matrix."""
+    if len(np.shape(q)) == 1:
+        return _quat_to_matrix_1(q)
     x, y, z, w = np.moveaxis(quat_normalize(q), -1, 0)
     m = np.stack(
         [
@@ -63,6 +81,17 @@ def matrix_to_quat(m: np.ndarray) -> np.ndarray:
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of xyzw quaternions (rotation b first, then a)."""
+    if len(np.shape(a)) == 1 and len(np.shape(b)) == 1:
+        ax, ay, az, aw = (float(v) for v in a)
+        bx, by, bz, bw = (float(v) for v in b)
+        return np.array(
+            [
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+                aw * bw - ax * bx - ay * by - az * bz,
+            ]
+        )
     ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
     bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
     return np.stack(

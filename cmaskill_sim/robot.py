@@ -35,8 +35,8 @@ class ControlConfig:
 
     position_gain: float = 0.3  # PyBullet motor ERP-like gain per substep
     damping: float = 0.01  # damped least squares lambda
-    max_step_pos: float = 0.02  # m of Cartesian error fed to one IK update (keeps it linear)
-    max_step_rot: float = 0.25  # rad, same for rotation
+    max_step_pos: float = 0.04  # m of Cartesian error fed to one IK update (keeps it linear)
+    max_step_rot: float = 0.4  # rad, same for rotation
     null_gain: float = 0.01  # pull of the redundant joint toward the reset posture
     finger_gain: float = 0.2
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from cmaskill_sim.assets_gen import HOLE_OFFSET, LEG_BODY_LEN, SLEEVE_HEIGHT, STUD_LEN, TOP_HEIGHT
 from cmaskill_sim.bullet import BulletSim
-from cmaskill_sim.geometry import quat_conjugate, quat_multiply, quat_to_matrix, wrap_angle
+from cmaskill_sim.geometry import quat_to_matrix, wrap_angle
 
 LEAD = 0.0094  # m of descent per turn
 # Leg centre above the top's centre when assembled: stud fully in the sleeve, body on the sleeve rim.
@@ -58,8 +58,7 @@ def leg_in_top(
     """Leg pose in the top's frame: position (3,) and rotation matrix (3, 3)."""
     r_top = quat_to_matrix(top_quat)
     rel_pos = r_top.T @ (np.asarray(leg_pos) - np.asarray(top_pos))
-    rel_q = quat_multiply(quat_conjugate(top_quat), leg_quat)
-    return rel_pos, quat_to_matrix(rel_q)
+    return rel_pos, r_top.T @ quat_to_matrix(leg_quat)
 
 
 @dataclass

@@ -19,10 +19,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cmaskill_sim import names
-from cmaskill_sim.assets_gen import FINGER_LEN, PAD_HALF_X, PAD_LEN
+from cmaskill_sim.assets_gen import COLORS, FINGER_LEN, PAD_HALF_X, PAD_LEN
 from cmaskill_sim.bullet import BulletSim
 from cmaskill_sim.geometry import inverse_transform_point, quat_to_matrix, transform_point
 from cmaskill_sim.robot import LEFT_FINGER, RIGHT_FINGER, PandaRobot
+
+# The workspace table is painted into the background (it has no visual shape; see BulletSim.render).
+TABLE_RGB = np.array([int(round(255 * float(c))) for c in COLORS["table"].split()[:3]], dtype=np.uint8)
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,7 @@ class Camera:
 
     def render(self) -> np.ndarray:
         """(height, width, 3) uint8."""
-        return self.sim.render(self.width, self.height, self.view(), self.proj)
+        return self.sim.render(self.width, self.height, self.view(), self.proj, TABLE_RGB)
 
 
 _N_TAXELS = names.TAXEL_ROWS * names.TAXEL_COLS

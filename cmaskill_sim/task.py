@@ -130,6 +130,8 @@ def is_assembled(
 ) -> bool:
     """FurnitureBench's test: leg-top relative pose within 5 mm per axis of an assembled pose at any
     of the 4 holes, and every rotation column within cosine 0.94 of the assembled one (identity)."""
+    if np.linalg.norm(np.asarray(leg_pos) - np.asarray(top_pos)) > 0.15:  # cheap early out
+        return False
     rel_pos, rel_rot = leg_in_top(top_pos, top_quat, leg_pos, leg_quat)
     if np.any(np.diag(rel_rot) < SUCCESS_COS):  # column i of R dotted with column i of identity
         return False

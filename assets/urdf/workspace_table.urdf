@@ -10,20 +10,20 @@
       <mass value="0" />
       <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0" />
     </inertial>
-    <visual>
-      <origin xyz="0.35 0 -0.025" rpy="0 0 0" />
-      <geometry>
-        <box size="1.3 1.4 0.05" />
-      </geometry>
-      <material name="rgba_0p72_0p62_0p48_1">
-        <color rgba="0.72 0.62 0.48 1" />
-      </material>
-    </visual>
     <collision>
       <origin xyz="0.35 0 -0.025" rpy="0 0 0" />
       <geometry>
         <box size="1.3 1.4 0.05" />
       </geometry>
     </collision>
+    <visual>
+      <origin xyz="0.35 0 -0.5" rpy="0 0 0" />
+      <geometry>
+        <box size="0.001 0.001 0.001" />
+      </geometry>
+      <material name="rgba_0p72_0p62_0p48_1">
+        <color rgba="0.72 0.62 0.48 1" />
+      </material>
+    </visual>
   </link>
 </robot>
