@@ -209,7 +209,8 @@ class PolicyNetwork(nn.Module):
 
 
 def ema_decay(step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:
-    """Diffusion Policy's EMA warm-up: decay = 1 - (1 + step)^-power, clipped to [0, max_decay]."""
+    """Diffusion Policy's EMA warm-up: 1 - (1 + step)^-power for the 0-based optimiser step, clipped
+    to [0, max_decay]; 0 at the first step, so the EMA starts as a copy of the trained weights."""
     if step <= 0:
         return 0.0
     return float(min(max_decay, max(0.0, 1.0 - (1.0 + step) ** -power)))

@@ -666,7 +666,7 @@ def train(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        policy.update_ema(step + 1, cfg.ema_power, cfg.ema_max_decay)
+        policy.update_ema(step, cfg.ema_power, cfg.ema_max_decay)  # 0-based, as Diffusion Policy
         last_loss = float(loss.detach())
         if not math.isfinite(last_loss):
             raise RuntimeError(f"training diverged: loss {last_loss} at step {step + 1}")
