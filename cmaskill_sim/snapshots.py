@@ -11,6 +11,7 @@ import argparse
 from pathlib import Path
 
 import imageio.v3 as iio
+
 from cmaskill_sim import names
 from cmaskill_sim.env import OneLegEnv
 
