@@ -175,23 +175,32 @@ def needed_modalities(manifest: Mapping[str, Any], root: str | Path) -> list[str
 
 
 def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
-    """Env kwargs for a skills run: the data's env settings, with only the cameras some skill uses."""
+    """Env kwargs for a skills run: each skill checkpoint's (as for a flat rollout), merged: the
+    union of the cameras the skills and the selector read, one image size, tactile when any reads it."""
+    from types import SimpleNamespace
+
+    from cmaskill.checkpoint_policy import checkpoint_env_kwargs
     from cmaskill_sim import names
 
     root = Path(spec.path)
     manifest = read_manifest(root)
-    env_args = manifest.get("env_args") or {}
-    kwargs = dict(env_args.get("env_kwargs", {})) if isinstance(env_args, Mapping) else {}
-    try:
-        import dataclasses
-
-        from cmaskill_sim.env import EnvConfig
-
-        known = {f.name for f in dataclasses.fields(EnvConfig)}
-        kwargs = {k: v for k, v in kwargs.items() if k in known}
-    except (ImportError, TypeError):
-        kwargs = {k: v for k, v in kwargs.items() if k in ("image_size", "tactile", "max_steps")}
-    kwargs.pop("randomness", None)  # the rollout's --randomness decides
+    merged: dict[str, Any] = {}
+    cameras: set[str] = set()
+    for skill in manifest["skills"]:
+        kw = checkpoint_env_kwargs(SimpleNamespace(path=str(root / skill["dir"])))
+        cameras |= set(kw.pop("cameras", ()))
+        size = kw.get("image_size")
+        if cameras and "image_size" in merged and size is not None and size != merged["image_size"]:
+            raise UserError(
+                f"skills in {root} read images of different sizes ({merged['image_size']}, {size})"
+            )
+        tactile = merged.get("tactile", False) or kw.get("tactile", False)
+        merged.update(kw)
+        merged["tactile"] = bool(tactile)
     mods = needed_modalities(manifest, root)
-    kwargs["cameras"] = tuple(m for m in names.CAMERAS if m in mods)
-    return kwargs
+    cameras |= {m for m in mods if m in names.CAMERAS}
+    if names.TACTILE in mods:
+        merged["tactile"] = True
+    merged["cameras"] = tuple(m for m in names.CAMERAS if m in cameras)
+    merged.pop("randomness", None)  # the rollout's --randomness decides
+    return merged
