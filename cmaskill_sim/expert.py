@@ -45,6 +45,7 @@ from cmaskill_sim.geometry import (
     wrap_angle,
 )
 from cmaskill_sim.paths import urdf_path
+from cmaskill_sim.robot import EE_HIGH, EE_LOW
 from cmaskill_sim.screw import ASSEMBLED_Z, H_MAX, HOLES, LEAD, STUD_TIP_Z
 from cmaskill_sim.task import CORNER_XY
 
@@ -147,7 +148,7 @@ class ScriptedExpert:
         self.obs = obs
         self._com_poses = self._detect_com()
         self.primitive = names.PRIMITIVES[0]
-        self.stats = {"screw_cycles": 0, "base_attempts": 0, "insert_attempts": 0}
+        self.stats = {"screw_cycles": 0, "base_attempts": 0, "leg_attempts": 0, "insert_attempts": 0}
         self.cfg = self._vary(self.base_config)
         self.hold_yaw = self.rng.uniform(-math.radians(8), math.radians(8))
         pos, rot = self._ee()
@@ -220,6 +221,8 @@ class ScriptedExpert:
         )
 
     def _action(self) -> Action:
+        # stay inside the env's end-effector box so closed-loop increments never wind up outside it
+        self.cmd_pos = np.clip(self.cmd_pos, EE_LOW, EE_HIGH)
         pos = self.cmd_pos
         if self.noise > 0.0:
             pos = pos + self.rng.normal(0.0, self.noise, size=3)
@@ -348,7 +351,33 @@ class ScriptedExpert:
                 return
 
     def _leg(self) -> Script:
-        """reach_leg + grip_move_leg: grasp the lying leg tilted, lift, turn it vertical over the sleeve."""
+        """reach_leg + grip_move_leg: grasp the lying leg tilted, lift, turn it vertical over the sleeve.
+        A leg that drops out of the hand and lies flat again is grasped anew (at most 3 attempts)."""
+        for attempt in range(3):
+            self.stats["leg_attempts"] = attempt + 1
+            yield from self._reach_leg()
+            self.primitive = "grip_move_leg"
+            yield from self._grip(GRIPPER_CLOSED, min_steps=3)
+            yield from self._goto(
+                self.cmd_pos + [0, 0, self.cfg.lift], speed=self.cfg.slow_speed * 1.5, settle=0
+            )
+            if self._leg_held():
+                yield from self._carry_leg()
+                if self._leg_held():
+                    return
+            yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
+            yield from self._goto(self.cmd_pos + [0, 0, 0.05], settle=0)
+            lp, lr = self._part(LEG_INDEX)
+            if abs(lr[2, 2]) > 0.3 or lp[2] > 0.03:
+                return  # not lying flat on the table: no regrasp strategy, let the episode fail
+
+    def _leg_held(self) -> bool:
+        """The leg is between the jaws: its centre near the end-effector and off the table."""
+        ep, _ = self._ee()
+        lp, _ = self._part(LEG_INDEX)
+        return float(np.linalg.norm(lp - ep)) < 0.035 and lp[2] > 0.04
+
+    def _reach_leg(self) -> Script:
         cfg = self.cfg
         self.primitive = "reach_leg"
         lp, lr = self._part(LEG_INDEX)
@@ -364,19 +393,20 @@ class ScriptedExpert:
         yield from self._goto(grasp - cfg.hover * approach + [0, 0, 0.02], rot)
         yield from self._goto(grasp, rot, speed=cfg.slow_speed, settle=8, tol=0.003)
 
-        self.primitive = "grip_move_leg"
-        yield from self._grip(GRIPPER_CLOSED, min_steps=3)
-        yield from self._goto(self.cmd_pos + [0, 0, cfg.lift], speed=cfg.slow_speed * 1.5, settle=0)
-        # turn the leg vertical: rotate the hand by the rotation that takes the measured leg axis to +z
+    def _carry_leg(self) -> Script:
+        """Turn the lifted leg vertical, stud down, and carry it over the sleeve."""
+        # 1) turn about the vertical until the leg's axis points forward (+x): whatever the leg's
+        #    initial yaw, the hand then ends pointing forward and down, far from the joint limits
+        #    (joint 6 reaches its limit if a leg lying at +-45 deg is turned up sideways or along
+        #    one combined rotation)
+        _, lr = self._part(LEG_INDEX)
+        u_yaw = math.atan2(lr[1, 2], lr[0, 2])
+        rot_flat = _rot_z(self.hold_yaw - u_yaw) @ self.cmd_rot
+        yield from self._goto(self.cmd_pos, rot_flat, settle=0)
+        # 2) tip it up about the finger axis: the rotation that takes the measured leg axis to +z
         ep, er = self._ee()
         lp, lr = self._part(LEG_INDEX)
-        q = _min_rotation(lr[:, 2], np.array([0.0, 0.0, 1.0]))
-        rot_hold = q @ self.cmd_rot
-        # then turn about the vertical so the hand points forward (+x) and down whatever the leg's
-        # initial yaw: that wrist pose is far from the joint limits (joint 6 hits its limit when
-        # a leg lying at +-45 deg is held pointing sideways)
-        app = rot_hold[:, 2]
-        rot_hold = _rot_z(self.hold_yaw - math.atan2(app[1], app[0])) @ rot_hold
+        rot_hold = _min_rotation(lr[:, 2], np.array([0.0, 0.0, 1.0])) @ self.cmd_rot
         d_local = er.T @ (lp - ep)
         hole, _ = self._hole_world()
         leg_goal = np.array([hole[0], hole[1], hole[2] + ASSEMBLED_Z + H_MAX + 0.03])
@@ -396,6 +426,8 @@ class ScriptedExpert:
         end_h = ASSEMBLED_Z + H_MAX - 0.004
         h = start_h
         for _ in range(40):
+            if not self._leg_held():
+                break  # the leg slipped out: nothing to insert (the episode will fail)
             hole, tr = self._hole_world()
             lp, lr = self._part(LEG_INDEX)
             tip = lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z])
