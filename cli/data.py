@@ -117,6 +117,11 @@ def replay(
         typer.echo(json.dumps(report, indent=2))
         return
     typer.echo(f"{report['demo']}: {report['steps']} steps -> {report.get('video')}")
+    if report.get("code_matches") is False:
+        typer.echo(
+            f"note: the simulator code ({report['code_version_now']}) differs from the one that recorded "
+            f"this file ({report['code_version_recorded']}); action replay is expected to drift"
+        )
     if "state_restore_max_abs" in report:
         typer.echo(f"state restore: max |get_state - recorded| = {report['state_restore_max_abs']:.3g}")
     for key, what in (

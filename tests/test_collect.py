@@ -194,3 +194,30 @@ def test_cli_collect_and_its_errors(tmp_path: Path, capsys: pytest.CaptureFixtur
         assert _digest(out) == before
     assert run([*base, "--n", "3", "--resume", "--no-progress", "--json"]) == 0
     assert '"successful_demos": 3' in capsys.readouterr().out
+
+
+def test_resume_refuses_demos_from_changed_code(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import dataclasses
+
+    from cmaskill.data import collect as collect_mod
+
+    out, before = _existing(tmp_path)
+    changed = dataclasses.replace(collect_mod.SOURCES["fake"], code_version=lambda: "fake-2")
+    monkeypatch.setitem(collect_mod.SOURCES, "fake", changed)
+    with pytest.raises(UserError, match="code_version: file 'fake-1', now 'fake-2'"):
+        collect(_cfg(out, n=3, resume=True), progress=False)
+    assert _digest(out) == before
+
+
+def test_sim_code_version_is_recorded(tmp_path: Path) -> None:
+    import json
+
+    from cmaskill.data.collect import sim_code_version
+
+    version = sim_code_version()
+    assert len(version) == 16 and version == sim_code_version()
+    out, _ = _existing(tmp_path)
+    with h5py.File(out, "r") as f:
+        env_args = json.loads(f[schema.DATA].attrs[schema.ENV_ARGS])
+    assert env_args["collection"]["code_version"] == "fake-1"
+    assert set(env_args["versions"]) >= {"cmaskill", "pybullet_api", "numpy", "h5py"}

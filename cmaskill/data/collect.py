@@ -122,6 +122,44 @@ def _expert_env_settings(env_kwargs: dict[str, Any]) -> dict[str, Any]:
     return EnvConfig(**env_kwargs).to_dict()
 
 
+def sim_code_version() -> str:
+    """A short hash of the simulator's code and assets (cmaskill_sim/*.py, assets/urdf/**).
+
+    Recorded in every file: demos replay exactly only under the code that made them, and --resume
+    refuses to mix demos from two versions.
+    """
+    import hashlib
+
+    import cmaskill_sim
+    from cmaskill_sim.paths import asset_dir
+
+    digest = hashlib.sha256()
+    roots = [(Path(cmaskill_sim.__file__).parent, "*.py"), (asset_dir() / "urdf", "**/*")]
+    for root, pattern in roots:
+        for path in sorted(p for p in root.glob(pattern) if p.is_file()):
+            digest.update(path.relative_to(root).as_posix().encode())
+            digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _fake_code_version() -> str:
+    return "fake-1"
+
+
+def software_versions() -> dict[str, str]:
+    """Versions recorded in env_args (informational)."""
+    import pybullet
+
+    import cmaskill
+
+    return {
+        "cmaskill": cmaskill.__version__,
+        "pybullet_api": str(pybullet.getAPIVersion()),
+        "numpy": np.__version__,
+        "h5py": h5py.__version__,
+    }
+
+
 def _check_expert(expert_kwargs: dict[str, Any]) -> None:
     """Build one expert in this process so bad settings fail here, before any worker starts."""
     from cmaskill_sim.expert import ScriptedExpert
@@ -140,17 +178,19 @@ def _no_check(expert_kwargs: dict[str, Any]) -> None:
 class EpisodeSource:
     """Where episodes come from: ``run(seed, env_kwargs, expert_kwargs, images)`` (module-level,
     picklable), ``env_settings(env_kwargs)`` (the full env config recorded in env_args, raising
-    UserError for bad settings) and ``check(expert_kwargs)`` (UserError for bad expert settings)."""
+    UserError for bad settings), ``code_version()`` (identifies the code that makes the episodes) and
+    ``check(expert_kwargs)`` (UserError for bad expert settings)."""
 
     run: Callable[..., Episode]
     env_settings: Callable[[dict[str, Any]], dict[str, Any]]
+    code_version: Callable[[], str]
     check: Callable[[dict[str, Any]], None] = _no_check
 
 
 # "fake" makes random arrays with the real shapes: tests, benchmarks and smoke runs without the sim.
 SOURCES: dict[str, EpisodeSource] = {
-    "expert": EpisodeSource(run_expert_episode, _expert_env_settings, _check_expert),
-    "fake": EpisodeSource(fake_episode, dict),
+    "expert": EpisodeSource(run_expert_episode, _expert_env_settings, sim_code_version, _check_expert),
+    "fake": EpisodeSource(fake_episode, dict, _fake_code_version),
 }
 
 
@@ -279,7 +319,7 @@ def _check_out_path(cfg: CollectConfig) -> Path:
     return out
 
 
-def _open_resume(out: Path, cfg: CollectConfig) -> DemoWriter:
+def _open_resume(out: Path, wanted: dict[str, Any]) -> DemoWriter:
     if not h5py.is_hdf5(out):
         raise UserError(f"{out} is not an HDF5 file; cannot --resume it (use --overwrite to replace it)")
     from cmaskill.data.dataset import open_demo_file
@@ -292,7 +332,6 @@ def _open_resume(out: Path, cfg: CollectConfig) -> DemoWriter:
                 f"--resume: {out} was not written by cmaskill collect (no {schema.COLLECT_SETTINGS})"
             )
         stored = json.loads(raw)
-    wanted = _json_norm(cfg.settings())
     if stored != wanted:
         raise UserError(
             f"--resume: {out} was collected with other settings ({_diff(stored, wanted)}); rerun with the "
@@ -357,16 +396,18 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     env_settings = _json_norm(source.env_settings(cfg.env_kwargs()))  # UserError on bad env settings
     source.check(cfg.expert_kwargs())
     out = _check_out_path(cfg)
+    settings = _json_norm({**cfg.settings(), "code_version": source.code_version()})
     if cfg.resume and out.exists():
-        writer = _open_resume(out, cfg)
+        writer = _open_resume(out, settings)
     else:
         env_args = {
             "env_name": names.ENV_ID,
             "type": schema.ROBOMIMIC_GYM_TYPE,
             "env_kwargs": env_settings,
-            "collection": cfg.settings(),
+            "collection": settings,
+            "versions": software_versions(),
         }
-        writer = DemoWriter.create(out, _json_norm(env_args), _json_norm(cfg.settings()))
+        writer = DemoWriter.create(out, _json_norm(env_args), settings)
 
     workers = cfg.resolved_workers()
     max_attempts = cfg.resolved_max_attempts()

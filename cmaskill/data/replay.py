@@ -126,6 +126,16 @@ def replay(cfg: ReplayConfig) -> dict[str, Any]:
         rec_success = bool(grp.attrs.get(schema.DEMO_SUCCESS, True))
     n = int(actions.shape[0])
     report: dict[str, Any] = {"demo": name, "steps": n, "seed": seed, "config": asdict(cfg)}
+    recorded_code = (
+        (env_args.get("collection") or {}).get("code_version") if isinstance(env_args, dict) else None
+    )
+    if cfg.frames == "render" or cfg.check_actions:
+        from cmaskill.data.collect import sim_code_version
+
+        # demos replay exactly only under the simulator code that recorded them
+        report["code_version_recorded"] = recorded_code
+        report["code_version_now"] = sim_code_version()
+        report["code_matches"] = recorded_code == report["code_version_now"]
 
     env = None
     if cfg.frames == "render" or cfg.check_actions:
