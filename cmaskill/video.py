@@ -148,3 +148,58 @@ class VideoWriter:
 def camera_images(obs: Mapping[str, np.ndarray]) -> list[np.ndarray]:
     """The camera images present in ``obs``, in names.CAMERAS order (front, then wrist)."""
     return [np.asarray(obs[key]) for key in names.CAMERAS if key in obs]
+
+
+# Moments of an expert episode worth a still: (file stem, test on the step's info; first match wins).
+_STILL_MOMENTS: tuple[tuple[str, str], ...] = (
+    ("1_reset", "start"),
+    ("2_leg_grasp", "leg_grasped"),
+    ("3_insertion", "leg_in_sleeve"),
+    ("4_success", "assembled"),
+)
+
+
+def save_expert_stills(
+    out_dir: str | Path, seed: int = 0, randomness: str = "low", image_size: int = 96, scale: int = 3
+) -> list[Path]:
+    """Run the scripted expert once and save front | wrist PNGs at reset, at the leg grasp, at the
+    insertion (stud engaged in the sleeve) and at success, upscaled ``scale`` times with the step and
+    primitive written below. Returns the written paths."""
+    import imageio.v2 as imageio
+
+    from cmaskill_sim.env import OneLegEnv
+    from cmaskill_sim.expert import ScriptedExpert
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    env = OneLegEnv(randomness=randomness, image_size=image_size, cameras=names.CAMERAS)
+    written: list[Path] = []
+    try:
+        obs, info = env.reset(seed=seed)
+        expert = ScriptedExpert(seed=seed)
+        expert.reset(obs)
+        pending = list(_STILL_MOMENTS)
+        step, primitive = 0, "reset"
+        while pending:
+            stem, stage = pending[0]
+            # the furthest stage can jump two stages in one step: a still is due once it is reached
+            if names.STAGES.index(info["stage"]) >= names.STAGES.index(stage):
+                text = f"seed {seed}  step {step}  {primitive}  [{info['stage']}]"
+                path = out / f"{stem}.png"
+                imageio.imwrite(path, compose_frame(camera_images(obs), text, scale=scale))
+                written.append(path)
+                pending.pop(0)
+                continue
+            if step >= env.config.max_steps:
+                break
+            action = expert.act(obs)
+            primitive = expert.primitive or ""
+            obs, _, terminated, truncated, info = env.step(action)
+            step += 1
+            if (terminated or truncated) and names.STAGES.index(info["stage"]) < names.STAGES.index(
+                pending[0][1]
+            ):
+                break
+    finally:
+        env.close()
+    return written
