@@ -362,8 +362,9 @@ class DiffusionPolicy(nn.Module):
         sched.set_timesteps(num_inference_steps or self.config.num_inference_steps)
         shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
         traj = torch.randn(shape, generator=generator, device=self.device)
+        films = net.unet.precompute_global(cond)  # the condition is fixed over the denoising loop
         for t in sched.timesteps:
-            eps = net.unet(traj, t.to(self.device), cond)
+            eps = net.unet(traj, t.to(self.device), None, global_films=films)
             traj = sched.step(eps, t, traj).prev_sample
         att = AttentionOutput(
             weights[-1].mean(dim=1), tokens, net.cma.token_modalities, net.cma.token_steps, weights

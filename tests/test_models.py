@@ -48,6 +48,9 @@ def test_unet_shapes_and_conditioning() -> None:
     # both the step and the global condition must change the output
     assert not torch.allclose(y, unet(x, torch.tensor([2, 50, 99]), cond))
     assert not torch.allclose(y, unet(x, torch.tensor([1, 50, 99]), cond + 1))
+    # the sampling path (global FiLM terms precomputed once) computes the same function
+    films = unet.precompute_global(cond)
+    assert torch.allclose(unet(x, torch.tensor([1, 50, 99]), None, global_films=films), y, atol=1e-5)
     with pytest.raises(ValueError, match="divisible"):
         unet(torch.randn(1, 10, 10), 0, torch.randn(1, 32))
 

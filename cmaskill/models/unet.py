@@ -9,10 +9,12 @@ The parameter count equals the reference class exactly at the configurations in 
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -63,9 +65,27 @@ class FiLMResidualBlock(nn.Module):
         self.cond_proj = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out if film_scale else c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def global_film(self, global_cond: torch.Tensor) -> torch.Tensor:
+        """The global-condition part of the FiLM projection (B, C or 2C), bias included.
+
+        Mish is element-wise, so Linear(Mish([s | g])) = W_s Mish(s) + (W_g Mish(g) + b): sampling
+        computes this once per plan and only the step part at each denoising step.
+        """
+        lin = self.cond_proj[1]
+        return F.linear(
+            F.mish(global_cond), lin.weight[:, lin.in_features - global_cond.shape[-1] :], lin.bias
+        )
+
+    def forward(
+        self, x: torch.Tensor, cond: torch.Tensor, global_film: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``global_film`` given: ``cond`` is only the step embedding (B, step_dim)."""
         h = self.units[0](x)
-        film = self.cond_proj(cond).unsqueeze(-1)  # (B, C or 2C, 1), broadcast over time
+        if global_film is None:
+            film = self.cond_proj(cond)
+        else:
+            film = F.linear(F.mish(cond), self.cond_proj[1].weight[:, : cond.shape[-1]]) + global_film
+        film = film.unsqueeze(-1)  # (B, C or 2C, 1), broadcast over time
         if self.film_scale:
             scale, bias = film[:, : self.c_out], film[:, self.c_out :]
             h = scale * h + bias
@@ -123,24 +143,42 @@ class ConditionalUnet1D(nn.Module):
         )
         self.time_divisor = 2 ** (len(down_dims) - 1)
 
+    def blocks(self) -> list[FiLMResidualBlock]:
+        """Every FiLM block in call order."""
+        return [m for m in self.modules() if isinstance(m, FiLMResidualBlock)]
+
+    def precompute_global(self, global_cond: torch.Tensor) -> list[torch.Tensor]:
+        """Per-block global FiLM terms for ``forward(..., global_films=...)`` (reused across steps)."""
+        return [block.global_film(global_cond) for block in self.blocks()]
+
     def forward(
-        self, sample: torch.Tensor, steps: torch.Tensor | int, global_cond: torch.Tensor
+        self,
+        sample: torch.Tensor,
+        steps: torch.Tensor | int,
+        global_cond: torch.Tensor | None,
+        global_films: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
+        """``global_films`` (from precompute_global) replaces ``global_cond``: same result, cheaper."""
         if sample.shape[1] % self.time_divisor:
             raise ValueError(f"horizon {sample.shape[1]} must be divisible by {self.time_divisor}")
         if not torch.is_tensor(steps):
             steps = torch.tensor([steps], device=sample.device)
         steps = steps.reshape(-1).to(sample.device).expand(sample.shape[0])
-        cond = torch.cat((self.step_encoder(steps), global_cond), dim=-1)
+        step_emb = self.step_encoder(steps)
+        if global_films is None:
+            cond = torch.cat((step_emb, global_cond), dim=-1)
+            films = itertools.repeat(None)
+        else:
+            cond, films = step_emb, iter(global_films)
         x = sample.transpose(1, 2)  # (B, C, T): convolve over time
         skips: list[torch.Tensor] = []
         for block_a, block_b, downsample in self.down:
-            x = block_b(block_a(x, cond), cond)
+            x = block_b(block_a(x, cond, next(films)), cond, next(films))
             skips.append(x)
             x = downsample(x)
         for block in self.mid:
-            x = block(x, cond)
+            x = block(x, cond, next(films))
         for block_a, block_b, upsample in self.up:
             x = torch.cat((x, skips.pop()), dim=1)
-            x = upsample(block_b(block_a(x, cond), cond))
+            x = upsample(block_b(block_a(x, cond, next(films)), cond, next(films)))
         return self.final(x).transpose(1, 2)
