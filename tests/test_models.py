@@ -20,9 +20,6 @@ from cmaskill.models.unet import ConditionalUnet1D
 from cmaskill.normalizer import MinMaxNormalizer
 from cmaskill_sim import names
 
-# one intra-op thread: the CI box has 2 shared cores and oversubscription slows tiny ops 10x
-torch.set_num_threads(1)
-
 
 def n_params(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())

@@ -13,9 +13,6 @@ from cmaskill.errors import UserError
 from cmaskill.policy import DiffusionPolicy, PolicyConfig, ema_decay
 from cmaskill_sim import names
 
-# one intra-op thread: the CI box has 2 shared cores and oversubscription slows tiny ops 10x
-torch.set_num_threads(1)
-
 SHAPES = {
     names.FRONT_RGB: [24, 24, 3],
     names.WRIST_RGB: [24, 24, 3],

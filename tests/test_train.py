@@ -18,9 +18,6 @@ from cmaskill.policy import DiffusionPolicy
 from cmaskill.train import TrainConfig, train
 from cmaskill_sim import names
 
-# one intra-op thread: the CI box has 2 shared cores and oversubscription slows tiny ops 10x
-torch.set_num_threads(1)
-
 TINY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
 
 
