@@ -221,3 +221,17 @@ def test_sim_code_version_is_recorded(tmp_path: Path) -> None:
         env_args = json.loads(f[schema.DATA].attrs[schema.ENV_ARGS])
     assert env_args["collection"]["code_version"] == "fake-1"
     assert set(env_args["versions"]) >= {"cmaskill", "pybullet_api", "numpy", "h5py"}
+
+
+def test_resume_repairs_totals_and_masks_left_behind_by_a_torn_commit(tmp_path: Path) -> None:
+    ref = tmp_path / "ref.h5"
+    collect(_cfg(ref, n=4), progress=False)
+    out = tmp_path / "torn.h5"
+    out.write_bytes(ref.read_bytes())
+    with h5py.File(out, "a") as f:  # as if killed after linking the last demo, before updating the rest
+        f[schema.DATA].attrs[schema.TOTAL] = 1
+        f[schema.DATA].attrs[schema.ATTEMPTS] = 2
+        del f[schema.MASK][schema.VALID]
+    s = collect(_cfg(out, n=4, resume=True), progress=False)
+    assert s["complete"] and s["new_attempts"] == 0
+    assert diff_files(ref, out) == []

@@ -117,10 +117,11 @@ def test_sigkill_at_random_moments_never_breaks_the_file(tmp_path: Path) -> None
         assert _check_intact(out) >= 1
 
 
-def test_ctrl_c_stops_cleanly_and_keeps_demos(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_stops_cleanly_and_keeps_demos(tmp_path: Path, sig: int) -> None:
     out = tmp_path / "int.h5"
-    code = _start_and_kill(out, delay=0.3, workers=2, sig=signal.SIGINT)
-    assert code != -signal.SIGINT  # handled, not killed by the signal
+    code = _start_and_kill(out, delay=0.3, workers=2 if sig == signal.SIGINT else 1, sig=sig)
+    assert code == 0  # handled: collect returned its summary, the process was not killed by the signal
     assert _check_intact(out) >= 1
     assert not tmp_path_for(out).exists()
 

@@ -11,6 +11,7 @@ import json
 import multiprocessing as mp
 import os
 import signal
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -369,6 +370,34 @@ def _worker_init() -> None:
         pass
 
 
+class _DeferSignals:
+    """Hold SIGINT/SIGTERM while a demo is committed and raise KeyboardInterrupt right after, so Ctrl-C
+    (or a scheduler's SIGTERM) never stops the writer between linking a demo and updating the masks."""
+
+    _SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __enter__(self) -> _DeferSignals:
+        self.caught: int | None = None
+        self._old: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in self._SIGNALS:
+                self._old[sig] = signal.signal(sig, self._hold)
+        return self
+
+    def _hold(self, signum: int, frame: Any) -> None:
+        self.caught = signum
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+        if self.caught is not None and exc[0] is None:
+            raise KeyboardInterrupt
+
+
+def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 class _InProcess:
     """A stand-in for a pool with one worker: runs the episode when its result is asked for."""
 
@@ -430,6 +459,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     )
     interrupted = finished = False
     cpu_s = 0.0  # worker CPU time of the attempts consumed (a load-independent cost measure)
+    main_thread = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, _sigterm_as_interrupt) if main_thread else None
     try:
         env_kwargs, expert_kwargs = cfg.env_kwargs(), cfg.expert_kwargs()
         images = "live" if cfg.live_images else ("after" if cfg.keep_failures else "after_success")
@@ -454,10 +485,11 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                     f"{writer.num_demos} finished demos are kept in {writer.path}"
                 ) from exc
             cpu_s += episode.cpu_s
-            if episode.success or cfg.keep_failures:
-                writer.append(episode, attempt)
-            else:
-                writer.record_failure(attempt)
+            with _DeferSignals():
+                if episode.success or cfg.keep_failures:
+                    writer.append(episode, attempt)
+                else:
+                    writer.record_failure(attempt)
             bar.set_postfix(attempts=writer.attempts, failed=writer.failures, refresh=not episode.success)
             if episode.success:
                 bar.update(1)
@@ -465,6 +497,8 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, old_term)
         bar.close()
         pool.terminate()
         pool.join()

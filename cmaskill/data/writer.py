@@ -125,7 +125,33 @@ class DemoWriter:
         if schema.DATA not in f:
             f.close()
             raise UserError(f"{p} has no '{schema.DATA}' group; it is not a demo file - use --overwrite")
-        return cls(f, p, None)
+        writer = cls(f, p, None)
+        writer._repair()
+        return writer
+
+    def _repair(self) -> None:
+        """Make totals, counters and masks agree with the linked demos (they can lag behind if a run
+        died inside a commit, after the link and before the flush); writes only if something differs."""
+        data = self._f[schema.DATA]
+        samples = sum(int(data[d].attrs[schema.NUM_SAMPLES]) for d in self._demos)
+        attempts = max(
+            [self._attempts] + [int(data[d].attrs.get(schema.DEMO_ATTEMPT, -1)) + 1 for d in self._demos]
+        )
+        failures = max(self._failures, self._success.count(False))
+        masks = self._f.get(schema.MASK)
+        stored = {k: [m.decode() for m in ds[()]] for k, ds in masks.items()} if masks is not None else None
+        if (samples, attempts, failures) == (
+            self._samples,
+            self._attempts,
+            self._failures,
+        ) and stored == self._masks():
+            return
+        self._samples, self._attempts, self._failures = samples, attempts, failures
+        data.attrs[schema.TOTAL] = samples
+        data.attrs[schema.ATTEMPTS] = attempts
+        data.attrs[schema.FAILURES] = failures
+        self._write_masks()
+        self._sync()
 
     # ---- state --------------------------------------------------------------------------------
     @property
@@ -221,12 +247,18 @@ class DemoWriter:
         data.attrs[schema.ATTEMPTS] = self._attempts
         data.attrs[schema.FAILURES] = self._failures
 
-    def _write_masks(self) -> None:
+    def _masks(self) -> dict[str, list[str]]:
         good = [d for d, ok in zip(self._demos, self._success, strict=True) if ok]
         masks = split_masks(good, self._split_seed)
         failed = [d for d, ok in zip(self._demos, self._success, strict=True) if not ok]
         if failed:
             masks[schema.FAILED] = failed
+        return masks
+
+    def _write_masks(self) -> None:
+        masks = self._masks()
+        if schema.MASK not in self._f:
+            self._f.create_group(schema.MASK)
         mask = self._f[schema.MASK]
         for key in list(mask.keys()):
             del mask[key]
