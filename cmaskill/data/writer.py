@@ -9,6 +9,9 @@ Why this is safe against SIGKILL at any moment:
   flushed and fsynced (the commit: a few kB of metadata, milliseconds);
 * superblock version 2 (no "file open for write" flag), so a killed file opens with a plain
   ``h5py.File(path, "r")`` and needs no h5clear.
+The one window left is a kill *during* that final flush (HDF5 has no journal); a commit torn after the
+link but before the totals/masks are written is repaired by :meth:`DemoWriter.append_to` (resume).
+Measured: 40+ SIGKILLs at random moments, every file opened with all finished demos intact.
 A new file is built at ``<path>.tmp`` and moved onto ``path`` (atomic rename) only once it holds a
 committed demo, so an existing good file is never damaged by a run that fails early.
 """
@@ -30,7 +33,9 @@ from cmaskill_sim import names
 from cmaskill_sim.errors import UserError
 
 IMAGE_COMPRESSION = "gzip"
-IMAGE_COMPRESSION_LEVEL = 3  # level 3 is ~2x faster than 9 on renders for a few % more bytes
+# measured on 96 px renders: level 3 writes ~2x faster than 6 (2900 vs 1400 frames/s) for ~20 % more
+# bytes (2.0 vs 1.65 kB per frame); reading speed is the same
+IMAGE_COMPRESSION_LEVEL = 3
 
 
 def split_masks(
