@@ -27,7 +27,9 @@ def collect(
     ),
     image_size: int = typer.Option(96, help="Camera image side in pixels."),
     cameras: str = typer.Option(",".join(names.CAMERAS), help="Comma-separated cameras to record."),
-    noise: float | None = typer.Option(None, help="Expert action noise (default: the expert's own)."),
+    noise: float | None = typer.Option(
+        None, help="Expert position noise in m (std, 0..0.01; default: the expert's own)."
+    ),
     keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
     live_images: bool = typer.Option(
         False, help="Render cameras during the run (default: re-render successes from states)."
@@ -101,7 +103,7 @@ def replay(
         "render", help="render: restore each state and render it; recorded: stored images."
     ),
     check_actions: bool = typer.Option(
-        True, help="Also replay the actions from the first state and report drift."
+        True, help="Also replay the actions open loop (from reset(seed) and from state 0) and report drift."
     ),
     fps: int = typer.Option(names.CONTROL_HZ, help="Video frame rate."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
