@@ -1,7 +1,13 @@
 """Skills and hierarchy: per-skill step budgets, attention-based modality selection, the skill
 selector, per-skill policy training (`train-skills`) and the hierarchical policy (`rollout --hierarchical`).
 
-Heavy modules (torch, training) are imported lazily by their users; importing this package is cheap.
+Modules: ``budget`` (split_budget), ``selection`` (SelectionRule, select_modalities), ``switching``
+(SwitchRule, SkillSwitcher), ``selector`` (SelectorConfig, SkillSelector, train_selector),
+``hierarchical`` (HierarchicalPolicy, the runner's "hierarchical" kind), ``labels`` (expert or segment
+labels checked against a demo file), ``train_skills`` (TrainSkillsConfig, train_skills, plan_skills),
+``compare`` (per-primitive validation loss against the whole-trajectory policy).
+
+Heavy modules (torch, training) are imported by their users; importing this package is cheap.
 """
 
 from cmaskill.skills.budget import split_budget
