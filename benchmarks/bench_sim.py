@@ -1,8 +1,10 @@
 """Simulator speed: env steps per second on one core, with both cameras (96x96) + tactile and with
 cameras off, and the split between physics/control and rendering.
 
-Run: ``python benchmarks/bench_sim.py [--steps 300] [--image-size 96]``. Not a test: timings on a shared
-machine are noisy, so it reports the median of a few repeats. Reference point measured on this kind of
+Run: ``python benchmarks/bench_sim.py [--steps 300] [--image-size 96] [--substeps N]``. The env replays
+the scripted expert's actions of a few seeds (the contact-heavy work of a real collection). Not a
+test. Rates are by CPU time of this process (robust to other load on a shared machine; wall-clock is
+printed beside them), median of three episodes. Reference point measured on this kind of
 machine (REFERENCE.md): panda-gym PandaPickAndPlace-v3 with one 96x96 TinyRenderer camera does 25.6
 env steps/s, 827 without rendering.
 """
@@ -16,25 +18,33 @@ import time
 import numpy as np
 
 from cmaskill_sim import names
-from cmaskill_sim.env import OneLegEnv
+from cmaskill_sim.env import EnvConfig, OneLegEnv
 
 PANDA_GYM_ONE_CAMERA = 25.6
 PANDA_GYM_NO_CAMERA = 827.0
 
 
 def _actions(env: OneLegEnv, n: int, seed: int) -> list[np.ndarray]:
-    """A slow wander around the reset pose with the gripper opening and closing (contacts happen
-    when it nears the top), so the physics is not idle."""
-    obs, _ = env.reset(seed=seed)
-    start = obs[names.PROPRIO][:3].astype(np.float64)
-    rot = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
-    t = np.arange(n) / 10.0
-    out = []
-    for k in range(n):
-        pos = start + np.array(
-            [0.08 * np.sin(0.5 * t[k]), 0.1 * np.sin(0.3 * t[k]), -0.06 * (1 - np.cos(0.4 * t[k]))]
-        )
-        out.append(np.concatenate([pos, rot[:2].ravel(), [0.065 * (k // 20 % 2)]]).astype(np.float32))
+    """The scripted expert's actions for episode ``seed`` (pushing, grasping, inserting, screwing: the
+    contact-heavy work a real collection does), recorded in a camera-free copy of ``env``; at most n."""
+    from cmaskill_sim.expert import ScriptedExpert
+
+    cfg = EnvConfig.from_dict({**env.config.to_dict(), "cameras": [], "tactile": True})
+    rec = OneLegEnv(config=cfg)
+    try:
+        obs, _ = rec.reset(seed=seed)
+        expert = ScriptedExpert(seed=seed)
+        expert.reset(obs)
+        out = []
+        for _ in range(n):
+            a = expert.act(obs)
+            out.append(a)
+            obs, _, terminated, truncated, _ = rec.step(a)
+            if terminated or truncated:
+                break
+    finally:
+        rec.close()
+    env.reset(seed=seed)
     return out
 
 
@@ -46,8 +56,8 @@ def steps_per_second(env: OneLegEnv, n: int, repeats: int = 3) -> tuple[float, f
         c0, w0 = time.process_time(), time.perf_counter()
         for a in acts:
             env.step(a)
-        cpu.append(n / (time.process_time() - c0))
-        wall.append(n / (time.perf_counter() - w0))
+        cpu.append(len(acts) / (time.process_time() - c0))
+        wall.append(len(acts) / (time.perf_counter() - w0))
     return statistics.median(cpu), statistics.median(wall)
 
 
@@ -72,12 +82,17 @@ def tactile_seconds(env: OneLegEnv, n: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--steps", type=int, default=300, help="at most this many steps of each expert episode")
     ap.add_argument("--image-size", type=int, default=96)
+    ap.add_argument("--substeps", type=int, default=None, help="physics substeps per action (default: env's)")
     args = ap.parse_args()
 
-    full = OneLegEnv(image_size=args.image_size, cameras=names.CAMERAS, tactile=True)
-    bare = OneLegEnv(cameras=(), tactile=False)
+    physics = {}
+    if args.substeps is not None:
+        physics = {"substeps": args.substeps, "timestep": 0.1 / args.substeps}
+        physics["ik_every"] = max(1, args.substeps // 3)
+    full = OneLegEnv(image_size=args.image_size, cameras=names.CAMERAS, tactile=True, **physics)
+    bare = OneLegEnv(cameras=(), tactile=False, **physics)
     full_rate, full_wall = steps_per_second(full, args.steps)
     bare_rate, bare_wall = steps_per_second(bare, args.steps)
     t_render = render_seconds(full, 200)

@@ -127,6 +127,13 @@ class BulletSim:
         pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self.cid)
         return np.array(pos), np.array(quat)
 
+    def base_pose_tuple(self, body: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """Like ``base_pose`` but plain tuples (for per-substep code)."""
+        return p.getBasePositionAndOrientation(body, physicsClientId=self.cid)
+
+    def base_velocity_tuple(self, body: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return p.getBaseVelocity(body, physicsClientId=self.cid)
+
     def base_velocity(self, body: int) -> tuple[np.ndarray, np.ndarray]:
         lin, ang = p.getBaseVelocity(body, physicsClientId=self.cid)
         return np.array(lin), np.array(ang)
@@ -289,6 +296,10 @@ class BulletSim:
         p.changeConstraint(
             cid, jointChildPivot=list(map(float, child_pivot)), maxForce=max_force, physicsClientId=self.cid
         )
+
+    def set_collision(self, body_a: int, body_b: int, enabled: bool) -> None:
+        """Enable or disable collisions between two bodies' base links."""
+        p.setCollisionFilterPair(body_a, body_b, -1, -1, int(enabled), physicsClientId=self.cid)
 
     def remove_constraint(self, cid: int) -> None:
         self.client.removeConstraint(cid)

@@ -75,9 +75,10 @@ def _inertial_offset(urdf: str) -> np.ndarray:
     return np.array([float(v) for v in xyz.split()])
 
 
-# PyBullet reports a base's pose at its centre of mass, not at the URDF link frame; the parts'
-# COMs sit below their frames (table top 4 mm, leg 6 mm toward the stud). The expert converts back
-# to link frames (geometry is defined there) when ``reset`` detects COM poses (see _detect_com).
+# PyBullet's getBasePositionAndOrientation gives a base's centre-of-mass pose, not its URDF link
+# frame, and the parts' COMs sit below their frames (table top 4 mm, leg 6 mm toward the stud). The
+# env reports link frames, but the expert does not rely on it: ``reset`` detects COM poses (see
+# _detect_com) and then converts back to link frames, where the part geometry is defined.
 _COM_OFFSETS = {
     TOP_INDEX: _inertial_offset("table_top.urdf"),
     LEG_INDEX: _inertial_offset("leg_0.urdf"),

@@ -61,6 +61,18 @@ def leg_in_top(
     return rel_pos, r_top.T @ quat_to_matrix(leg_quat)
 
 
+def _relative_yaw(top_quat: tuple[float, ...], leg_quat: tuple[float, ...]) -> float:
+    """Yaw (rad) of the leg about the top's z axis, from R_rel = R_top^T R_leg (pure floats: per substep)."""
+    tx, ty, tz, tw = top_quat
+    lx, ly, lz, lw = leg_quat
+    # q_rel = conj(q_top) * q_leg
+    x = tw * lx - tx * lw - ty * lz + tz * ly
+    y = tw * ly + tx * lz - ty * lw - tz * lx
+    z = tw * lz - tx * ly + ty * lx - tz * lw
+    w = tw * lw + tx * lx + ty * ly + tz * lz
+    return math.atan2(2 * (x * y + z * w), 1 - 2 * (y * y + z * z))
+
+
 @dataclass
 class _Coupling:
     leg: int  # index into the leg body list
@@ -155,22 +167,30 @@ class ScrewCoupling:
                     MAX_FORCE,
                 ),
             ]
+        # The coupling alone places an engaged leg in its sleeve (the stud cannot touch the bore, the
+        # body rests on the rim only when seated): dropping leg-top contacts saves most of the
+        # physics cost of the screw phase.
+        self.sim.set_collision(self.top, self.legs[c.leg], False)
         self.couplings[hole] = c
 
     def _detach_all(self) -> None:
         for c in self.couplings.values():
             for cid in c.cids:
                 self.sim.remove_constraint(cid)
+            self.sim.set_collision(self.top, self.legs[c.leg], True)
         self.couplings = {}
 
     # ---- per substep ------------------------------------------------------------------------------
     def substep(self) -> None:
         """Advance each engaged coupling by the leg's measured turn (call after each stepSimulation)."""
+        if not self.couplings:
+            return
+        _, tq = self.sim.base_pose_tuple(self.top)
         for hole, c in self.couplings.items():
             if c.seated:
                 continue
-            _, rel_rot = self.rel_pose(c.leg)
-            yaw = math.atan2(rel_rot[1, 0], rel_rot[0, 0])
+            _, lq = self.sim.base_pose_tuple(self.legs[c.leg])
+            yaw = _relative_yaw(tq, lq)
             # Screwing in = negative yaw (right-handed thread, axis up), so phi follows yaw.
             c.phi = min(c.phi + wrap_angle(yaw - c.yaw_prev), 2 * math.pi * H_MAX / LEAD)
             c.yaw_prev = yaw
@@ -182,16 +202,17 @@ class ScrewCoupling:
                 self._attach(hole, c)
                 continue
             h = LEAD * c.phi / (2 * math.pi)
-            self._brake_spin(c.leg)
+            self._brake_spin(c.leg, tq)
             self.sim.move_child_pivot(c.cids[0], (0.0, 0.0, -h), MAX_FORCE)
             self.sim.move_child_pivot(c.cids[1], (0.0, 0.0, -PIVOT_DEPTH - h), MAX_FORCE)
 
-    def _brake_spin(self, leg_index: int) -> None:
+    def _brake_spin(self, leg_index: int, top_quat: tuple[float, ...]) -> None:
         leg = self.legs[leg_index]
-        lin, ang = self.sim.base_velocity(leg)
-        axis = quat_to_matrix(self.sim.base_pose(self.top)[1])[:, 2]
-        spin = float(ang @ axis)
-        self.sim.set_base_velocity(leg, lin, ang - (1.0 - SPIN_KEEP) * spin * axis)
+        lin, ang = self.sim.base_velocity_tuple(leg)
+        x, y, z, w = top_quat
+        axis = (2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y))  # top's z axis
+        spin = (1.0 - SPIN_KEEP) * (ang[0] * axis[0] + ang[1] * axis[1] + ang[2] * axis[2])
+        self.sim.set_base_velocity(leg, lin, [ang[i] - spin * axis[i] for i in range(3)])
 
     # ---- state ------------------------------------------------------------------------------------
     def reset(self) -> None:
