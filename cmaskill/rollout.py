@@ -632,6 +632,11 @@ def format_summary(result: Mapping[str, Any]) -> str:
         "furthest stage " + "  ".join(f"{k}:{v}" for k, v in result["stage_reached"].items()),
         f"policy         {result['policy_ms_per_step']:.2f} ms/step",
     ]
+    if any(r.get("primitives_visited") for r in result.get("per_episode", [])):
+        lines.append(
+            f"in order       {result['primitives_in_order_success']}/{result['successes']} successes "
+            "visit the six primitives in order"
+        )
     if result.get("errors"):
         lines.append(f"errors         {result['errors']} episodes crashed the simulator (see per_episode)")
     if result.get("episodes_per_min") is not None:

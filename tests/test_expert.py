@@ -99,3 +99,26 @@ def test_runner_with_real_env_same_for_1_and_2_workers() -> None:
     recs2 = [{k: v for k, v in r.items() if k not in strip} for r in two["per_episode"]]
     assert recs1 == recs2
     assert all(r["steps"] == 12 and r["primitives_visited"][0] == names.PRIMITIVES[0] for r in recs1)
+
+
+@pytest.mark.slow
+def test_expert_stills_and_video(tmp_path) -> None:
+    import imageio.v2 as imageio
+
+    from cmaskill.video import save_expert_stills
+
+    paths = save_expert_stills(tmp_path / "frames", seed=0)
+    assert [p.stem for p in paths] == ["1_reset", "2_leg_grasp", "3_insertion", "4_success"]
+    images = [imageio.imread(p) for p in paths]
+    assert all(img.shape == images[0].shape for img in images)
+    assert not np.array_equal(images[0], images[-1])  # the scene changed between reset and success
+    res = evaluate(
+        PolicySpec(kind="expert"),
+        episodes=1,
+        seed=0,
+        env_overrides={"max_steps": 30},
+        video_dir=tmp_path / "video",
+        progress=False,
+    )
+    frames = imageio.mimread(tmp_path / "video" / "episode_000_seed0.mp4")
+    assert len(frames) == res["per_episode"][0]["steps"] + 1 == 31
