@@ -41,6 +41,7 @@ METRIC_FIELDS: tuple[str, ...] = ("step", "train_loss", "lr", "val_loss", "actio
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "policy": {"down_dims": (256, 512, 1024), "image_encoder": "r3m"},
+        "lr": 1e-4,
         "steps": 1_200_000,
         "batch_size": 32,
         "eval_every": 10_000,
@@ -48,6 +49,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "cpu": {
         "policy": {"down_dims": (64, 128, 256), "conv_width": 16, "crop_ratio": 0.9},
+        # 5e-4: on 2 demos, 240 steps reached validation loss 0.39 against 0.74 at 1e-4 (short budget)
+        "lr": 5e-4,
         "steps": 6_000,
         "batch_size": 32,
         "eval_every": 500,
@@ -65,7 +68,7 @@ class TrainConfig:
     preset: str = "cpu"  # "cpu" | "paper"
     steps: int | None = None  # optimiser steps; None = the preset's
     batch_size: int | None = None  # per process; None = the preset's
-    lr: float = 1e-4
+    lr: float | None = None  # AdamW peak lr; None = the preset's (paper 1e-4 as Diffusion Policy, cpu 5e-4)
     betas: tuple[float, float] = (0.95, 0.999)
     weight_decay: float = 1e-6
     warmup_steps: int = 500  # scaled down to steps // 10 for short runs
@@ -117,7 +120,7 @@ class TrainConfig:
             raise UserError(
                 "TrainConfig.image_encoder='r3m' needs r3m_weights (path of the official R3M model.pt)"
             )
-        if not (self.lr > 0 and math.isfinite(self.lr)):
+        if self.lr is not None and not (self.lr > 0 and math.isfinite(self.lr)):
             raise UserError(f"TrainConfig.lr={self.lr} must be a positive number")
         for name in ("log_every", "val_items", "mse_items"):
             if getattr(self, name) < 1:
@@ -467,7 +470,8 @@ def train(
     ckpt_every = int(cfg.resolved("checkpoint_every"))
     out = Path(cfg.out)
     ckpt = _find_checkpoint(out) if cfg.resume else None
-    if not cfg.resume and out.exists() and any(out.iterdir()):
+    # only rank 0 checks: the other ranks may look after rank 0 has started writing
+    if is_main and not cfg.resume and out.exists() and any(out.iterdir()):
         raise UserError(
             f"--out {out} already holds a run; pass --resume to continue it or choose another --out"
         )
@@ -575,7 +579,8 @@ def train(
         policy.load_r3m_weights(r3m_state)
     policy.to(device)
     trainable = [p for p in policy.net.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(trainable, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    base_lr = float(cfg.resolved("lr"))
+    opt = torch.optim.AdamW(trainable, lr=base_lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     start_step = 0
     if ckpt is not None:
         saved = read_policy_config(ckpt / "policy")
@@ -613,6 +618,16 @@ def train(
             "train": cfg.to_dict(),
             "policy": policy_cfg.to_dict(),
             "preset": cfg.preset,
+            # what the preset filled in (None fields of "train")
+            "resolved": {
+                "steps": steps,
+                "batch_size": batch_size,
+                "lr": base_lr,
+                "eval_every": eval_every,
+                "checkpoint_every": ckpt_every,
+                "warmup_steps": min(cfg.warmup_steps, max(1, steps // 10)),
+                "image_encoder": policy_cfg.image_encoder,
+            },
             "world_size": world_size,
             "shape_meta": policy.shape_meta,
             "env_args": meta["env_args"],
@@ -643,7 +658,7 @@ def train(
     batches = _infinite(loader, sampler, start_step // max(1, len(loader)))
 
     # -- 6. the loop ---------------------------------------------------------------------------------
-    warmup = min(cfg.warmup_steps, max(1, steps // 10))
+    warmup = min(cfg.warmup_steps, max(1, steps // 10))  # 500 as Diffusion Policy, less for short runs
     bar = None
     if is_main and progress:
         from tqdm import tqdm
@@ -658,7 +673,7 @@ def train(
     action_mse: float | None = None
     t_loop, steps_done = time.time(), 0
     for step in range(start_step, steps):
-        lr = _lr_at(step, cfg.lr, warmup, steps)
+        lr = _lr_at(step, base_lr, warmup, steps)
         for group in opt.param_groups:
             group["lr"] = lr
         batch = next(batches)

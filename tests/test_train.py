@@ -72,6 +72,7 @@ def test_cli_train_end_to_end(demo_file: Path, tmp_path: Path, capsys: pytest.Ca
         assert (out / name).is_file(), name
     run_cfg = json.loads((out / "config.json").read_text())
     assert run_cfg["preset"] == "cpu" and run_cfg["policy"]["down_dims"] == [64, 128, 256]
+    assert run_cfg["resolved"]["lr"] == 5e-4 and run_cfg["resolved"]["steps"] == 3
     rows = metrics(out)
     assert rows[-1]["step"] == "3" and rows[-1]["val_loss"] and rows[-1]["action_mse"]
     policy = DiffusionPolicy.load(out)
