@@ -80,6 +80,28 @@ def tactile_seconds(env: OneLegEnv, n: int) -> float:
     return (time.process_time() - t0) / n
 
 
+def calibration_steps_per_second(n: int = 2000) -> float:
+    """REFERENCE's physics anchor (pybullet_data Panda + plane, 240 Hz, no control): ~27,000 steps/s
+    on this kind of machine; printed so numbers from a loaded or different machine can be scaled."""
+    import pybullet as p
+    import pybullet_data
+    from pybullet_utils import bullet_client
+
+    c = bullet_client.BulletClient(connection_mode=p.DIRECT)
+    try:
+        c.setAdditionalSearchPath(pybullet_data.getDataPath())
+        c.setTimeStep(1.0 / 240.0)
+        c.setGravity(0, 0, -9.81)
+        c.loadURDF("plane.urdf")
+        c.loadURDF("franka_panda/panda.urdf", useFixedBase=True)
+        t0 = time.process_time()
+        for _ in range(n):
+            c.stepSimulation()
+        return n / (time.process_time() - t0)
+    finally:
+        c.disconnect()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300, help="at most this many steps of each expert episode")
@@ -116,6 +138,9 @@ def main() -> None:
         ("panda-gym PickAndPlace, no camera (REFERENCE)", PANDA_GYM_NO_CAMERA),
     ):
         print(f"{label:52s} {rate:9.1f} {'':9s} {1e3 / rate:9.2f}")
+    print(
+        f"{'calibration: Panda + plane stepSimulation/s':52s} {calibration_steps_per_second():9.0f}   (REFERENCE ~27,000)"
+    )
     print("split of one full step (ms of CPU):")
     print(f"  physics + control ({substeps} substeps, IK, coupling)  {1e3 * t_physics:7.2f}")
     print(f"  rendering (2 cameras)                           {1e3 * t_render:7.2f}")

@@ -80,13 +80,11 @@ class BulletSim:
         fixed: bool = False,
         self_collision: bool = False,
         inertia_from_file: bool = True,
-        maximal: bool = False,
     ) -> int:
         """Load ``assets/urdf/<urdf>`` as body ``name``; returns the body id.
 
         ``inertia_from_file=False`` lets PyBullet compute inertia from the collision shapes (the Panda
-        URDF's placeholder 0.1 kg m^2 per link makes the 12 N m wrist overshoot). ``maximal`` loads a
-        single free body as a plain rigid body (cheaper than a multibody, and it can sleep).
+        URDF's placeholder 0.1 kg m^2 per link makes the 12 N m wrist overshoot).
         """
         flags = p.URDF_ENABLE_CACHED_GRAPHICS_SHAPES
         if inertia_from_file:
@@ -99,7 +97,6 @@ class BulletSim:
             list(map(float, quat)),
             useFixedBase=fixed,
             flags=flags,
-            useMaximalCoordinates=maximal,
         )
         self.bodies[name] = body
         return body
@@ -197,10 +194,6 @@ class BulletSim:
                 velocityGain=velocity_gain,
                 maxVelocity=float(max_velocity),
             )
-
-    def disable_velocity_motors(self, body: int, joints: list[int]) -> None:
-        for j in joints:
-            self.client.setJointMotorControl2(body, j, p.VELOCITY_CONTROL, force=0.0)
 
     def link_state(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """World pose (link frame) and world linear/angular velocity of ``link``."""

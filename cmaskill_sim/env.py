@@ -135,7 +135,8 @@ class OneLegEnv(gym.Env):
         for name in names.PART_NAMES:
             urdf = "table_top.urdf" if name == "table_top" else f"{name}.urdf"
             # Multibodies (not maximal coordinates): the screw coupling moves constraint pivots,
-            # which PyBullet supports on multibody constraints only.
+            # which PyBullet supports on multibody constraints only (plain rigid bodies would solve
+            # contacts ~20% faster but their constraints cannot be re-pivoted or snapshotted).
             self.parts.append(self.sim.load(name, urdf, (0, 0, -1.0 - len(self.parts))))
         self.top, self.legs = self.parts[0], self.parts[1:]
         self.screw = ScrewCoupling(self.sim, self.top, self.legs)
@@ -145,7 +146,7 @@ class OneLegEnv(gym.Env):
         }
         self.tactile = Tactile(self.sim, self.robot)
         # Snapshot of the freshly built world: every reset starts from it, so an episode never
-        # inherits contact caches or sleep timers from the one before (bit-identical resets).
+        # inherits contact caches from the one before (bit-identical resets).
         self._fresh = self.sim.save_state()
         self._steps = 0
         self._stage = 0
