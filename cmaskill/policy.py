@@ -277,16 +277,24 @@ class DiffusionPolicy(nn.Module):
                     enc.features.convnet.load_state_dict(trunk_state)
 
     def update_ema(self, step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:
-        """ema = d * ema + (1 - d) * param for trainable params; copy everything else. Returns d."""
+        """ema = d * ema + (1 - d) * param for trainable params; buffers copied. Returns d.
+
+        Frozen parameters (the R3M trunk) are skipped: they are equal in both nets and never change,
+        and copying 2 x 11 M of them every step cost more than the rest of a cached-feature step.
+        """
         decay = ema_decay(step, power, max_decay)
         with torch.no_grad():
-            for p_ema, p in zip(self.ema_net.parameters(), self.net.parameters(), strict=True):
-                if p.requires_grad:
-                    p_ema.lerp_(p.detach(), 1.0 - decay)
-                else:
-                    p_ema.copy_(p)
+            pairs = [
+                (e, p)
+                for e, p in zip(self.ema_net.parameters(), self.net.parameters(), strict=True)
+                if p.requires_grad
+            ]
+            if pairs:
+                ema_params, params = zip(*pairs, strict=True)
+                torch._foreach_lerp_(list(ema_params), [p.detach() for p in params], 1.0 - decay)
             for b_ema, b in zip(self.ema_net.buffers(), self.net.buffers(), strict=True):
-                b_ema.copy_(b)
+                if b.dtype.is_floating_point:
+                    b_ema.copy_(b)
         return decay
 
     # ---- tensors in -----------------------------------------------------------------------------
