@@ -100,4 +100,11 @@ def segment(
             f"k selection on {sel['features']}: BIC {sel['best_bic']}, elbow {sel['best_elbow']}, "
             f"silhouette {sel['best_silhouette']} (given k={k})"
         )
+    for sp in res.screw_split:
+        if sp.get("screw_frames"):
+            typer.echo(
+                f"Screw split (k-means k={sp['k']} on {sp['features']}): {sp['n_main_clusters']} clusters hold "
+                f">= 10 % of Screw frames; cluster id predicts gripper open/closed with accuracy "
+                f"{sp['gripper_agreement']:.3f} (majority {sp['gripper_majority']:.3f})"
+            )
     typer.echo(f"wrote {res.files['labels']}; table {res.files['table_md']} ({res.seconds:.1f} s)")

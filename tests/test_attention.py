@@ -233,6 +233,10 @@ def test_real_policy_through_cli_attend_then_segment(demo_file, tmp_path, capsys
             str(tmp_path / "fig2"),
             "--tsne-points",
             "100",
+            "--method",
+            "ordered,kmeans",
+            "--features",
+            "embedding,proprio",
         ]
     )
     assert code == 0, capsys.readouterr()

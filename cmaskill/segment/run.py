@@ -164,7 +164,10 @@ def _segment(config: SegmentConfig) -> SegmentResults:
         if baseline and best_key[1] != BASELINE_FEATURES:
             best["baseline_proprio"] = baseline[0]
             best["beats_proprio"] = _composite(best_row) > _composite(baseline[0])
-        mapping = metrics.hungarian_map(np.concatenate(best_labels), np.concatenate(gt))
+        flat_gt = np.concatenate(gt)
+        # context for MoF: the share of the commonest primitive (Screw dominates expert demos)
+        best["mof_majority_class"] = round(100.0 * float(np.bincount(flat_gt).max() / len(flat_gt)), 2)
+        mapping = metrics.hungarian_map(np.concatenate(best_labels), flat_gt)
         prim_names = list(att.meta.get("primitive_names") or names.PRIMITIVES)  # type: ignore[arg-type]
         best["matched_primitives"] = {
             f"skill{c}": prim_names[g] if g < len(prim_names) else str(g) for c, g in sorted(mapping.items())
@@ -316,6 +319,8 @@ def _write_reports(results: SegmentResults, figures: Path, files: dict[str, str]
     lines += ["", f"Best: **{b['method']}** on **{b['features']}** (labels in `{files['labels']}`)."]
     if "beats_proprio" in b:
         lines.append(f"Beats the same method on raw proprioception: {b['beats_proprio']}.")
+    if "mof_majority_class" in b:
+        lines.append(f"MoF of labelling every frame with the commonest primitive: {b['mof_majority_class']}.")
     if "matched_primitives" in b:
         lines.append(
             "Hungarian match: " + ", ".join(f"{s} -> {p}" for s, p in b["matched_primitives"].items())
