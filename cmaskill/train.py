@@ -35,6 +35,8 @@ from cmaskill_sim import names
 
 DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
 DONE_FILE = "done.json"
+# validation batches have a fixed size (not the training batch size) so noise draws match across runs
+VAL_BATCH = 32
 METRIC_FIELDS: tuple[str, ...] = ("step", "train_loss", "lr", "val_loss", "action_mse", "steps_per_s")
 
 # Presets: "paper" = the paper's sizes; "cpu" = small enough to train here in well under an hour.
@@ -705,7 +707,7 @@ def train(
             recent = []
             if evaluate_now and val_indices:
                 val_loss, action_mse = validation_metrics(
-                    policy, valid_ds, val_indices, batch_size, mse_items=cfg.mse_items
+                    policy, valid_ds, val_indices, VAL_BATCH, mse_items=cfg.mse_items
                 )
                 row.update(val_loss=f"{val_loss:.6g}", action_mse=f"{action_mse:.6g}")
                 policy.net.train()

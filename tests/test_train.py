@@ -213,3 +213,17 @@ def test_config_validation() -> None:
     cfg = TrainConfig(data="x.h5", modalities="tactile,proprio")
     assert cfg.policy_config().modalities == (names.PROPRIO, names.TACTILE)
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_validation_metrics_are_reproducible(demo_file: Path) -> None:
+    from test_policy import small_policy
+
+    from cmaskill.data.dataset import WindowDataset
+    from cmaskill.train import validation_metrics
+
+    policy = small_policy((names.PROPRIO,))
+    ds = WindowDataset(demo_file, [names.PROPRIO], mask="valid")
+    idx = list(range(0, len(ds), 3))
+    first = validation_metrics(policy, ds, idx, batch_size=8, mse_items=4)
+    assert first == validation_metrics(policy, ds, idx, batch_size=8, mse_items=4)
+    assert all(v > 0 for v in first)
