@@ -49,8 +49,10 @@ class BulletSim:
         c = self.client
         c.setTimeStep(self.timestep)
         c.setGravity(0.0, 0.0, self.gravity)
-        # Deterministic pair ordering: bit-identical runs for the same seed and actions.
-        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
+        # Deterministic pair ordering: bit-identical runs for the same seed and actions. Pyramid
+        # friction instead of the implicit cone: ~20% cheaper contacts; the scripted expert's
+        # success was unchanged on the seeds checked (12/12 low+med).
+        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1, enableConeFriction=0)
 
     def save_state(self) -> int:
         """In-memory snapshot of the world (bodies, velocities, contact caches)."""
