@@ -631,6 +631,11 @@ def train(
                 "image_encoder": policy_cfg.image_encoder,
             },
             "world_size": world_size,
+            "parameters": {
+                "trainable": sum(p.numel() for p in trainable),
+                "unet": sum(p.numel() for p in policy.net.unet.parameters()),
+                "total": sum(p.numel() for p in policy.net.parameters()),
+            },
             "shape_meta": policy.shape_meta,
             "env_args": meta["env_args"],
             "train_windows": len(train_ds),
@@ -714,8 +719,10 @@ def train(
                 if bar is not None:
                     bar.write(f"step {done_step}: val loss {val_loss:.4f}, action MSE {action_mse:.4f}")
             rows.append(row)
-        if done_step == steps or (ckpt_every > 0 and done_step % ckpt_every == 0):
+        checkpoint_now = done_step == steps or (ckpt_every > 0 and done_step % ckpt_every == 0)
+        if checkpoint_now or evaluate_now:  # metrics beyond the checkpoint are trimmed on resume
             _write_metrics(metrics_path, rows)
+        if checkpoint_now:
             _write_checkpoint(out, policy, opt, done_step, meta)
     if bar is not None:
         bar.close()
