@@ -235,3 +235,26 @@ def test_resume_repairs_totals_and_masks_left_behind_by_a_torn_commit(tmp_path: 
     s = collect(_cfg(out, n=4, resume=True), progress=False)
     assert s["complete"] and s["new_attempts"] == 0
     assert diff_files(ref, out) == []
+
+
+def test_a_worker_that_dies_stops_collect_instead_of_hanging(tmp_path: Path) -> None:
+    out = tmp_path / "dead.h5"
+    with pytest.raises(RuntimeError, match="worker process"):
+        collect(_cfg(out, n=6, workers=2, env_options={"fake_exit_at": 4}), progress=False)
+    with h5py.File(out, "r") as f:  # attempts before the dead one are kept (seed 0 and 3 fail)
+        assert len(f[schema.DATA]) == 2
+
+
+def test_collect_with_workers_from_a_stdin_script(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "stdin.h5"
+    script = (
+        "from cmaskill.data.collect import CollectConfig, collect\n"
+        f"s = collect(CollectConfig(n=3, out={str(out)!r}, source='fake', workers=2, image_size=16), progress=False)\n"
+        "print('demos', s['demos'])\n"
+    )
+    proc = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "demos 3" in proc.stdout

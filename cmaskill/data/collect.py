@@ -11,6 +11,7 @@ import json
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -414,8 +415,55 @@ class _InProcess:
     def terminate(self) -> None:
         pass
 
-    def join(self) -> None:
-        pass
+
+class _WorkerPool:
+    """A spawn-context multiprocessing.Pool that notices dead workers.
+
+    A plain Pool silently replaces a worker that dies (a segfault in the simulator, a failed start) and
+    waits forever for the task it held; here every wait checks that the original workers are alive.
+    """
+
+    class _Result:
+        def __init__(self, owner: _WorkerPool, result: Any) -> None:
+            self._owner, self._result = owner, result
+
+        def get(self) -> Episode:
+            while True:
+                try:
+                    return self._result.get(timeout=1.0)
+                except mp.TimeoutError:
+                    self._owner.check_alive()
+
+    def __init__(self, workers: int) -> None:
+        before = {p.pid for p in mp.active_children()}
+        main = sys.modules.get("__main__")
+        main_file = getattr(main, "__file__", None)
+        # spawn re-runs the parent's main file in each worker; a main read from stdin ("<stdin>") has no
+        # file, so hide it while the workers start (they only need importable module-level functions)
+        hide = isinstance(main_file, str) and not os.path.isfile(main_file)
+        if hide:
+            del main.__file__  # type: ignore[union-attr]
+        try:
+            self._pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)
+        finally:
+            if hide:
+                main.__file__ = main_file  # type: ignore[union-attr]
+        self._pids = {p.pid for p in mp.active_children()} - before
+
+    def check_alive(self) -> None:
+        alive = {p.pid for p in mp.active_children()}
+        if not self._pids <= alive:
+            raise RuntimeError(
+                f"{len(self._pids - alive)} collect worker process(es) died (see their error above); "
+                "finished demos are kept - fix the cause, then rerun with --resume"
+            )
+
+    def apply_async(self, fn: Callable[..., Episode], args: tuple[Any, ...]) -> _WorkerPool._Result:
+        return _WorkerPool._Result(self, self._pool.apply_async(fn, args))
+
+    def terminate(self) -> None:
+        self._pool.terminate()
+        self._pool.join()
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
@@ -447,9 +495,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     max_attempts = cfg.resolved_max_attempts()
     start_successes, start_attempts = writer.num_success, writer.attempts
     t0 = time.perf_counter()
-    pool: Any = (
-        _InProcess() if workers == 1 else mp.get_context("spawn").Pool(workers, initializer=_worker_init)
-    )
+    pool: _InProcess | _WorkerPool = _InProcess() if workers == 1 else _WorkerPool(workers)
     bar = tqdm(
         total=cfg.n,
         initial=min(writer.num_success, cfg.n),
@@ -501,7 +547,6 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             signal.signal(signal.SIGTERM, old_term)
         bar.close()
         pool.terminate()
-        pool.join()
         # a new file replaces --out only once it holds a demo or the run finished normally
         kept = writer.close(publish=finished)
     wall = time.perf_counter() - t0

@@ -6,6 +6,7 @@ the data layer can be tested and benchmarked without the simulator.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -73,11 +74,13 @@ def fake_episode(
 
     env_kwargs: ``image_size``, ``cameras``, optional ``fake_steps`` (default 20-40 by seed),
     ``fake_fail_every`` (every k-th seed fails), ``fake_delay`` (seconds of sleep, to mimic work),
-    ``fake_raise_at`` (this seed raises RuntimeError, to test error paths). ``images`` is accepted for
+    ``fake_raise_at`` (this seed raises RuntimeError), ``fake_exit_at`` (this seed kills its process). ``images`` is accepted for
     the source signature and ignored (images are always made).
     """
     if env_kwargs.get("fake_raise_at") is not None and seed == int(env_kwargs["fake_raise_at"]):
         raise RuntimeError(f"fake episode source: seed {seed} fails on purpose")
+    if env_kwargs.get("fake_exit_at") is not None and seed == int(env_kwargs["fake_exit_at"]):
+        os._exit(3)  # a worker dying hard, as a simulator segfault would
     rng = np.random.default_rng(seed)
     n = int(env_kwargs.get("fake_steps") or rng.integers(20, 41))
     size = int(env_kwargs.get("image_size", 96))
