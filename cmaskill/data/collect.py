@@ -454,7 +454,8 @@ class _WorkerPool:
         alive = {p.pid for p in mp.active_children()}
         if not self._pids <= alive:
             raise RuntimeError(
-                f"{len(self._pids - alive)} collect worker process(es) died (see their error above); "
+                f"{len(self._pids - alive)} collect worker process(es) died (see their error above; a "
+                "script that calls collect with workers > 1 needs an `if __name__ == '__main__':` guard); "
                 "finished demos are kept - fix the cause, then rerun with --resume"
             )
 
