@@ -33,13 +33,14 @@ class Contact:
 class BulletSim:
     """A PyBullet physics server plus a registry of bodies by name."""
 
-    def __init__(self, timestep: float, gravity: float = -9.81) -> None:
+    def __init__(self, timestep: float, gravity: float = -9.81, solver_iterations: int = 50) -> None:
         self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
         # Hot paths call pybullet directly with this id: BulletClient's per-call attribute wrapping
         # costs ~7 us a call, about a third of a control step's Python time.
         self.cid: int = self.client._client
         self.timestep = float(timestep)
         self.gravity = float(gravity)
+        self.solver_iterations = int(solver_iterations)
         self.bodies: dict[str, int] = {}
         self.configure()
 
@@ -52,7 +53,9 @@ class BulletSim:
         # Deterministic pair ordering: bit-identical runs for the same seed and actions. Pyramid
         # friction instead of the implicit cone: ~20% cheaper contacts; the scripted expert's
         # success was unchanged on the seeds checked (12/12 low+med).
-        c.setPhysicsEngineParameter(deterministicOverlappingPairs=1, enableConeFriction=0)
+        c.setPhysicsEngineParameter(
+            deterministicOverlappingPairs=1, enableConeFriction=0, numSolverIterations=self.solver_iterations
+        )
 
     def save_state(self) -> int:
         """In-memory snapshot of the world (bodies, velocities, contact caches)."""

@@ -43,6 +43,8 @@ class EnvConfig:
     timestep: physics timestep (s); substeps * timestep must equal one control period (0.1 s).
     substeps: stepSimulation calls per action.
     ik_every: substeps between differential-IK updates.
+    solver_iterations: constraint-solver iterations per substep (PyBullet's default 50; it stops
+        early once converged).
     camera_overrides: per camera name, fields of CameraSpec to change (eye, target, up, fov_deg, ...).
     """
 
@@ -54,6 +56,7 @@ class EnvConfig:
     timestep: float = 1.0 / 240.0
     substeps: int = 24
     ik_every: int = 8
+    solver_iterations: int = 50
     camera_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -70,6 +73,8 @@ class EnvConfig:
             raise UserError(f"max_steps must be a positive int, got {self.max_steps!r}")
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise UserError(f"substeps must be a positive int, got {self.substeps!r}")
+        if not (isinstance(self.solver_iterations, int) and 1 <= self.solver_iterations <= 1000):
+            raise UserError(f"solver_iterations must be an int in 1..1000, got {self.solver_iterations!r}")
         if not (isinstance(self.ik_every, int) and 1 <= self.ik_every <= self.substeps):
             raise UserError(f"ik_every must be an int in 1..substeps, got {self.ik_every!r}")
         period = self.timestep * self.substeps
@@ -127,7 +132,7 @@ class OneLegEnv(gym.Env):
             raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
         self.render_mode = render_mode
         cfg = self.config
-        self.sim = BulletSim(cfg.timestep)
+        self.sim = BulletSim(cfg.timestep, solver_iterations=cfg.solver_iterations)
         self.table = self.sim.load("table", "workspace_table.urdf", (0, 0, 0), fixed=True)
         self.fixture = self.sim.load("fixture", "fixture.urdf", (0, 0, 0), fixed=True)
         self.robot = PandaRobot(self.sim)

@@ -176,6 +176,8 @@ def test_bad_config_values_name_the_value_and_the_choices() -> None:
         EnvConfig(image_size=4)
     with pytest.raises(UserError, match="timestep"):
         EnvConfig(substeps=10)
+    with pytest.raises(UserError, match="solver_iterations"):
+        EnvConfig(solver_iterations=0)
 
 
 def test_config_json_round_trip() -> None:
