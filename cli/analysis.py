@@ -19,6 +19,9 @@ def attend(
     batch_size: int = typer.Option(64, help="Observation windows per forward pass."),
     device: str = typer.Option("cpu", help="Torch device: cpu or cuda."),
     seed: int = typer.Option(0, help="Seed of the classifier's subsampling and label shuffling."),
+    untrained_control: bool = typer.Option(
+        True, "--untrained-control/--no-untrained-control", help="Also score an untrained copy's attention."
+    ),
 ) -> None:
     """Store per-step CMA attention, modality importance and embeddings; summarise by primitive."""
     from cmaskill.attention import AttendConfig, run_attend
@@ -33,6 +36,7 @@ def attend(
             batch_size=batch_size,
             device=device,
             seed=seed,
+            untrained_control=untrained_control,
         )
     )
     typer.echo(
@@ -45,6 +49,8 @@ def attend(
             f"(modality importance only {c['accuracy_modality_importance']:.3f}; "
             f"shuffled labels {c['accuracy_shuffled_labels']:.3f}; chance {c['chance_majority']:.3f})"
         )
+        if "accuracy_attention_untrained" in c:
+            typer.echo(f"same from an untrained copy of the policy: {c['accuracy_attention_untrained']:.3f}")
     typer.echo(f"tables and figures: {res.files.get('table_md', '')}")
 
 

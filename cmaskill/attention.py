@@ -60,6 +60,7 @@ class AttendConfig:
     cv_max_frames: int = 8000  # frames subsampled for the classifier (keeps it to seconds)
     seed: int = 0
     device: str = "cpu"
+    untrained_control: bool = True  # also score an untrained copy's attention (a second pass, ~2x time)
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "cv_folds", "cv_max_frames"):
@@ -141,6 +142,47 @@ def iter_windows(dataset: Any, demo: str, batch_size: int) -> Iterator[dict[str,
         yield batch["obs"]
 
 
+def _run_demo(
+    policy: Any, dataset: Any, demo: str, batch_size: int
+) -> tuple[np.ndarray, np.ndarray, tuple[list[str], list[int]]]:
+    """All steps of one demo through ``policy.attention``: weights (T, L, L), flat embedding (T, L*D),
+    and (token_modalities, token_steps)."""
+    weights, embedding = [], []
+    tokens_meta: tuple[list[str], list[int]] | None = None
+    for window in iter_windows(dataset, demo, batch_size):
+        att = policy.attention(window)
+        w, e = _np(att.weights).astype(np.float32), _np(att.embedding).astype(np.float32)
+        weights.append(w)
+        embedding.append(e.reshape(len(e), -1))
+        tokens_meta = (list(att.token_modalities), [int(s) for s in att.token_steps])
+    assert tokens_meta is not None, f"{demo} has no steps"
+    return np.concatenate(weights), np.concatenate(embedding), tokens_meta
+
+
+def untrained_copy(policy: Any, seed: int = 0) -> Any:
+    """The control for "attention differs across primitives": the same policy (architecture,
+    normaliser, frozen pretrained trunk and buffers) with every trainable weight freshly initialised.
+    If an untrained CMA's attention predicts the primitive as well, the pattern comes from the inputs
+    alone, not from what the policy learned."""
+    import copy
+
+    import torch
+
+    from cmaskill.policy import PolicyNetwork
+
+    fresh = copy.deepcopy(policy)
+    torch.manual_seed(seed)
+    net = PolicyNetwork(policy.config, policy.shape_meta).to(policy.device)
+    trained = policy.ema_net.state_dict()
+    trainable = {n for n, p in policy.net.named_parameters() if p.requires_grad}
+    # keep what training never changes (frozen trunk parameters, buffers such as BN statistics)
+    keep = {k: v for k, v in trained.items() if k not in trainable}
+    net.load_state_dict(keep, strict=False)
+    fresh.net = net
+    fresh.ema_net = copy.deepcopy(net).requires_grad_(False).eval()
+    return fresh.eval()
+
+
 def _np(x: Any) -> np.ndarray:
     return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
 
@@ -176,6 +218,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> Any:
 def run_attend(config: AttendConfig) -> AttendResults:
     """``cmaskill attend``: load the policy named in ``config`` and run :func:`attend`."""
     policy = load_policy(config.policy, config.device)
+    control = untrained_copy(policy, config.seed) if config.untrained_control else None
     return attend(
         policy,
         config.data,
@@ -188,6 +231,7 @@ def run_attend(config: AttendConfig) -> AttendResults:
         cv_max_frames=config.cv_max_frames,
         seed=config.seed,
         policy_name=str(config.policy),
+        control_policy=control,
     )
 
 
@@ -204,13 +248,15 @@ def attend(
     cv_max_frames: int = 8000,
     seed: int = 0,
     policy_name: str = "",
+    control_policy: Any | None = None,
 ) -> AttendResults:
     """Run every step of the chosen demos through ``policy.attention`` and write the attention file.
 
     policy: anything with ``config.modalities``, ``config.obs_steps`` and ``attention(obs_window)``
     returning weights (B, L, L), embedding (B, L, D), token_modalities, token_steps.
     Returns the summary; files: ``out`` (layout in cmaskill.segment.io), and in ``figures_dir``
-    heatmaps, bar chart, CSV/Markdown tables, attention_summary.json.
+    heatmaps, bar chart, CSV/Markdown tables, attention_summary.json. ``control_policy`` (e.g.
+    :func:`untrained_copy`) is run over the same steps and its attention scored the same way.
     """
     t_start = time.perf_counter()
     data_path = Path(data_path)
@@ -239,20 +285,11 @@ def attend(
         writer = io.AttentionWriter(out, meta)
         per_demo: dict[str, dict[str, np.ndarray]] = {}
         try:
-            tokens_meta: tuple[list[str], list[int]] | None = None
             from cmaskill.data.dataset import WindowDataset
 
             dataset = WindowDataset(data_path, modalities, mask=None, obs_steps=obs_steps, horizon=obs_steps)
             for demo in chosen:
-                parts: dict[str, list[np.ndarray]] = {"attention": [], "embedding": []}
-                for window in iter_windows(dataset, demo, batch_size):
-                    att = policy.attention(window)
-                    w, e = _np(att.weights).astype(np.float32), _np(att.embedding).astype(np.float32)
-                    parts["attention"].append(w)
-                    parts["embedding"].append(e.reshape(len(e), -1))
-                    tokens_meta = (list(att.token_modalities), [int(s) for s in att.token_steps])
-                assert tokens_meta is not None
-                weights = np.concatenate(parts["attention"])
+                weights, embedding, tokens_meta = _run_demo(policy, dataset, demo, batch_size)
                 tok, mod, steps = importance(weights, *tokens_meta, modalities)
                 g = data[demo]
                 arrays = {
@@ -260,7 +297,7 @@ def attend(
                     "token_importance": tok.astype(np.float32),
                     "modality_importance": mod.astype(np.float32),
                     "step_importance": steps.astype(np.float32),
-                    "embedding": np.concatenate(parts["embedding"]),
+                    "embedding": embedding,
                 }
                 if "primitive" in g:
                     arrays["primitive"] = g["primitive"][()].astype(np.int64)
@@ -268,10 +305,28 @@ def attend(
                     arrays["proprio"] = g["obs"][names.PROPRIO][()].astype(np.float32)
                 writer.add(demo, arrays)
                 per_demo[demo] = {k: v for k, v in arrays.items() if k != "embedding"}
-            assert tokens_meta is not None
             writer.set_attr("token_modalities", tokens_meta[0])
             writer.set_attr("token_steps", tokens_meta[1])
             summary = summarise(per_demo, modalities, prim_names, cv_folds, cv_max_frames, seed)
+            if control_policy is not None and "accuracy_attention" in summary["classification"]:
+                att_c, mod_c = [], []
+                for demo in chosen:
+                    w, _, meta_c = _run_demo(control_policy, dataset, demo, batch_size)
+                    att_c.append(w.reshape(len(w), -1))
+                    mod_c.append(importance(w, *meta_c, modalities)[1])
+                c = classify_primitives(
+                    np.concatenate(att_c),
+                    np.concatenate(mod_c),
+                    np.concatenate([per_demo[d]["primitive"] for d in chosen]),
+                    np.concatenate([np.full(len(a), i) for i, a in enumerate(att_c)]),
+                    cv_folds,
+                    cv_max_frames,
+                    seed,
+                )
+                summary["classification"]["accuracy_attention_untrained"] = c["accuracy_attention"]
+                summary["classification"]["accuracy_modality_importance_untrained"] = c[
+                    "accuracy_modality_importance"
+                ]
             writer.set_attr("summary", summary)
         except BaseException:
             writer.abort()
@@ -420,7 +475,11 @@ def write_attention_reports(
             gridspec_kw={"height_ratios": [4, 1]},
             layout="constrained",
         )
-        im = ax.imshow(mod.T, aspect="auto", interpolation="nearest", cmap="viridis", vmin=0.0)
+        # colour range from the data (robust percentiles): importances often stay near 1/M
+        lo, hi = np.percentile(mod, [1, 99])
+        im = ax.imshow(
+            mod.T, aspect="auto", interpolation="nearest", cmap="viridis", vmin=lo, vmax=max(hi, lo + 1e-6)
+        )
         ax.set_yticks(range(len(modalities)), list(modalities))
         ax.set_title(f"{demo}: CMA attention received per modality (last layer, head mean)")
         fig.colorbar(im, ax=[ax, band], fraction=0.03, pad=0.01)
@@ -508,6 +567,15 @@ def write_attention_reports(
                 f"| attention matrix ({c['features']['attention']} values) | {c['accuracy_attention']:.3f} |",
                 f"| modality importance ({c['features']['modality_importance']} values) | {c['accuracy_modality_importance']:.3f} |",
                 f"| attention matrix, shuffled labels | {c['accuracy_shuffled_labels']:.3f} |",
+                *(
+                    [
+                        f"| attention matrix of the untrained policy | {c['accuracy_attention_untrained']:.3f} |",
+                        "| modality importance of the untrained policy | "
+                        f"{c['accuracy_modality_importance_untrained']:.3f} |",
+                    ]
+                    if "accuracy_attention_untrained" in c
+                    else []
+                ),
                 f"| chance (majority class) | {c['chance_majority']:.3f} |",
             ]
         (figures / "attention_per_primitive.md").write_text("\n".join(lines) + "\n")

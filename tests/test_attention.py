@@ -218,6 +218,8 @@ def test_real_policy_through_cli_attend_then_segment(demo_file, tmp_path, capsys
     assert w.shape == (30, 6, 6)
     np.testing.assert_allclose(w.sum(-1), 1.0, rtol=1e-4)  # rows of a softmax
     assert a.arrays["embedding"]["demo_0"].shape == (30, 6 * 16)
+    summary = json.loads((tmp_path / "fig" / "attention_summary.json").read_text())
+    assert 0.0 <= summary["classification"]["accuracy_attention_untrained"] <= 1.0  # the control ran
     code = run(
         [
             "segment",
@@ -256,3 +258,28 @@ def _rest(demo_file: Path, labels: dict) -> dict:
             for d in f["data"]
             if d not in labels
         }
+
+
+def test_untrained_copy_reinitialises_trainable_weights_only(demo_file) -> None:
+    import torch
+
+    from cmaskill.attention import untrained_copy
+    from cmaskill.policy import DiffusionPolicy, PolicyConfig
+
+    ds = WindowDataset(demo_file, list(MODS), mask=None)
+    cfg = PolicyConfig(
+        modalities=MODS, token_dim=16, cma_heads=2, down_dims=(16, 32), conv_width=8, step_embed_dim=16
+    )
+    policy = DiffusionPolicy(cfg, ds.shape_meta)
+    policy.fit_normalizer({k: ds.stats(k) for k in (names.PROPRIO, names.TACTILE, "action")})
+    with torch.no_grad():
+        for p in policy.ema_net.parameters():
+            p.add_(1.0)  # "training"
+    fresh = untrained_copy(policy, seed=0)
+    a, b = policy.ema_net.state_dict(), fresh.ema_net.state_dict()
+    changed = [k for k in a if not torch.equal(a[k], b[k])]
+    assert len(changed) > 0.9 * len(list(policy.ema_net.parameters()))
+    window = next(iter_windows(ds, "demo_0", 4))
+    w = fresh.attention(window).weights
+    assert w.shape == (4, 6, 6) and torch.allclose(w.sum(-1), torch.ones(4, 6), atol=1e-5)
+    assert not torch.allclose(w, policy.attention(window).weights)
