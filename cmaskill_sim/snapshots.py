@@ -1,6 +1,6 @@
 """Save what the cameras see at the task's milestones (for looking at the sim, and for the docs).
 
-``python -m cmaskill_sim.snapshots docs/frames --seed 3 --image-size 192`` runs the scripted expert
+``python -m cmaskill_sim.snapshots docs/frames/sim --seed 3 --image-size 192`` runs the scripted expert
 once and writes ``<stage>.png`` (front | wrist side by side) at reset and the first time each stage in
 names.STAGES is reached.
 """

@@ -22,7 +22,7 @@
     <visual>
       <origin xyz="0 0 -0.04375" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.01" length="0.025" />
+        <mesh filename="meshes/prism12.obj" scale="0.01 0.01 0.025" />
       </geometry>
       <material name="rgba_0p6_0p6_0p6_1">
         <color rgba="0.6 0.6 0.6 1" />

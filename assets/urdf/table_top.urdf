@@ -136,7 +136,7 @@
     <visual>
       <origin xyz="0.05625 0.05625 0.003125" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0162" length="0.025" />
+        <mesh filename="meshes/prism12.obj" scale="0.0162 0.0162 0.025" />
       </geometry>
       <material name="rgba_0p30_0p55_0p95_1">
         <color rgba="0.30 0.55 0.95 1" />
@@ -145,7 +145,7 @@
     <visual>
       <origin xyz="0.05625 0.05625 0.015925" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0125" length="0.0006" />
+        <mesh filename="meshes/prism12.obj" scale="0.0125 0.0125 0.0006" />
       </geometry>
       <material name="rgba_0p05_0p05_0p08_1">
         <color rgba="0.05 0.05 0.08 1" />
@@ -202,7 +202,7 @@
     <visual>
       <origin xyz="0.05625 -0.05625 0.003125" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0162" length="0.025" />
+        <mesh filename="meshes/prism12.obj" scale="0.0162 0.0162 0.025" />
       </geometry>
       <material name="rgba_0p30_0p55_0p95_1">
         <color rgba="0.30 0.55 0.95 1" />
@@ -211,7 +211,7 @@
     <visual>
       <origin xyz="0.05625 -0.05625 0.015925" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0125" length="0.0006" />
+        <mesh filename="meshes/prism12.obj" scale="0.0125 0.0125 0.0006" />
       </geometry>
       <material name="rgba_0p05_0p05_0p08_1">
         <color rgba="0.05 0.05 0.08 1" />
@@ -268,7 +268,7 @@
     <visual>
       <origin xyz="-0.05625 0.05625 0.003125" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0162" length="0.025" />
+        <mesh filename="meshes/prism12.obj" scale="0.0162 0.0162 0.025" />
       </geometry>
       <material name="rgba_0p30_0p55_0p95_1">
         <color rgba="0.30 0.55 0.95 1" />
@@ -277,7 +277,7 @@
     <visual>
       <origin xyz="-0.05625 0.05625 0.015925" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0125" length="0.0006" />
+        <mesh filename="meshes/prism12.obj" scale="0.0125 0.0125 0.0006" />
       </geometry>
       <material name="rgba_0p05_0p05_0p08_1">
         <color rgba="0.05 0.05 0.08 1" />
@@ -334,7 +334,7 @@
     <visual>
       <origin xyz="-0.05625 -0.05625 0.003125" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0162" length="0.025" />
+        <mesh filename="meshes/prism12.obj" scale="0.0162 0.0162 0.025" />
       </geometry>
       <material name="rgba_0p30_0p55_0p95_1">
         <color rgba="0.30 0.55 0.95 1" />
@@ -343,7 +343,7 @@
     <visual>
       <origin xyz="-0.05625 -0.05625 0.015925" rpy="0 0 0" />
       <geometry>
-        <cylinder radius="0.0125" length="0.0006" />
+        <mesh filename="meshes/prism12.obj" scale="0.0125 0.0125 0.0006" />
       </geometry>
       <material name="rgba_0p05_0p05_0p08_1">
         <color rgba="0.05 0.05 0.08 1" />
