@@ -42,7 +42,7 @@ def train_skills_cmd(
         "proprio,tactile", help="Selector inputs (comma list of modalities)."
     ),
     selector_progress: bool = typer.Option(
-        True, "--selector-progress/--no-selector-progress", help="Give the selector the elapsed-time prior."
+        False, "--selector-progress/--no-selector-progress", help="Give the selector the elapsed-time prior."
     ),
     train_options: str = typer.Option(
         None, help="Extra TrainConfig fields as JSON, e.g. '{\"eval_every\": 100}'."

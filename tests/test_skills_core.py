@@ -126,7 +126,7 @@ def _synthetic_demos(n: int, seed: int) -> list[tuple[dict, np.ndarray]]:
 
 def test_selector_learns_and_round_trips(tmp_path) -> None:
     torch.manual_seed(0)
-    cfg = SelectorConfig(epochs=15, hidden=(32,), batch_size=32)
+    cfg = SelectorConfig(epochs=15, hidden=(32,), batch_size=32, progress=True)
     sel = train_selector(_synthetic_demos(8, 0), _synthetic_demos(3, 1), ["a", "b", "c"], cfg)
     assert sel.metrics["valid_accuracy"] > 0.9
     assert sel.metrics["valid_accuracy"] > sel.metrics["chance_accuracy"]
@@ -241,7 +241,9 @@ def test_selector_with_image_thumbnails() -> None:
         img = np.zeros((len(lab), 32, 32, 3), np.uint8)
         img[lab == 1] = 200  # the camera alone tells skill 1 apart
         demos.append(({**arrays, names.WRIST_RGB: img}, lab))
-    cfg = SelectorConfig(features=(names.WRIST_RGB, names.PROPRIO), epochs=5, hidden=(16,), batch_size=32)
+    cfg = SelectorConfig(
+        features=(names.WRIST_RGB, names.PROPRIO), progress=True, epochs=5, hidden=(16,), batch_size=32
+    )
     sel = train_selector(demos, demos[:1], ["a", "b", "c"], cfg)
     # 8x8 grey thumbnail (64) + proprio (16) per step, 2 steps, + progress
     assert sel.model.net[0].in_features == 2 * (64 + names.PROPRIO_DIM) + 1

@@ -2,9 +2,9 @@
 
 Input features (per step t, over the obs window t-To+1..t clamped at 0, as the policies see it):
 proprioception and tactile (low-dimensional, always cheap), optionally tiny down-sampled camera images,
-plus a progress prior ``t / mean demo length`` (the skills follow each other in time, so elapsed time is
-strong evidence; hysteresis and the monotone rule in ``switching.py`` keep a slow robot from being
-pushed ahead by the clock alone). Features are standardised with the training split's mean/std and fed
+optionally a progress prior ``t / mean demo length``. The prior is off by default: on expert demos
+the state features alone gave the same held-out accuracy (99.5 % per frame, 5-fold over 10 demos), and
+in closed loop a learned policy that is slower than the expert would be pushed ahead by the clock. Features are standardised with the training split's mean/std and fed
 to an MLP. Trained with cross-entropy on the same labels as the skill policies; validation accuracy is
 reported per frame, and after the switching rule.
 
@@ -48,7 +48,7 @@ class SelectorConfig:
 
     features: tuple[str, ...] = (names.PROPRIO, names.TACTILE)
     obs_steps: int = 2
-    progress: bool = True
+    progress: bool = False
     hidden: tuple[int, ...] = (256, 256)
     epochs: int = 30
     batch_size: int = 256
