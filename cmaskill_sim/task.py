@@ -80,11 +80,20 @@ def _overlap(a: np.ndarray, b: np.ndarray, margin: float) -> bool:
     return True
 
 
+# Footprints (4, 2) of the fixture's three walls (front, +y side, -y side), for the spawn test.
+_FIXTURE_PRINTS = (
+    _footprint(np.array(FIXTURE_FRONT[:2]), 0.0, (FIXTURE_THICK / 2, FIXTURE_FRONT[2] / 2)),
+    _footprint(np.array([FIXTURE_SIDE[0], FIXTURE_SIDE[1]]), 0.0, (FIXTURE_SIDE[2] / 2, FIXTURE_THICK / 2)),
+    _footprint(np.array([FIXTURE_SIDE[0], -FIXTURE_SIDE[1]]), 0.0, (FIXTURE_SIDE[2] / 2, FIXTURE_THICK / 2)),
+)
+
+
 def sample_initial_poses(rng: np.random.Generator, level: str) -> dict[str, Pose]:
     """Part poses (position (3,), quaternion xyzw (4,)) at reset, by part name.
 
     Each part's x, y and yaw get independent uniform noise of the level's half-ranges; samples with
-    overlapping footprints (1 cm margin) are redrawn (a few redraws at ``med``).
+    overlapping footprints (1 cm margin), or a footprint within 5 mm of a fixture wall, are redrawn
+    (a few redraws at ``med``).
     """
     check_randomness(level)
     dpos, dyaw = RANDOMNESS[level]
@@ -109,11 +118,13 @@ def sample_initial_poses(rng: np.random.Generator, level: str) -> dict[str, Pose
                 shift = -(STUD_LEN / 2) * np.array([math.cos(yaw), math.sin(yaw)])
                 prints.append(_footprint(xy + shift, yaw, leg_half))
             poses[name] = (pos, quat)
+        # (expert engineer) parts must not start inside the fixture walls either: at "med" about a
+        # quarter of the tops did, and the solver then kicked them out of the wall at the first step
         if not any(
             _overlap(prints[i], prints[j], 0.01)
             for i in range(len(prints))
             for j in range(i + 1, len(prints))
-        ):
+        ) and not any(_overlap(fp, wall, 0.005) for fp in prints for wall in _FIXTURE_PRINTS):
             return poses
     raise RuntimeError("could not place the parts without overlap")  # pragma: no cover
 
