@@ -296,26 +296,32 @@ class ScriptedExpert:
         while True:
             yield self._action()
 
+    def _rim_grasp(self, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Grasp pose on the top's rim wall nearest the robot, at ``local`` (x, y) in the top's frame."""
+        tp, tr = self._part(TOP_INDEX)
+        # the top is square: use the rim whose outward normal points most toward the robot
+        yaw = _yaw_of(tr)
+        yaw90 = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+        grasp_xy = tp[:2] + _rot_z(yaw90)[:2, :2] @ local
+        rim_top = tp[2] + TOP_HEIGHT / 2
+        grasp = np.array([grasp_xy[0], grasp_xy[1], rim_top - 0.011])
+        return grasp, hand_down(yaw90 + math.pi / 2)  # finger travel across the rim wall
+
     def _base(self) -> Script:
         """reach_base + grip_move_base: grip the near rim, slide the top into the fixture corner."""
         cfg = self.cfg
         for attempt in range(3):
             self.stats["base_attempts"] = attempt + 1
             self.primitive = "reach_base"
-            tp, tr = self._part(TOP_INDEX)
-            # the top is square: use the rim whose outward normal points most toward the robot
-            yaw = _yaw_of(tr)
-            yaw90 = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
-            r_top = _rot_z(yaw90)
             local = np.array(
                 [RIM_LOCAL_X + self.rng.uniform(-0.0015, 0.0015), 0.010 + self.rng.uniform(-0.004, 0.004)]
             )
-            grasp_xy = tp[:2] + r_top[:2, :2] @ local
-            rim_top = tp[2] + TOP_HEIGHT / 2
-            grasp = np.array([grasp_xy[0], grasp_xy[1], rim_top - 0.011])
-            rot = hand_down(yaw90 + math.pi / 2)  # finger travel across the rim wall
             self.cmd_width = GRIPPER_OPEN
+            grasp, rot = self._rim_grasp(local)
             yield from self._goto(grasp + [0, 0, cfg.hover], rot)
+            # re-aim from a fresh measurement before going down (the top may have been knocked)
+            grasp, rot = self._rim_grasp(local)
+            yield from self._goto(grasp + [0, 0, cfg.hover], rot, settle=0)
             yield from self._goto(grasp, rot, speed=cfg.slow_speed, settle=8, tol=0.003)
 
             self.primitive = "grip_move_base"
@@ -392,6 +398,10 @@ class ScriptedExpert:
         along = self.rng.uniform(0.0, 0.008)  # grasp a little toward the body end, off the stud
         grasp = lp + along * u + np.array([0.0, 0.0, 0.004])
         yield from self._goto(grasp - cfg.hover * approach + [0, 0, 0.02], rot)
+        # re-aim at the leg's current position (it may have been knocked) before going in
+        lp, _ = self._part(LEG_INDEX)
+        grasp = lp + along * u + np.array([0.0, 0.0, 0.004])
+        yield from self._goto(grasp - cfg.hover * approach + [0, 0, 0.02], rot, settle=0)
         yield from self._goto(grasp, rot, speed=cfg.slow_speed, settle=8, tol=0.003)
 
     def _carry_leg(self) -> Script:
