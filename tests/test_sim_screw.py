@@ -170,6 +170,16 @@ def test_initial_poses_respect_the_randomness_level() -> None:
         task.sample_initial_poses(np.random.default_rng(0), "hard")
 
 
+def test_med_tops_never_spawn_inside_the_fixture_walls() -> None:
+    rng = np.random.default_rng(1)
+    half = (task.TOP_SIZE / 2, task.TOP_SIZE / 2)
+    for _ in range(200):
+        pos, quat = task.sample_initial_poses(rng, "med")["table_top"]
+        r = quat_to_matrix(quat)
+        fp = task._footprint(pos[:2], math.atan2(r[1, 0], r[0, 0]), half)
+        assert not any(task._overlap(fp, wall, 0.0) for wall in task._FIXTURE_PRINTS)
+
+
 def test_top_in_corner() -> None:
     cq = quat_from_axis_angle([0, 0, 1], math.radians(90.0 + 3.0))  # square: yaw modulo 90
     corner = np.array([task.CORNER_XY[0], task.CORNER_XY[1], task.TOP_HEIGHT / 2])
