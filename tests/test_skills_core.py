@@ -257,3 +257,8 @@ def test_forward_jump_is_limited() -> None:
     assert apply_switching([0, 3, 3, 3, 3, 3, 3], rule) == [0, 0, 1, 1, 2, 2, 3]
     free = SwitchRule(confirm_steps=2, monotone=True, max_jump=None)
     assert apply_switching([0, 3, 3, 3], free) == [0, 0, 3, 3]
+
+
+def test_mixed_forward_predictions_do_not_confirm() -> None:
+    rule = SwitchRule(confirm_steps=3, monotone=True, max_jump=1)
+    assert apply_switching([0, 2, 5, 3, 1, 4, 2, 5], rule) == [0] * 8

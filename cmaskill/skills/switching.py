@@ -66,8 +66,7 @@ class SkillSwitcher:
         if predicted == self.active:
             self.candidate, self.run = None, 0
             return self.active
-        if self.rule.monotone and self.rule.max_jump is not None:
-            predicted = min(predicted, self.active + int(self.rule.max_jump))
+        # the raw predictions must agree (a mix of different forward skills does not confirm a move)
         if predicted == self.candidate:
             self.run += 1
         else:
@@ -75,7 +74,10 @@ class SkillSwitcher:
         backward = predicted < self.active
         need = self.rule.regress_after if (self.rule.monotone and backward) else self.rule.confirm_steps
         if self.run >= need:
-            self.active = predicted
+            target = predicted
+            if self.rule.monotone and self.rule.max_jump is not None:
+                target = min(target, self.active + int(self.rule.max_jump))
+            self.active = target
             self.candidate, self.run = None, 0
             self.switched = True
             self.switches += 1
