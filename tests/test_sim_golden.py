@@ -1,0 +1,139 @@
+"""Golden episode: the simulator's physics and observations stay bit-identical across speed work.
+
+A 50-demo dataset and a policy depend on the physics as it was recorded, so speed-ups may change the
+defaults only if a fixed-seed expert episode is reproduced bit for bit. The golden file holds the
+scripted expert's actions of episode seed 0 (low randomness, both cameras at 96 px, tactile on; the
+full 208-step episode: push, grasp, insert, screw, assembled) and one SHA-256 digest per step of every
+observation key, the full float64 ``get_state()`` vector, the reward, the flags and ``info``.
+
+The replay feeds the STORED actions, so the physics check does not depend on later changes to the
+expert; the expert is run beside it and its actions are compared separately.
+
+Regenerate only when the physics is meant to change (it never is for the defaults):
+``python tests/test_sim_golden.py --write``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import platform
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pybullet
+import pytest
+
+from cmaskill_sim.env import EnvConfig, OneLegEnv
+from cmaskill_sim.expert import ScriptedExpert
+
+GOLDEN = Path(__file__).parent / "data" / "sim_golden_seed0.json"
+SEED = 0
+CONFIG = {"randomness": "low", "image_size": 96, "tactile": True}
+
+
+def _platform() -> dict[str, str]:
+    # Bit-identity is promised for one build on one kind of CPU: float results may differ elsewhere.
+    return {"machine": platform.machine(), "pybullet": str(pybullet.getAPIVersion()), "numpy": np.__version__}
+
+
+def _digest(obs: dict[str, np.ndarray], state: np.ndarray, extra: tuple[Any, ...]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(obs):
+        v = np.ascontiguousarray(obs[key])
+        h.update(f"{key}|{v.dtype.str}|{v.shape}|".encode())
+        h.update(v.tobytes())
+    h.update(np.ascontiguousarray(state, dtype=np.float64).tobytes())
+    h.update(repr(extra).encode())
+    return h.hexdigest()[:24]
+
+
+def run_episode(actions: list[np.ndarray] | None) -> dict[str, Any]:
+    """Run episode SEED: with ``actions`` None the expert drives it, else the given actions are replayed
+    (the expert still runs alongside on the same observations). Returns actions, expert actions, digests."""
+    env = OneLegEnv(config=EnvConfig(**CONFIG))
+    try:
+        obs, info = env.reset(seed=SEED)
+        expert = ScriptedExpert(seed=SEED)
+        expert.reset(obs)
+        digests = [_digest(obs, env.get_state(), (info["stage_index"], info["screw_turns"]))]
+        used, proposed = [], []
+        n = len(actions) if actions is not None else env.config.max_steps
+        for t in range(n):
+            a_exp = np.asarray(expert.act(obs), dtype=np.float32)
+            a = a_exp if actions is None else np.asarray(actions[t], dtype=np.float32)
+            proposed.append(a_exp)
+            used.append(a)
+            obs, reward, terminated, truncated, info = env.step(a)
+            extra = (reward, terminated, truncated, info["stage_index"], info["success"], info["screw_turns"])
+            digests.append(_digest(obs, env.get_state(), extra))
+            if actions is None and (terminated or truncated):
+                break
+        return {"actions": used, "expert_actions": proposed, "digests": digests, "final_info": info}
+    finally:
+        env.close()
+
+
+def _load() -> dict[str, Any]:
+    d = json.loads(GOLDEN.read_text())
+    d["actions"] = [np.array(a, dtype=np.float32) for a in d["actions"]]
+    return d
+
+
+@pytest.fixture(scope="module")
+def golden_run() -> tuple[dict[str, Any], dict[str, Any]]:
+    golden = _load()
+    if golden["platform"] != _platform():
+        pytest.skip(f"golden digests were recorded on {golden['platform']}, this is {_platform()}")
+    return golden, run_episode(golden["actions"])
+
+
+def test_golden_episode_is_a_full_assembly() -> None:
+    golden = _load()
+    assert golden["final_info"]["success"] is True
+    assert len(golden["actions"]) == len(golden["digests"]) - 1 >= 150
+
+
+def test_physics_and_observations_bit_identical(golden_run) -> None:
+    golden, run = golden_run
+    first_bad = next(
+        (t for t, (a, b) in enumerate(zip(golden["digests"], run["digests"], strict=True)) if a != b), None
+    )
+    assert first_bad is None, (
+        f"observations/state differ from the golden episode from step {first_bad} on "
+        "(0 = reset): the change is not physics-preserving"
+    )
+
+
+def test_expert_actions_unchanged(golden_run) -> None:
+    golden, run = golden_run
+    bad = [
+        t
+        for t, (a, b) in enumerate(zip(golden["actions"], run["expert_actions"], strict=True))
+        if not np.array_equal(a, b)
+    ]
+    assert not bad, f"the expert's actions differ from the golden ones at steps {bad[:5]}..."
+
+
+def _write() -> None:
+    run = run_episode(None)
+    assert run["final_info"]["success"], "the golden episode should be a successful assembly"
+    GOLDEN.parent.mkdir(parents=True, exist_ok=True)
+    out = {
+        "config": CONFIG,
+        "seed": SEED,
+        "platform": _platform(),
+        "final_info": run["final_info"],
+        "actions": [[float(v) for v in a] for a in run["actions"]],
+        "digests": run["digests"],
+    }
+    GOLDEN.write_text(json.dumps(out, indent=0) + "\n")
+    print(f"wrote {GOLDEN}: {len(run['actions'])} steps")
+
+
+if __name__ == "__main__":
+    if "--write" not in sys.argv:
+        sys.exit("refusing to overwrite the golden file without --write")
+    _write()
