@@ -95,6 +95,8 @@ def test_train_skills_outputs(skills_run) -> None:
         assert cfg["policy"]["modalities"] == s["modalities"]  # the selection is what was trained
         assert cfg["train"]["label_subset"] == [s["index"]]
         assert s["selection"]["threshold"] == pytest.approx(0.25)
+        saved = json.loads((out / s["dir"] / "skill.json").read_text())
+        assert saved["modalities"] == s["modalities"] and saved["selection"] == s["selection"]
     assert manifest["skills"][0]["modalities"] == [names.PROPRIO]
     assert manifest["skills"][5]["modalities"] == [names.PROPRIO, names.TACTILE]
     m = manifest["selector_metrics"]

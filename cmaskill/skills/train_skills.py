@@ -43,6 +43,11 @@ from cmaskill_sim import names
 
 MODALITY_MODES: tuple[str, ...] = ("all", "attention")
 CONFIG_FILE = "train_skills.json"
+SKILL_FILE = "skill.json"  # in each skill dir: its plan (labels id, steps, modalities, selection)
+SELECTION_RULE = (
+    "keep modalities whose mean attention importance within the skill >= threshold "
+    "(default 1/(2N)); see cmaskill.skills.selection"
+)
 
 
 @dataclass
@@ -357,6 +362,8 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         if progress:
             print(f"== skill {p.index}/{len(plans)} {p.name}")
         results.append(_train_skill(cfg, p, labels_arg, out / p.dir, progress))
+        if is_main:  # the skill's own record of what it was trained on (after train(): it wants an empty dir)
+            (out / p.dir / SKILL_FILE).write_text(json.dumps({**asdict(p), "rule": SELECTION_RULE}, indent=2))
 
     if not is_main:
         return {"skills": [asdict(p) for p in plans], "rank": int(os.environ["RANK"])}
@@ -388,8 +395,7 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         "total_steps": total,
         "budget": cfg.budget,
         "modalities_mode": cfg.modalities,
-        "selection_rule": "keep modalities whose mean attention importance within the skill >= threshold "
-        "(default 1/(2N)); see cmaskill.skills.selection",
+        "selection_rule": SELECTION_RULE,
         "skills": [asdict(p) for p in plans],
         "selector": "selector",
         "selector_metrics": selector.metrics,
