@@ -11,7 +11,7 @@ from cmaskill.errors import UserError
 from cmaskill.segment import methods, metrics
 from cmaskill.segment.synthetic import make_demos
 
-CONTIGUOUS = ("temporal", "changepoint", "ordered")
+CONTIGUOUS = ("temporal", "changepoint", "ordered", "hmm")
 
 
 @pytest.fixture(scope="module")
@@ -34,9 +34,31 @@ def test_contiguous_methods_recover_boundaries(scores, name: str) -> None:
     assert s["f1@50"] >= 95.0, s
 
 
-def test_ordered_method_is_near_exact(scores) -> None:
-    s = scores["ordered"]
+@pytest.mark.parametrize("name", ["ordered", "hmm"])
+def test_shared_chain_methods_are_near_exact(scores, name: str) -> None:
+    s = scores[name]
     assert s["mof"] >= 98.0 and s["boundary_recall"] >= 95.0, s
+
+
+def test_hmm_weighs_steady_dimensions() -> None:
+    """One dimension switches cleanly at the true boundary (like the gripper opening) while many
+    others drift smoothly across it: per-state variances let the hmm put the boundary at the switch,
+    while the squared-error chain may split the drift anywhere."""
+    rng = np.random.default_rng(0)
+    feats, labels = [], []
+    for _ in range(10):
+        n1, n2 = rng.integers(30, 50, size=2)
+        lab = np.repeat([0, 1], [n1, n2])
+        t = np.linspace(0, 1, n1 + n2)
+        drift = np.stack([np.sin(3 * t + p) * 3 for p in rng.uniform(0, 6, 10)], 1)  # large, smooth
+        switch = (lab == 1)[:, None] * 1.0 + 0.01 * rng.normal(size=(n1 + n2, 1))  # small, clean
+        feats.append(np.hstack([drift + 0.05 * rng.normal(size=drift.shape), switch]))
+        labels.append(lab)
+    x = methods.prepare([feats], pca_dim=None)
+    hmm = metrics.score_all(methods.fit("hmm", x, 2, prepared=True), labels)
+    ordered = metrics.score_all(methods.fit("ordered", x, 2, prepared=True), labels)
+    assert hmm["boundary_recall"] >= 90.0, hmm
+    assert hmm["mof"] > ordered["mof"], (hmm, ordered)
 
 
 def test_framewise_kmeans_is_worse_under_noise(scores) -> None:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cmaskill.errors import UserError
-from cmaskill.segment import io
+from cmaskill.segment import io, methods
 from cmaskill.segment.run import SegmentConfig, segment
 from cmaskill.segment.synthetic import write_attention_file
 from cmaskill_sim import names
@@ -35,9 +35,9 @@ def run(tmp_path_factory):
 def test_table_covers_every_method_and_feature_set(run) -> None:
     res, d, _ = run
     pairs = {(r["method"], r["features"]) for r in res.rows}
-    assert len(pairs) == 5 * 4
+    assert len(pairs) == len(methods.method_names()) * 4
     rows = list(csv.DictReader(open(d / "fig" / "segment_table.csv")))
-    assert len(rows) == 20 and "f1@50" in rows[0] and "boundary_recall" in rows[0]
+    assert len(rows) == len(pairs) and "f1@50" in rows[0] and "boundary_recall" in rows[0]
     assert "| ordered | embedding |" in (d / "fig" / "segment_table.md").read_text()
 
 

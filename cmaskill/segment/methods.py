@@ -261,17 +261,18 @@ def _changepoint(x: list[np.ndarray], k: int, seed: int) -> Labels:
     return _label_segments(x, [optimal_partition(xi, k) for xi in x], k, seed)
 
 
-def _ordered_viterbi(x: list[np.ndarray], means: np.ndarray) -> tuple[Labels, float]:
-    """Align every demo to the left-to-right chain of states 0..k-1 (each visited >= 1 frame)
-    minimising the squared distance to the state means; batched over demos. Returns labels, cost."""
-    k = len(means)
-    n = len(x)
+def _pad(x: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     lengths = np.array([len(f) for f in x])
-    t_max = int(lengths.max())
-    pad = np.zeros((n, t_max, means.shape[1]))
+    pad = np.zeros((len(x), int(lengths.max()), x[0].shape[1]))
     for i, f in enumerate(x):
         pad[i, : len(f)] = f
-    cost = (pad**2).sum(-1)[..., None] - 2 * pad @ means.T + (means**2).sum(-1)[None, None, :]  # (n, T, k)
+    return pad, lengths
+
+
+def _monotone_viterbi(cost: np.ndarray, lengths: np.ndarray) -> tuple[Labels, float]:
+    """Cheapest path through the left-to-right chain 0..k-1 (start in 0, end in k-1, each state
+    >= 1 frame) for every demo at once. cost: (n, T_max, k) per-frame state costs (padding ignored)."""
+    n, t_max, k = cost.shape
     acc = np.full((n, k), np.inf)
     acc[:, 0] = cost[:, 0, 0]
     advanced = np.zeros((t_max, n, k), dtype=bool)  # True: came from state j-1 at step t
@@ -295,6 +296,13 @@ def _ordered_viterbi(x: list[np.ndarray], means: np.ndarray) -> tuple[Labels, fl
     return [labels[i, : lengths[i]] for i in range(n)], float(final.sum())
 
 
+def _ordered_viterbi(x: list[np.ndarray], means: np.ndarray) -> tuple[Labels, float]:
+    """Align every demo to the chain minimising the squared distance to the state means."""
+    pad, lengths = _pad(x)
+    cost = (pad**2).sum(-1)[..., None] - 2 * pad @ means.T + (means**2).sum(-1)[None, None, :]  # (n, T, k)
+    return _monotone_viterbi(cost, lengths)
+
+
 def fit_ordered(x: list[np.ndarray], k: int, max_iter: int = 30) -> tuple[Labels, float]:
     """Segmental k-means with a shared left-to-right chain; returns (labels, final squared error)."""
     labels = [optimal_partition(xi, k) for xi in x]
@@ -313,6 +321,46 @@ def fit_ordered(x: list[np.ndarray], k: int, max_iter: int = 30) -> tuple[Labels
 @_register("ordered", at_most_k_runs=True, summary="shared left-to-right skill chain (segmental k-means)")
 def _ordered(x: list[np.ndarray], k: int, seed: int) -> Labels:
     return fit_ordered(x, k)[0]
+
+
+# Variance floor of the hmm method, as a share of each dimension's variance over all frames: keeps a
+# state whose frames are nearly constant in some dimension from claiming an infinite precision there.
+HMM_VARIANCE_FLOOR = 0.05
+
+
+def fit_hmm(x: list[np.ndarray], k: int, max_iter: int = 30) -> tuple[Labels, float]:
+    """Left-to-right Gaussian HMM shared by all demos, trained by hard EM (Viterbi training):
+    each state has its own mean and diagonal variance; frames cost their negative log-likelihood
+    (up to constants). Per-state variances let a dimension that is steady within a skill (e.g. the
+    gripper opening) weigh more than one that drifts (e.g. the arm's position). Initialised from
+    the per-demo ``changepoint`` partitions. Returns (labels, final cost)."""
+    labels = [optimal_partition(xi, k) for xi in x]
+    flat = np.concatenate(x)
+    floor = HMM_VARIANCE_FLOOR * flat.var(axis=0) + 1e-12
+    pad, lengths = _pad(x)
+    cost_total = np.inf
+    for _ in range(max_iter):
+        lab_flat = np.concatenate(labels)
+        means = np.stack([flat[lab_flat == j].mean(axis=0) for j in range(k)])
+        var = np.stack([flat[lab_flat == j].var(axis=0) for j in range(k)]) + floor
+        # (n, T, k): sum_d (x - mu)^2 / var + log var, expanded to avoid an (n, T, k, d) array
+        prec = 1.0 / var
+        cost = (
+            (pad**2) @ prec.T
+            - 2 * pad @ (means * prec).T
+            + ((means**2) * prec).sum(-1)[None, None, :]
+            + np.log(var).sum(-1)[None, None, :]
+        )
+        new, cost_total = _monotone_viterbi(cost, lengths)
+        if all(np.array_equal(a, b) for a, b in zip(new, labels, strict=True)):
+            break
+        labels = new
+    return labels, cost_total
+
+
+@_register("hmm", at_most_k_runs=True, summary="shared left-to-right Gaussian HMM, per-state variances")
+def _hmm(x: list[np.ndarray], k: int, seed: int) -> Labels:
+    return fit_hmm(x, k)[0]
 
 
 # ---- entry point --------------------------------------------------------------------------------
