@@ -22,7 +22,9 @@ episode varies approach offsets, heights, speeds and the twist angle from the ex
 ``noise`` adds Gaussian noise (m) to the commanded positions.
 
 The script is a Python generator: each ``yield`` is one action, and ``self.obs`` always holds the
-latest observation when it resumes, so every phase can re-measure the world.
+latest observation when it resumes, so every phase re-measures the world: grasps are re-aimed just
+before going down, a top that misses the corner is pushed again, a leg that drops out of the hand is
+grasped again (``episode_stats`` counts these attempts and the screw cycles).
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Generator, Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -102,6 +104,31 @@ class ExpertConfig:
     corner_overshoot: float = 0.003  # push this far into the fixture walls
     pos_tol: float = 0.004
     rot_tol: float = math.radians(4.0)
+
+    def __post_init__(self) -> None:
+        for name in (
+            "speed",
+            "slow_speed",
+            "ang_speed",
+            "hover",
+            "lift",
+            "twist",
+            "return_speed",
+            "pos_tol",
+            "rot_tol",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"ExpertConfig.{name} must be a positive number, got {value!r}")
+        for name in ("twist_steps", "max_screw_cycles"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"ExpertConfig.{name} must be a positive int, got {value!r}")
+        if not 0.0 <= self.leg_tilt < math.pi / 2:
+            raise ValueError(f"ExpertConfig.leg_tilt must lie in [0, pi/2), got {self.leg_tilt!r}")
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
 
 
 def _rot_z(angle: float) -> np.ndarray:

@@ -122,3 +122,13 @@ def test_expert_stills_and_video(tmp_path) -> None:
     )
     frames = imageio.mimread(tmp_path / "video" / "episode_000_seed0.mp4")
     assert len(frames) == res["per_episode"][0]["steps"] + 1 == 31
+
+
+def test_expert_config_is_validated() -> None:
+    from cmaskill_sim.expert import ExpertConfig
+
+    with pytest.raises(ValueError, match="speed"):
+        ExpertConfig(speed=0.0)
+    with pytest.raises(ValueError, match="twist_steps"):
+        ExpertConfig(twist_steps=0)
+    assert ExpertConfig().to_dict()["twist_steps"] == 5
