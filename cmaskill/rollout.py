@@ -170,7 +170,6 @@ class ExpertPolicy:
     def __init__(self, noise: float | None = None) -> None:
         self.noise = noise
         self.primitive: str | None = None
-        self.last_attention = None
         self._seed = 0
         self._expert = None
 
@@ -297,7 +296,9 @@ def _run_episode(index: int) -> dict[str, Any]:
     if job.video_dir is not None:
         from cmaskill.video import VideoWriter, camera_images
 
-        writer = VideoWriter(Path(job.video_dir) / f"episode_{index:03d}_seed{seed}.mp4")
+        # room for attention bars only for policies that report attention
+        slots = len(names.MODALITIES) if hasattr(policy, "last_attention") else 0
+        writer = VideoWriter(Path(job.video_dir) / f"episode_{index:03d}_seed{seed}.mp4", bar_slots=slots)
         writer.add(camera_images(obs), f"seed {seed}  step 0  reset")
 
     visited: list[str] = []
