@@ -13,6 +13,7 @@ enabled, ``parts_poses`` (35,) (layouts in ``names``).
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
@@ -29,6 +30,27 @@ from cmaskill_sim.screw import ScrewCoupling
 from cmaskill_sim.sensors import DEFAULT_CAMERAS, Camera, CameraSpec, Tactile
 
 _SPEC_FIELDS = ("eye", "target", "up", "fov_deg", "mount", "near", "far")
+_POS, _ROT6D = names.ACTION_SLICES["pos"], names.ACTION_SLICES["rot6d"]
+
+
+def _action_rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
+    """``geometry.rot6d_to_matrix`` for one (6,) float64 vector, in plain floats (it runs every step).
+
+    The same floating-point operations in the same order as the numpy version (bit-identical results,
+    checked by a test); degenerate inputs go to the numpy version and its fallbacks.
+    """
+    a0, a1, a2, b0, b1, b2 = (float(v) for v in r6)
+    na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    if not na > 1e-9:
+        return rot6d_to_matrix(r6)
+    a0, a1, a2 = a0 / na, a1 / na, a2 / na
+    d = a0 * b0 + a1 * b1 + a2 * b2
+    b0, b1, b2 = b0 - d * a0, b1 - d * a1, b2 - d * a2
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    if not nb > 1e-6:
+        return rot6d_to_matrix(r6)
+    b0, b1, b2 = b0 / nb, b1 / nb, b2 / nb
+    return np.array([[a0, a1, a2], [b0, b1, b2], [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]])
 
 
 @dataclass
@@ -202,15 +224,14 @@ class OneLegEnv(gym.Env):
 
     def step(self, action: np.ndarray):
         a = self._check_action(action)
-        self.robot.set_target(
-            a[names.ACTION_SLICES["pos"]], rot6d_to_matrix(a[names.ACTION_SLICES["rot6d"]]), a[9]
-        )
+        self.robot.set_target(a[_POS], _action_rot6d_to_matrix(a[_ROT6D]), a[9])
         cfg = self.config
+        sim_step, screw_substep, ik_update = self.sim.step, self.screw.substep, self.robot.ik_update
         for i in range(cfg.substeps):
             if i % cfg.ik_every == 0:
-                self.robot.ik_update(min(1.0, (i + cfg.ik_every) / cfg.substeps))
-            self.sim.step()
-            self.screw.substep()
+                ik_update(min(1.0, (i + cfg.ik_every) / cfg.substeps))
+            sim_step()
+            screw_substep()
         self.screw.check_engage()
         self._steps += 1
         self._update_task()
@@ -279,12 +300,22 @@ class OneLegEnv(gym.Env):
         stage = 0
         if task.top_in_corner(top_pos, top_quat):
             stage = 1
+        # One contact query per finger per step, shared with the tactile observation.
+        self._finger_contacts = {
+            link: self.sim.contacts(self.robot.body, link_a=link) for link in (LEFT_FINGER, RIGHT_FINGER)
+        }
         pads = [self._forces_by_body(LEFT_FINGER), self._forces_by_body(RIGHT_FINGER)]
         success = False
         for li, leg in enumerate(self.legs):
             pos, quat = self.sim.base_pose(leg)
             forces = (pads[0].get(leg, 0.0), pads[1].get(leg, 0.0))
-            if task.leg_held(forces, self.sim.has_contact(leg, self.table), float(pos[2])):
+            # The table-contact query only matters once the pads squeeze a lifted leg (leg_held's other
+            # two conditions), so it is skipped otherwise.
+            if (
+                min(forces) >= task.GRASP_FORCE
+                and float(pos[2]) >= task.LIFT_Z
+                and task.leg_held(forces, self.sim.has_contact(leg, self.table), float(pos[2]))
+            ):
                 stage = max(stage, 2)
             if self.screw.engaged_leg(li):
                 stage = max(stage, 3)
@@ -306,7 +337,7 @@ class OneLegEnv(gym.Env):
 
     def _forces_by_body(self, link: int) -> dict[int, float]:
         out: dict[int, float] = {}
-        for c in self.sim.contacts(self.robot.body, link_a=link):
+        for c in self._finger_contacts[link]:
             out[c.body_b] = out.get(c.body_b, 0.0) + c.normal_force
         return out
 
@@ -319,7 +350,7 @@ class OneLegEnv(gym.Env):
             [pos, matrix_to_rot6d(quat_to_matrix(quat)), lin, ang, [self.robot.gripper_width()]]
         ).astype(np.float32)
         if self.config.tactile:
-            obs[names.TACTILE] = self.tactile.read()
+            obs[names.TACTILE] = self.tactile.read(self._finger_contacts)
         poses = []
         for body in self.parts:
             p_, q_ = self.sim.base_pose(body)

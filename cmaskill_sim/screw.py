@@ -50,6 +50,14 @@ MAX_FORCE = 200.0  # N per constraint: the thread holds against the arm pushing 
 # constraint, re-solved every substep) still drives it.
 SPIN_KEEP = 0.3
 STATE_PER_HOLE = 6
+# No leg whose centre is farther than this from the top's centre can pass the engagement test (a stud
+# tip within ENGAGE_OFFSET of a hole, the leg centre at most H_MAX above the assembled height; the tip
+# is |STUD_TIP_Z| from the centre), plus 1 cm: ``check_engage`` skips such legs without the full test.
+_ENGAGE_REACH = (
+    math.hypot(math.hypot(HOLE_OFFSET, HOLE_OFFSET) + ENGAGE_OFFSET, ASSEMBLED_Z + H_MAX - STUD_TIP_Z)
+    - STUD_TIP_Z
+    + 0.01
+)
 
 
 def leg_in_top(
@@ -120,8 +128,13 @@ class ScrewCoupling:
     # ---- engagement -------------------------------------------------------------------------------
     def check_engage(self) -> None:
         """Engage any aligned leg whose stud is in a free sleeve (call after the physics substeps)."""
+        (tx, ty, tz), _ = self.sim.base_pose_tuple(self.top)
+        reach2 = _ENGAGE_REACH * _ENGAGE_REACH
         for li in range(len(self.legs)):
             if self.engaged_leg(li):
+                continue
+            (lx, ly, lz), _ = self.sim.base_pose_tuple(self.legs[li])
+            if (lx - tx) ** 2 + (ly - ty) ** 2 + (lz - tz) ** 2 > reach2:
                 continue
             rel_pos, rel_rot = self.rel_pose(li)
             if rel_rot[2, 2] < self._cos_tol:

@@ -20,7 +20,7 @@ import numpy as np
 
 from cmaskill_sim import names
 from cmaskill_sim.assets_gen import COLORS, FINGER_LEN, PAD_HALF_X, PAD_LEN
-from cmaskill_sim.bullet import BulletSim
+from cmaskill_sim.bullet import BulletSim, Contact
 from cmaskill_sim.geometry import inverse_transform_point, quat_to_matrix, transform_point
 from cmaskill_sim.robot import LEFT_FINGER, RIGHT_FINGER, PandaRobot
 
@@ -115,10 +115,13 @@ class Tactile:
         self.sim, self.robot = sim, robot
         self.z_lo = FINGER_LEN - PAD_LEN
 
-    def pad(self, link: int) -> np.ndarray:
-        """(TACTILE_PER_PAD,) float32 for one finger link."""
+    def pad(self, link: int, contacts: list[Contact] | None = None) -> np.ndarray:
+        """(TACTILE_PER_PAD,) float32 for one finger link; ``contacts``: that link's contact points
+        if already queried this step (else they are queried)."""
         out = np.zeros(names.TACTILE_PER_PAD, dtype=np.float64)
-        contacts = [c for c in self.sim.contacts(self.robot.body, link_a=link) if c.normal_force > 0.0]
+        if contacts is None:
+            contacts = self.sim.contacts(self.robot.body, link_a=link)
+        contacts = [c for c in contacts if c.normal_force > 0.0]
         if not contacts:
             return out.astype(np.float32)
         pos, quat = self.robot.finger_pose(link)
@@ -144,6 +147,13 @@ class Tactile:
         out[_N_TAXELS + 2] = shear[2]
         return out.astype(np.float32)
 
-    def read(self) -> np.ndarray:
-        """(TACTILE_DIM,) float32: left pad then right pad."""
-        return np.concatenate([self.pad(LEFT_FINGER), self.pad(RIGHT_FINGER)])
+    def read(self, contacts: dict[int, list[Contact]] | None = None) -> np.ndarray:
+        """(TACTILE_DIM,) float32: left pad then right pad. ``contacts``: per finger link, its contact
+        points already queried this step (the env shares one query with its task checks)."""
+        contacts = contacts or {}
+        return np.concatenate(
+            [
+                self.pad(LEFT_FINGER, contacts.get(LEFT_FINGER)),
+                self.pad(RIGHT_FINGER, contacts.get(RIGHT_FINGER)),
+            ]
+        )
