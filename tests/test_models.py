@@ -52,6 +52,16 @@ def test_unet_shapes_and_conditioning() -> None:
         unet(torch.randn(1, 10, 10), 0, torch.randn(1, 32))
 
 
+def test_gemm_conv_path_matches_conv1d() -> None:
+    from cmaskill.models.unet import SameConv1d
+
+    conv = SameConv1d(128, 64, 5)
+    x = torch.randn(1, 128, 8)
+    with torch.no_grad():
+        fast = conv(x)  # GEMM path: no grad, small
+    assert torch.allclose(fast, torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2), atol=1e-5)
+
+
 def test_self_attention_returns_softmax_weights() -> None:
     torch.manual_seed(0)
     attn = SelfAttention(32, heads=4)
