@@ -18,6 +18,7 @@ label of the action just selected), ``last_attention`` ({modality: weight} or No
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import inspect
 import json
@@ -247,9 +248,10 @@ def _init_worker(job: _Job, subprocess: bool = True) -> None:
         os.environ.setdefault("OMP_NUM_THREADS", str(job.threads))
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(job.threads)
+    # Nothing that can fail happens here: an exception in a Pool initializer kills the worker and
+    # the pool respawns it forever. Policy and env are built in _run_episode, whose errors reach
+    # the parent.
     _WORKER["job"] = job
-    _WORKER["env"] = _resolve(job.env_factory)(**job.env_kwargs)
-    _WORKER["policy"] = _resolve(job.kind.make)(job.spec)
 
 
 def _reset_policy(policy: Policy, seed: int) -> None:
@@ -281,9 +283,15 @@ def _attention_weights(policy: Policy) -> dict[str, float] | None:
 
 def _run_episode(index: int) -> dict[str, Any]:
     job: _Job = _WORKER["job"]
-    if _WORKER.get("env") is None:  # the previous episode crashed the simulator: start afresh
-        _WORKER["env"] = _resolve(job.env_factory)(**job.env_kwargs)
-    env = _WORKER["env"]
+    if _WORKER.get("policy") is None:  # once per worker
+        _WORKER["policy"] = _resolve(job.kind.make)(job.spec)
+    # A fresh env per episode (~0.1 s): PyBullet keeps contact caches and constraint ids across
+    # resets, so an env reused after other episodes does not replay a seed bit for bit, and the
+    # results would depend on which worker ran which episodes before.
+    old_env = _WORKER.pop("env", None)
+    if old_env is not None:
+        old_env.close()
+    env = _WORKER["env"] = _resolve(job.env_factory)(**job.env_kwargs)
     policy: Policy = _WORKER["policy"]
     seed = job.seed + index
     t_start = time.perf_counter()
@@ -331,12 +339,8 @@ def _run_episode(index: int) -> dict[str, Any]:
     except UserError:
         raise  # bad input (e.g. a policy emitting NaN actions) must surface, not count as a failure
     except Exception as exc:  # noqa: BLE001 - one simulator crash must not lose a long evaluation
-        # the episode counts as a failure at the stage it reached; the env is rebuilt for the next one
+        # the episode counts as a failure at the stage it reached (the next one gets a fresh env)
         error = f"{type(exc).__name__}: {exc}"
-        try:
-            env.close()
-        finally:
-            _WORKER["env"] = None
     finally:
         if writer is not None:
             writer.close()
@@ -353,11 +357,22 @@ def _run_episode(index: int) -> dict[str, Any]:
         "policy_ms_per_step": 1000.0 * policy_s / max(steps, 1),
         "wall_s": time.perf_counter() - t_start,
         "error": error,
+        "final_obs_digest": _obs_digest(obs),
     }
     stats = getattr(policy, "episode_stats", None)
     if callable(stats):
         record["policy_stats"] = stats()
     return record
+
+
+def _obs_digest(obs: Mapping[str, np.ndarray]) -> str:
+    """Short hash of the low-dimensional observation: equal digests = bit-identical final states
+    (how the tests check that results do not depend on the worker count)."""
+    h = hashlib.sha1()
+    for key in (names.PROPRIO, names.PARTS_POSES):
+        if key in obs:
+            h.update(np.ascontiguousarray(obs[key]).tobytes())
+    return h.hexdigest()[:16]
 
 
 def _close_worker() -> None:

@@ -84,21 +84,24 @@ def test_expert_rejects_bad_noise() -> None:
 
 
 def test_runner_with_real_env_same_for_1_and_2_workers() -> None:
+    # 120 steps from seed 40: an env reused after another episode diverges here (checked with a
+    # caching env factory: the digests then differ), so this also checks the fresh env per episode
     kwargs = dict(
         episodes=3,
-        seed=20,
+        seed=40,
         randomness="low",
-        env_overrides={"cameras": (), "tactile": False, "max_steps": 12},
+        env_overrides={"cameras": (), "tactile": False, "max_steps": 120},
         progress=False,
     )
     one = evaluate(PolicySpec(kind="expert"), workers=1, **kwargs)
     two = evaluate(PolicySpec(kind="expert"), workers=2, **kwargs)
-    assert one["seeds"] == two["seeds"] == [20, 21, 22]
+    assert one["seeds"] == two["seeds"] == [40, 41, 42]
     strip = ("wall_s", "policy_ms_per_step")
     recs1 = [{k: v for k, v in r.items() if k not in strip} for r in one["per_episode"]]
     recs2 = [{k: v for k, v in r.items() if k not in strip} for r in two["per_episode"]]
     assert recs1 == recs2
-    assert all(r["steps"] == 12 and r["primitives_visited"][0] == names.PRIMITIVES[0] for r in recs1)
+    assert all(r["steps"] == 120 and r["primitives_visited"][0] == names.PRIMITIVES[0] for r in recs1)
+    assert len({r["final_obs_digest"] for r in recs1}) == 3  # different seeds, different end states
 
 
 @pytest.mark.slow
