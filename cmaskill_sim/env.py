@@ -25,8 +25,16 @@ from cmaskill_sim import names, task
 from cmaskill_sim.bullet import BulletSim
 from cmaskill_sim.errors import UserError
 from cmaskill_sim.geometry import matrix_to_rot6d, quat_to_matrix, rot6d_to_matrix
-from cmaskill_sim.robot import EE_HIGH, EE_LOW, GRIPPER_MAX, LEFT_FINGER, RIGHT_FINGER, PandaRobot
-from cmaskill_sim.screw import ScrewCoupling
+from cmaskill_sim.robot import (
+    EE_HIGH,
+    EE_LOW,
+    GRIPPER_MAX,
+    LEFT_FINGER,
+    RIGHT_FINGER,
+    ControlConfig,
+    PandaRobot,
+)
+from cmaskill_sim.screw import SPIN_KEEP, ScrewCoupling
 from cmaskill_sim.sensors import DEFAULT_CAMERAS, Camera, CameraSpec, Tactile
 
 _SPEC_FIELDS = ("eye", "target", "up", "fov_deg", "mount", "near", "far")
@@ -53,6 +61,33 @@ def _action_rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
     return np.array([[a0, a1, a2], [b0, b1, b2], [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]])
 
 
+# Named physics presets (EnvConfig.physics): the four EnvConfig fields, then the per-substep constants
+# that depend on the substep length (motor position gains, the screw's spin brake). "default" is the
+# recorded physics: never change it. "fast" uses 3x longer substeps; its gains were tuned by expert
+# success (the per-second-equivalent gains, 1 - (1 - g) ** 3, made the insertion fail: 4/16 seeds).
+PHYSICS_PROFILES: dict[str, dict[str, Any]] = {
+    "default": {
+        "timestep": 1.0 / 240.0,
+        "substeps": 24,
+        "ik_every": 8,
+        "solver_iterations": 50,
+        "position_gain": ControlConfig.position_gain,
+        "finger_gain": ControlConfig.finger_gain,
+        "spin_keep": SPIN_KEEP,
+    },
+    "fast": {
+        "timestep": 1.0 / 80.0,
+        "substeps": 8,
+        "ik_every": 2,
+        "solver_iterations": 50,
+        "position_gain": 0.43,
+        "finger_gain": 0.29,
+        "spin_keep": 0.165,
+    },
+}
+_PROFILE_FIELDS = ("timestep", "substeps", "ik_every", "solver_iterations")
+
+
 @dataclass
 class EnvConfig:
     """Everything that defines an env instance (saved as ``env_args`` beside every dataset).
@@ -67,6 +102,15 @@ class EnvConfig:
     ik_every: substeps between differential-IK updates.
     solver_iterations: constraint-solver iterations per substep (PyBullet's default 50; it stops
         early once converged).
+    physics: a named preset of (timestep, substeps, ik_every, solver_iterations), one of
+        PHYSICS_PROFILES; the four fields then take the preset's values (giving any of them another
+        value than its default or the preset's is an error).
+        "default": 1/240 s x 24 substeps, IK every 8, 50 solver iterations: the physics every dataset
+            so far was recorded with (the golden-episode test keeps it bit for bit).
+        "fast": 1/80 s x 8 substeps, IK every 2, 50 iterations, motor gains and the screw's spin
+            brake retuned for the longer substeps (PHYSICS_PROFILES); speed and expert success in benchmarks/bench_sim.py. Not the same
+            physics: never mix with data recorded under "default".
+        With physics="default" and hand-set fields the per-substep gains keep their 1/240 s values.
     camera_overrides: per camera name, fields of CameraSpec to change (eye, target, up, fov_deg, ...).
     """
 
@@ -79,9 +123,11 @@ class EnvConfig:
     substeps: int = 24
     ik_every: int = 8
     solver_iterations: int = 50
+    physics: str = "default"
     camera_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        self._apply_physics_profile()
         self.cameras = tuple(self.cameras)
         task.check_randomness(self.randomness)
         for cam in self.cameras:
@@ -115,6 +161,23 @@ class EnvConfig:
                 raise UserError(
                     f"camera_overrides[{cam!r}] has unknown fields {bad}: use {', '.join(_SPEC_FIELDS)}"
                 )
+
+    def _apply_physics_profile(self) -> None:
+        if self.physics not in PHYSICS_PROFILES:
+            raise UserError(
+                f"unknown physics profile {self.physics!r}: use one of {', '.join(PHYSICS_PROFILES)}"
+            )
+        for name in _PROFILE_FIELDS:
+            value = PHYSICS_PROFILES[self.physics][name]
+            current = getattr(self, name)
+            if current == value:
+                continue
+            if current != PHYSICS_PROFILES["default"][name]:
+                raise UserError(
+                    f"physics={self.physics!r} sets {name}={value!r}, got {name}={current!r}: leave {name} "
+                    "out, or use physics='default' to set the physics fields yourself"
+                )
+            setattr(self, name, value)
 
     def camera_spec(self, cam: str) -> CameraSpec:
         over = {
@@ -157,7 +220,11 @@ class OneLegEnv(gym.Env):
         self.sim = BulletSim(cfg.timestep, solver_iterations=cfg.solver_iterations)
         self.table = self.sim.load("table", "workspace_table.urdf", (0, 0, 0), fixed=True)
         self.fixture = self.sim.load("fixture", "fixture.urdf", (0, 0, 0), fixed=True)
-        self.robot = PandaRobot(self.sim)
+        profile = PHYSICS_PROFILES[cfg.physics]
+        control = replace(
+            ControlConfig(), position_gain=profile["position_gain"], finger_gain=profile["finger_gain"]
+        )
+        self.robot = PandaRobot(self.sim, control)
         self.parts: list[int] = []
         for name in names.PART_NAMES:
             urdf = "table_top.urdf" if name == "table_top" else f"{name}.urdf"
@@ -166,7 +233,7 @@ class OneLegEnv(gym.Env):
             # contacts ~20% faster but their constraints cannot be re-pivoted or snapshotted).
             self.parts.append(self.sim.load(name, urdf, (0, 0, -1.0 - len(self.parts))))
         self.top, self.legs = self.parts[0], self.parts[1:]
-        self.screw = ScrewCoupling(self.sim, self.top, self.legs)
+        self.screw = ScrewCoupling(self.sim, self.top, self.legs, spin_keep=profile["spin_keep"])
         size = cfg.image_size
         self.cameras = {
             cam: Camera(self.sim, cfg.camera_spec(cam), size, size, self.robot) for cam in names.CAMERAS

@@ -94,8 +94,11 @@ class _Coupling:
 class ScrewCoupling:
     """Engages, drives and releases the helical couplings of all four sleeves."""
 
-    def __init__(self, sim: BulletSim, top: int, legs: list[int]) -> None:
+    def __init__(self, sim: BulletSim, top: int, legs: list[int], spin_keep: float = SPIN_KEEP) -> None:
+        """``spin_keep``: fraction of an engaged leg's spin kept per substep (SPIN_KEEP is tuned for
+        1/240 s substeps; a physics profile with longer substeps passes its own)."""
         self.sim, self.top, self.legs = sim, top, legs
+        self.spin_keep = float(spin_keep)
         self.couplings: dict[int, _Coupling] = {}
         self._cos_tol = math.cos(math.radians(ENGAGE_ANGLE_DEG))
 
@@ -224,7 +227,7 @@ class ScrewCoupling:
         lin, ang = self.sim.base_velocity_tuple(leg)
         x, y, z, w = top_quat
         axis = (2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y))  # top's z axis
-        spin = (1.0 - SPIN_KEEP) * (ang[0] * axis[0] + ang[1] * axis[1] + ang[2] * axis[2])
+        spin = (1.0 - self.spin_keep) * (ang[0] * axis[0] + ang[1] * axis[1] + ang[2] * axis[2])
         self.sim.set_base_velocity(leg, lin, [ang[i] - spin * axis[i] for i in range(3)])
 
     # ---- state ------------------------------------------------------------------------------------
