@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import typer
 
 from cli.app import app
@@ -25,6 +27,9 @@ def rollout(
     hierarchical: bool = typer.Option(False, "--hierarchical", help="Run a skills run hierarchically."),
     device: str = typer.Option("cpu", help="Torch device for learned policies: cpu, cuda or auto."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    env_options: str = typer.Option(
+        None, help='Extra env settings as a JSON object, e.g. \'{"physics": "fast"}\' (EnvConfig fields).'
+    ),
 ) -> None:
     """Run episodes, print a summary table, optionally write JSON and videos."""
     from cmaskill.rollout import (
@@ -34,7 +39,12 @@ def rollout(
         policy_spec_from_arg,
         run_rollout,
     )
+    from cmaskill_sim.errors import UserError
 
+    try:
+        options = json.loads(env_options) if env_options else {}
+    except json.JSONDecodeError as exc:
+        raise UserError(f"--env-options is not valid JSON ({exc}): {env_options!r}") from exc
     spec = policy_spec_from_arg(policy, hierarchical=hierarchical, device=device)
     if seed is None:
         seed = 0 if spec.kind == "expert" else UNSEEN_SEED_BASE
@@ -49,6 +59,7 @@ def rollout(
         video_dir=video,
         json_path=json_path,
         progress=progress,
+        env_options=options,
     )
     result = run_rollout(config)
     typer.echo(format_summary(result))

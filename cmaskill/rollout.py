@@ -539,6 +539,7 @@ class RolloutConfig:
     policy: the policy to run. episodes, seed: episode i uses env seed seed + i. randomness: "low"/"med".
     workers: processes. cameras: False = camera-free env (fast; no video). image_size: camera side in
     pixels (None = env default). video_dir: write MP4s there. json_path: write the result there.
+    env_options: extra env constructor kwargs (e.g. {"physics": "fast"}; cameras/image_size win).
     """
 
     policy: PolicySpec = field(default_factory=PolicySpec)
@@ -551,8 +552,11 @@ class RolloutConfig:
     video_dir: str | None = None
     json_path: str | None = None
     progress: bool = True
+    env_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.env_options, dict) or not all(isinstance(k, str) for k in self.env_options):
+            raise UserError(f"env_options must be a JSON object of env settings, got {self.env_options!r}")
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise UserError(f"episodes must be a positive integer, got {self.episodes!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
@@ -569,7 +573,7 @@ class RolloutConfig:
             raise UserError("--video needs camera images: drop --no-cameras")
 
     def env_overrides(self) -> dict[str, Any]:
-        overrides: dict[str, Any] = {}
+        overrides: dict[str, Any] = dict(self.env_options)
         if not self.cameras:
             overrides["cameras"] = ()
         if self.image_size is not None:
