@@ -162,6 +162,10 @@ class BulletSim:
         states = p.getJointStates(body, joints, physicsClientId=self.cid)
         return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
+    def joint_positions(self, body: int, joints: list[int]) -> np.ndarray:
+        """Positions only (cheaper than ``joint_states``)."""
+        return np.array([s[0] for s in p.getJointStates(body, joints, physicsClientId=self.cid)])
+
     def reset_joint(self, body: int, joint: int, q: float, qd: float = 0.0) -> None:
         self.client.resetJointState(body, joint, float(q), float(qd))
 
@@ -189,7 +193,7 @@ class BulletSim:
             )
             return
         for j, q, f in zip(joints, targets, forces, strict=True):
-            self.client.setJointMotorControl2(
+            p.setJointMotorControl2(
                 body,
                 j,
                 p.POSITION_CONTROL,
@@ -198,6 +202,7 @@ class BulletSim:
                 positionGain=position_gain,
                 velocityGain=velocity_gain,
                 maxVelocity=float(max_velocity),
+                physicsClientId=self.cid,
             )
 
     def link_state(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -222,6 +227,14 @@ class BulletSim:
         zeros = [0.0] * len(q)
         jl, ja = p.calculateJacobian(body, link, [0.0, 0.0, 0.0], q, zeros, zeros, physicsClientId=self.cid)
         return np.array(jl), np.array(ja)
+
+    def jacobian_6(self, body: int, link: int, q_movable: np.ndarray, columns: int) -> np.ndarray:
+        """(6, columns) stacked linear and angular Jacobian of ``link``'s frame origin, first ``columns``
+        movable joints only (one array built straight from PyBullet's rows; see ``jacobian``)."""
+        q = [float(v) for v in q_movable]
+        zeros = [0.0] * len(q)
+        jl, ja = p.calculateJacobian(body, link, [0.0, 0.0, 0.0], q, zeros, zeros, physicsClientId=self.cid)
+        return np.array([row[:columns] for row in jl] + [row[:columns] for row in ja])
 
     # ---- contacts and constraints -----------------------------------------------------------------
     def contacts(self, body_a: int, link_a: int | None = None, body_b: int | None = None) -> list[Contact]:

@@ -27,6 +27,7 @@ HAND_LINK = 8
 EE_LINK = 11
 ARM_FORCES = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 FINGER_FORCE = 20.0  # N per finger (URDF effort limit)
+_ALL_JOINTS = ARM_JOINTS + FINGER_JOINTS
 
 
 @dataclass(frozen=True)
@@ -103,7 +104,7 @@ class PandaRobot:
         return q[:7], q[7:]
 
     def gripper_width(self) -> float:
-        _, qf = self.joint_positions()
+        qf = self.sim.joint_positions(self.body, FINGER_JOINTS)
         return float(qf.sum())
 
     def hand_pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -170,7 +171,7 @@ class PandaRobot:
             tgt_rot = _axis_angle_matrix(self._rot_axis, frac * self._rot_angle) @ self._start_rot
         else:
             tgt_rot = self._goal_rot
-        q_all, _ = self.sim.joint_states(self.body, ARM_JOINTS + FINGER_JOINTS)
+        q_all = self.sim.joint_positions(self.body, _ALL_JOINTS)
         q = q_all[:7]
         pos, rot = self.sim.link_pose(self.body, EE_LINK)
         e_pos = tgt_pos - pos
@@ -180,8 +181,7 @@ class PandaRobot:
             e_pos *= cfg.max_step_pos / n_pos
         if n_rot > cfg.max_step_rot:
             e_rot *= cfg.max_step_rot / n_rot
-        jl, ja = self.sim.jacobian(self.body, EE_LINK, q_all)
-        jac = np.vstack([jl[:, :7], ja[:, :7]])  # (6, 7): arm columns only
+        jac = self.sim.jacobian_6(self.body, EE_LINK, q_all, 7)  # (6, 7): arm columns only
         # Damped least squares: dq = J^T (J J^T + lambda^2 I)^-1 e.
         jpinv = jac.T @ np.linalg.inv(jac @ jac.T + (cfg.damping**2) * _EYE6)
         dq = jpinv @ np.concatenate([e_pos, e_rot])

@@ -131,13 +131,23 @@ class ScrewCoupling:
     # ---- engagement -------------------------------------------------------------------------------
     def check_engage(self) -> None:
         """Engage any aligned leg whose stud is in a free sleeve (call after the physics substeps)."""
-        (tx, ty, tz), _ = self.sim.base_pose_tuple(self.top)
+        (tx, ty, tz), (qx, qy, qz, qw) = self.sim.base_pose_tuple(self.top)
+        # The top's z axis (third column of its rotation matrix), for the cheap pre-tests below.
+        zx, zy, zz = 2 * (qx * qz + qy * qw), 2 * (qy * qz - qx * qw), 1 - 2 * (qx * qx + qy * qy)
         reach2 = _ENGAGE_REACH * _ENGAGE_REACH
         for li in range(len(self.legs)):
             if self.engaged_leg(li):
                 continue
-            (lx, ly, lz), _ = self.sim.base_pose_tuple(self.legs[li])
-            if (lx - tx) ** 2 + (ly - ty) ** 2 + (lz - tz) ** 2 > reach2:
+            (lx, ly, lz), (ax, ay, az, aw) = self.sim.base_pose_tuple(self.legs[li])
+            dx, dy, dz = lx - tx, ly - ty, lz - tz
+            if dx * dx + dy * dy + dz * dz > reach2:
+                continue
+            # Pre-tests with margins far above rounding (1e-6, 1 mm) so they only skip legs that the
+            # full test below would reject too: tilted legs (lying ones) and legs below the thread.
+            lzx, lzy, lzz = 2 * (ax * az + ay * aw), 2 * (ay * az - ax * aw), 1 - 2 * (ax * ax + ay * ay)
+            if zx * lzx + zy * lzy + zz * lzz < self._cos_tol - 1e-6:
+                continue
+            if zx * dx + zy * dy + zz * dz < ASSEMBLED_Z - 0.003 - 0.001:
                 continue
             rel_pos, rel_rot = self.rel_pose(li)
             if rel_rot[2, 2] < self._cos_tol:
