@@ -316,6 +316,21 @@ class BulletSim:
         self.client.removeConstraint(cid)
 
     # ---- rendering --------------------------------------------------------------------------------
+    def link_colors(self, body: int) -> dict[int, tuple[float, float, float, float]]:
+        """RGBA of each link's (first) visual shape, by link index (-1 = base)."""
+        out: dict[int, tuple[float, float, float, float]] = {}
+        for v in p.getVisualShapeData(body, physicsClientId=self.cid):
+            out.setdefault(v[1], tuple(v[7]))
+        return out
+
+    def set_link_color(self, body: int, link: int, rgba: tuple[float, float, float, float]) -> None:
+        """Colour of all of a link's visual shapes (alpha 0: TinyRenderer skips them)."""
+        p.changeVisualShape(body, link, rgbaColor=rgba, physicsClientId=self.cid)
+
+    def link_aabbs(self, body: int, links: list[int]) -> np.ndarray:
+        """(n, 2, 3) world AABB (min, max corners) of each link's collision shape."""
+        return np.array([p.getAABB(body, link, physicsClientId=self.cid) for link in links])
+
     def view_matrix(self, eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> list[float]:
         return self.client.computeViewMatrix(
             list(map(float, eye)), list(map(float, target)), list(map(float, up))

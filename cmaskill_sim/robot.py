@@ -28,6 +28,9 @@ EE_LINK = 11
 ARM_FORCES = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 FINGER_FORCE = 20.0  # N per finger (URDF effort limit)
 _ALL_JOINTS = ARM_JOINTS + FINGER_JOINTS
+# Links whose visual shape is their collision mesh (same file, same origin in the URDF): their
+# collision AABB bounds what the renderer draws (sensors.Camera culls them by it).
+VISUAL_IS_COLLISION_LINKS = [-1, 0, 1, 2, 3, 4, 5, 6, HAND_LINK]
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from cmaskill_sim import names
 from cmaskill_sim.assets_gen import COLORS, FINGER_LEN, PAD_HALF_X, PAD_LEN
 from cmaskill_sim.bullet import BulletSim, Contact
 from cmaskill_sim.geometry import inverse_transform_point, quat_to_matrix, transform_point
-from cmaskill_sim.robot import LEFT_FINGER, RIGHT_FINGER, PandaRobot
+from cmaskill_sim.robot import LEFT_FINGER, RIGHT_FINGER, VISUAL_IS_COLLISION_LINKS, PandaRobot
 
 # The workspace table is painted into the background (it has no visual shape; see BulletSim.render).
 TABLE_RGB = np.array([int(round(255 * float(c))) for c in COLORS["table"].split()[:3]], dtype=np.uint8)
@@ -55,15 +55,57 @@ DEFAULT_CAMERAS: dict[str, CameraSpec] = {
 }
 
 
+# Frustum culling margins: AABBs grown by this (m), the frustum's side planes widened by this fraction.
+_CULL_PAD = 0.005
+_CULL_WIDEN = 0.05
+
+
 class Camera:
-    """Renders one ``CameraSpec`` at a fixed image size."""
+    """Renders one ``CameraSpec`` at a fixed image size.
+
+    Panda links entirely outside the view frustum (by their collision AABB, with a margin) are hidden
+    for the render (alpha 0: TinyRenderer then skips their triangles; most of the arm is out of the wrist
+    camera's view and its base out of the front one's), and shown again right after, so the images are
+    the same as without culling, bit for bit, and every render elsewhere sees the whole robot.
+    """
 
     def __init__(
-        self, sim: BulletSim, spec: CameraSpec, width: int, height: int, robot: PandaRobot | None
+        self,
+        sim: BulletSim,
+        spec: CameraSpec,
+        width: int,
+        height: int,
+        robot: PandaRobot | None,
+        cull: bool = True,
     ) -> None:
         self.sim, self.spec, self.width, self.height, self.robot = sim, spec, width, height, robot
         self.proj = sim.projection_matrix(spec.fov_deg, width / height, spec.near, spec.far)
         self._static_view = sim.view_matrix(spec.eye, spec.target, spec.up) if spec.mount == "world" else None
+        self._proj_m = np.array(self.proj, dtype=np.float64).reshape(4, 4).T  # PyBullet: column-major
+        self._cull_links: list[int] = []
+        self._static_planes: np.ndarray | None = None
+        if cull and robot is not None:
+            colors = sim.link_colors(robot.body)
+            self._cull_links = [link for link in VISUAL_IS_COLLISION_LINKS if link in colors]
+            self._colors = [colors[link] for link in self._cull_links]
+
+    def _outside(self, view: list[float]) -> list[int]:
+        """Indices into ``_cull_links`` of the links whose padded AABB lies outside one frustum plane."""
+        box = self.sim.link_aabbs(self.robot.body, self._cull_links)  # (n, 2, 3)
+        centre = 0.5 * (box[:, 0] + box[:, 1])
+        half = 0.5 * (box[:, 1] - box[:, 0]) + _CULL_PAD
+        if view is self._static_view and self._static_planes is not None:
+            planes = self._static_planes
+        else:
+            m = self._proj_m @ np.array(view, dtype=np.float64).reshape(4, 4).T  # world -> clip
+            # Clip-space half-spaces a . (x, y, z, 1) >= 0 (valid behind the camera too): left, right,
+            # bottom, top (widened), near. A box is outside a plane when its highest corner is below it.
+            w = (1.0 + _CULL_WIDEN) * m[3]
+            planes = np.stack([w + m[0], w - m[0], w + m[1], w - m[1], m[3] + m[2]])  # (5, 4)
+            if view is self._static_view:
+                self._static_planes = planes
+        top = centre @ planes[:, :3].T + half @ np.abs(planes[:, :3]).T + planes[:, 3]  # (n, 5)
+        return np.flatnonzero((top < 0.0).any(axis=1)).tolist()
 
     def view(self) -> list[float]:
         if self._static_view is not None:
@@ -77,7 +119,18 @@ class Camera:
 
     def render(self) -> np.ndarray:
         """(height, width, 3) uint8."""
-        return self.sim.render(self.width, self.height, self.view(), self.proj, TABLE_RGB)
+        view = self.view()
+        if not self._cull_links:
+            return self.sim.render(self.width, self.height, view, self.proj, TABLE_RGB)
+        hidden = self._outside(view)
+        body = self.robot.body
+        for i in hidden:
+            self.sim.set_link_color(body, self._cull_links[i], (*self._colors[i][:3], 0.0))
+        try:
+            return self.sim.render(self.width, self.height, view, self.proj, TABLE_RGB)
+        finally:
+            for i in hidden:
+                self.sim.set_link_color(body, self._cull_links[i], self._colors[i])
 
 
 _N_TAXELS = names.TAXEL_ROWS * names.TAXEL_COLS
