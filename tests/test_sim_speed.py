@@ -1,0 +1,100 @@
+"""Simulator speed work: the shortcuts give the same results as the plain code, and the physics profiles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cmaskill_sim import names
+from cmaskill_sim.env import PHYSICS_PROFILES, EnvConfig, OneLegEnv, _action_rot6d_to_matrix
+from cmaskill_sim.errors import UserError
+from cmaskill_sim.geometry import rot6d_to_matrix
+from cmaskill_sim.robot import ARM_JOINTS
+
+
+def test_action_rot6d_fast_path_is_bit_identical() -> None:
+    rng = np.random.default_rng(0)
+    cases = [rng.normal(size=6) for _ in range(3000)]
+    cases += [c.astype(np.float32).astype(np.float64) for c in cases[:1000]]
+    cases += [
+        np.zeros(6),
+        np.r_[1.0, 0, 0, 2.0, 0, 0],
+        np.r_[0, 0, 0, 0, 1.0, 0],
+        np.r_[1e-12, 0, 0, 0, 1, 0],
+    ]
+    for c in cases:
+        assert np.array_equal(_action_rot6d_to_matrix(c), rot6d_to_matrix(c)), c
+
+
+def test_frustum_culling_leaves_images_unchanged_and_restores_colours() -> None:
+    env = OneLegEnv(image_size=48)
+    try:
+        env.reset(seed=1)
+        rng = np.random.default_rng(0)
+        body = env.robot.body
+        colours = env.sim.link_colors(body)
+        culled_any = 0
+        for _ in range(6):
+            # Random arm postures within the joint limits: links in and out of both views.
+            q = rng.uniform(env.robot.lower, env.robot.upper)
+            for j, qj in zip(ARM_JOINTS, q, strict=True):
+                env.sim.reset_joint(body, j, float(qj))
+            for cam in env.cameras.values():
+                culled_any += len(cam._outside(cam.view()))
+                with_cull = cam.render()
+                links, cam._cull_links = cam._cull_links, []
+                plain = cam.render()
+                cam._cull_links = links
+                assert np.array_equal(with_cull, plain)
+                assert env.sim.link_colors(body) == colours  # nothing left hidden
+        assert culled_any > 0  # the test exercised the culling
+    finally:
+        env.close()
+
+
+def test_physics_profiles_fill_the_fields() -> None:
+    fast = EnvConfig(physics="fast")
+    for key in ("timestep", "substeps", "ik_every", "solver_iterations"):
+        assert getattr(fast, key) == PHYSICS_PROFILES["fast"][key]
+    assert EnvConfig.from_dict(fast.to_dict()) == fast
+    assert EnvConfig().substeps == 24 and EnvConfig().physics == "default"
+    with pytest.raises(UserError, match="substeps"):
+        EnvConfig(physics="fast", substeps=12)
+    with pytest.raises(UserError, match="unknown physics profile 'turbo'"):
+        EnvConfig(physics="turbo")
+
+
+def test_fast_profile_env_steps() -> None:
+    env = OneLegEnv(physics="fast", cameras=(), tactile=True)
+    try:
+        obs, _ = env.reset(seed=0)
+        assert env.robot.control.position_gain == PHYSICS_PROFILES["fast"]["position_gain"]
+        assert env.screw.spin_keep == PHYSICS_PROFILES["fast"]["spin_keep"]
+        z0 = float(obs[names.PROPRIO][2])
+        a = np.concatenate([obs[names.PROPRIO][:9], [0.065]]).astype(np.float32)
+        a[2] += 0.03
+        for _ in range(10):
+            obs, *_ = env.step(a)
+        # The retuned gains still track a 3 cm lift within a few mm after 1 s.
+        assert abs(float(obs[names.PROPRIO][2]) - (z0 + 0.03)) < 0.005
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_fast_profile_expert_succeeds() -> None:
+    from cmaskill_sim.expert import ScriptedExpert
+
+    env = OneLegEnv(physics="fast", cameras=(), tactile=False, randomness="med")
+    try:
+        for seed in (500, 501):
+            obs, _ = env.reset(seed=seed)
+            expert = ScriptedExpert(seed=seed)
+            expert.reset(obs)
+            for _ in range(names.MAX_EPISODE_STEPS):
+                obs, _, terminated, truncated, info = env.step(expert.act(obs))
+                if terminated or truncated:
+                    break
+            assert info["success"], (seed, info)
+    finally:
+        env.close()
