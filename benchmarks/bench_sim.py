@@ -1,12 +1,22 @@
-"""Simulator speed: env steps per second on one core, with both cameras (96x96) + tactile and with
-cameras off, and the split between physics/control and rendering.
+"""Simulator speed: env steps per second on one core, per physics profile (EnvConfig.physics), with both
+cameras (96x96) + tactile and with cameras and tactile off, and where a step's time goes.
 
-Run: ``python benchmarks/bench_sim.py [--steps 300] [--image-size 96] [--substeps N]``. The env replays
-the scripted expert's actions of a few seeds (the contact-heavy work of a real collection). Not a
-test. Rates are by CPU time of this process (robust to other load on a shared machine; wall-clock is
-printed beside them), median of three episodes. Reference point measured on this kind of
-machine (REFERENCE.md): panda-gym PandaPickAndPlace-v3 with one 96x96 TinyRenderer camera does 25.6
-env steps/s, 827 without rendering.
+Run: ``python benchmarks/bench_sim.py [--steps 300] [--image-size 96] [--profiles default,fast]``. Not a
+test. The env replays the scripted expert's actions of seeds 0, 1, 2 (pushing, grasping, inserting,
+screwing: the contact-heavy work of a real collection), recorded under the same profile.
+
+Rates are by CPU time of this process (time.process_time: robust to other load on the shared 2-core
+machine; wall-clock is printed beside them), median of three episodes. The split comes from a fourth,
+instrumented pass (timers around every stepSimulation, camera render and tactile read): physics =
+PyBullet's stepSimulation; render = the enabled cameras (TinyRenderer + frustum culling); tactile =
+the tactile read; python = the rest of env.step (IK, screw coupling, task checks, observation
+assembly). The timers themselves add a little to the instrumented total.
+
+Reference points measured on this kind of machine (REFERENCE.md): panda-gym PandaPickAndPlace-v3 with
+one 96x96 TinyRenderer camera does 25.6 env steps/s, 827 without rendering; Panda + plane physics alone
+~27,000 stepSimulation/s (printed as a calibration to scale numbers from a loaded or different machine).
+Expert success under a profile: ``cmaskill rollout --policy expert --episodes 20 --seed 500 --randomness
+low --no-cameras --workers 2 --env-options '{"physics": "fast"}'`` (and ``--randomness med``).
 """
 
 from __future__ import annotations
@@ -14,6 +24,8 @@ from __future__ import annotations
 import argparse
 import statistics
 import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -22,15 +34,15 @@ from cmaskill_sim.env import EnvConfig, OneLegEnv
 
 PANDA_GYM_ONE_CAMERA = 25.6
 PANDA_GYM_NO_CAMERA = 827.0
+TARGET_FULL, TARGET_BARE = 150.0, 600.0
 
 
-def _actions(env: OneLegEnv, n: int, seed: int) -> list[np.ndarray]:
-    """The scripted expert's actions for episode ``seed`` (pushing, grasping, inserting, screwing: the
-    contact-heavy work a real collection does), recorded in a camera-free copy of ``env``; at most n."""
+def _actions(cfg: EnvConfig, n: int, seed: int) -> list[np.ndarray]:
+    """The scripted expert's actions for episode ``seed`` under ``cfg``'s physics (at most n), recorded
+    in a camera-free env."""
     from cmaskill_sim.expert import ScriptedExpert
 
-    cfg = EnvConfig.from_dict({**env.config.to_dict(), "cameras": [], "tactile": True})
-    rec = OneLegEnv(config=cfg)
+    rec = OneLegEnv(config=EnvConfig.from_dict({**cfg.to_dict(), "cameras": [], "tactile": True}))
     try:
         obs, _ = rec.reset(seed=seed)
         expert = ScriptedExpert(seed=seed)
@@ -44,45 +56,61 @@ def _actions(env: OneLegEnv, n: int, seed: int) -> list[np.ndarray]:
                 break
     finally:
         rec.close()
-    env.reset(seed=seed)
     return out
 
 
-def steps_per_second(env: OneLegEnv, n: int, repeats: int = 3) -> tuple[float, float]:
-    """Median steps/s by CPU time of this process and by wall time (equal on an idle core)."""
-    cpu, wall = [], []
-    for r in range(repeats):
-        acts = _actions(env, n, seed=r)
-        c0, w0 = time.process_time(), time.perf_counter()
+def _timed(fn: Callable[..., Any], acc: list[float]) -> Callable[..., Any]:
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        t = time.process_time()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            acc[0] += time.process_time() - t
+
+    return wrapper
+
+
+def measure(cfg: EnvConfig, n: int, episodes: list[list[np.ndarray]]) -> dict[str, float]:
+    """Steps/s (median over episodes, CPU and wall) and the per-step split in ms for one env config."""
+    env = OneLegEnv(config=cfg)
+    try:
+        cpu, wall = [], []
+        for seed, acts in enumerate(episodes):
+            env.reset(seed=seed)
+            c0, w0 = time.process_time(), time.perf_counter()
+            for a in acts:
+                env.step(a)
+            cpu.append(len(acts) / (time.process_time() - c0))
+            wall.append(len(acts) / (time.perf_counter() - w0))
+        # Instrumented pass (instance attributes shadow the methods env.step looks up).
+        phys, rend, tact = [0.0], [0.0], [0.0]
+        env.sim.step = _timed(env.sim.step, phys)  # type: ignore[method-assign]
+        for cam in env.cameras.values():
+            cam.render = _timed(cam.render, rend)  # type: ignore[method-assign]
+        env.tactile.read = _timed(env.tactile.read, tact)  # type: ignore[method-assign]
+        acts = episodes[0]
+        env.reset(seed=0)
+        phys[0] = rend[0] = tact[0] = 0.0
+        c0 = time.process_time()
         for a in acts:
             env.step(a)
-        cpu.append(len(acts) / (time.process_time() - c0))
-        wall.append(len(acts) / (time.perf_counter() - w0))
-    return statistics.median(cpu), statistics.median(wall)
-
-
-def render_seconds(env: OneLegEnv, n: int) -> float:
-    """Seconds per observation spent rendering the enabled cameras."""
-    env.reset(seed=0)
-    cams = [env.cameras[c] for c in env.config.cameras]
-    t0 = time.process_time()
-    for _ in range(n):
-        for cam in cams:
-            cam.render()
-    return (time.process_time() - t0) / n
-
-
-def tactile_seconds(env: OneLegEnv, n: int) -> float:
-    env.reset(seed=0)
-    t0 = time.process_time()
-    for _ in range(n):
-        env.tactile.read()
-    return (time.process_time() - t0) / n
+        total = (time.process_time() - c0) / len(acts)
+        k = 1e3 / len(acts)
+        physics, render, tactile = phys[0] * k, rend[0] * k, tact[0] * k
+        return {
+            "rate": statistics.median(cpu),
+            "wall": statistics.median(wall),
+            "physics": physics,
+            "render": render,
+            "tactile": tactile,
+            "python": 1e3 * total - physics - render - tactile,
+        }
+    finally:
+        env.close()
 
 
 def calibration_steps_per_second(n: int = 2000) -> float:
-    """REFERENCE's physics anchor (pybullet_data Panda + plane, 240 Hz, no control): ~27,000 steps/s
-    on this kind of machine; printed so numbers from a loaded or different machine can be scaled."""
+    """REFERENCE's physics anchor (pybullet_data Panda + plane, 240 Hz, no control): ~27,000 steps/s."""
     import pybullet as p
     import pybullet_data
     from pybullet_utils import bullet_client
@@ -106,47 +134,46 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300, help="at most this many steps of each expert episode")
     ap.add_argument("--image-size", type=int, default=96)
-    ap.add_argument("--substeps", type=int, default=None, help="physics substeps per action (default: env's)")
+    ap.add_argument("--profiles", default="default,fast", help="comma-separated EnvConfig.physics names")
     args = ap.parse_args()
 
-    physics = {}
-    if args.substeps is not None:
-        physics = {"substeps": args.substeps, "timestep": 0.1 / args.substeps}
-        physics["ik_every"] = max(1, args.substeps // 3)
-    full = OneLegEnv(image_size=args.image_size, cameras=names.CAMERAS, tactile=True, **physics)
-    bare = OneLegEnv(cameras=(), tactile=False, **physics)
-    full_rate, full_wall = steps_per_second(full, args.steps)
-    bare_rate, bare_wall = steps_per_second(bare, args.steps)
-    t_render = render_seconds(full, 200)
-    t_tactile = tactile_seconds(full, 200)
-    t_full = 1.0 / full_rate
-    t_physics = 1.0 / bare_rate
-    substeps, timestep = full.config.substeps, full.config.timestep
-    full.close()
-    bare.close()
+    rows = []
+    for profile in args.profiles.split(","):
+        base = EnvConfig(physics=profile)
+        episodes = [_actions(base, args.steps, seed) for seed in range(3)]
+        full = EnvConfig(physics=profile, image_size=args.image_size, cameras=names.CAMERAS, tactile=True)
+        bare = EnvConfig(physics=profile, cameras=(), tactile=False)
+        sub = f"{base.substeps}x{1e3 * base.timestep:.2f}ms"
+        rows.append(
+            (
+                profile,
+                sub,
+                f"2 cams {args.image_size}px + tactile",
+                TARGET_FULL,
+                measure(full, args.steps, episodes),
+            )
+        )
+        rows.append((profile, sub, "cameras + tactile off", TARGET_BARE, measure(bare, args.steps, episodes)))
 
-    print(f"cmaskill_sim OneLeg-v0, one core, {substeps} substeps of {timestep:.5f} s per action")
-    print("steps/s by CPU time of this process (wall-clock in brackets; equal on an idle machine)")
-    print(f"{'configuration':52s} {'steps/s':>9s} {'(wall)':>9s} {'ms/step':>9s} {'target':>8s}")
-    label = f"both cameras {args.image_size}x{args.image_size} + tactile"
-    print(f"{label:52s} {full_rate:9.1f} {full_wall:9.1f} {1e3 * t_full:9.2f} {'>= 150':>8s}")
-    print(
-        f"{'cameras off, tactile off':52s} {bare_rate:9.1f} {bare_wall:9.1f} {1e3 * t_physics:9.2f} {'>= 600':>8s}"
+    print("cmaskill_sim OneLeg-v0, one process; steps/s by CPU time of the process (wall in brackets)")
+    print("split: ms of CPU per env step, from an instrumented pass over the seed-0 episode")
+    head = (
+        f"{'profile':8s} {'substeps':12s} {'observation':24s} {'steps/s':>8s} {'(wall)':>8s} {'target':>7s}"
     )
-    for label, rate in (
-        ("panda-gym PickAndPlace, 1 camera 96x96 (REFERENCE)", PANDA_GYM_ONE_CAMERA),
-        ("panda-gym PickAndPlace, no camera (REFERENCE)", PANDA_GYM_NO_CAMERA),
-    ):
-        print(f"{label:52s} {rate:9.1f} {'':9s} {1e3 / rate:9.2f}")
+    print(head + f" {'ms/step':>8s} {'physics':>8s} {'render':>7s} {'tactile':>8s} {'python':>7s}")
+    for profile, sub, obs, target, r in rows:
+        ok = "ok" if r["rate"] >= target else "MISS"
+        print(
+            f"{profile:8s} {sub:12s} {obs:24s} {r['rate']:8.1f} {r['wall']:8.1f} {f'>={target:.0f}':>7s}"
+            f" {1e3 / r['rate']:8.2f} {r['physics']:8.2f} {r['render']:7.2f} {r['tactile']:8.2f}"
+            f" {r['python']:7.2f}  {ok}"
+        )
+    print("reference anchors (REFERENCE.md, this kind of machine):")
+    print(f"  panda-gym PickAndPlace, 1 camera 96x96: {PANDA_GYM_ONE_CAMERA:8.1f} steps/s")
+    print(f"  panda-gym PickAndPlace, no camera:      {PANDA_GYM_NO_CAMERA:8.1f} steps/s")
     print(
-        f"{'calibration: Panda + plane stepSimulation/s':52s} {calibration_steps_per_second():9.0f}   (REFERENCE ~27,000)"
+        f"  calibration, Panda + plane stepSimulation/s: {calibration_steps_per_second():8.0f} (REFERENCE ~27,000)"
     )
-    print("split of one full step (ms of CPU):")
-    print(f"  physics + control ({substeps} substeps, IK, coupling)  {1e3 * t_physics:7.2f}")
-    print(f"  rendering (2 cameras)                           {1e3 * t_render:7.2f}")
-    print(f"  tactile                                         {1e3 * t_tactile:7.2f}")
-    rest = max(t_full - t_physics - t_render - t_tactile, 0.0)
-    print(f"  rest (observation assembly, task checks)        {1e3 * rest:7.2f}")
 
 
 if __name__ == "__main__":
