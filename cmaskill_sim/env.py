@@ -108,8 +108,12 @@ class EnvConfig:
         "default": 1/240 s x 24 substeps, IK every 8, 50 solver iterations: the physics every dataset
             so far was recorded with (the golden-episode test keeps it bit for bit).
         "fast": 1/80 s x 8 substeps, IK every 2, 50 iterations, motor gains and the screw's spin
-            brake retuned for the longer substeps (PHYSICS_PROFILES); speed and expert success in benchmarks/bench_sim.py. Not the same
-            physics: never mix with data recorded under "default".
+            brake retuned for the longer substeps (PHYSICS_PROFILES). Measured (benchmarks/bench_sim.py,
+            CPU time, loaded 2-core machine): camera-free 324 vs 141 steps/s for "default" (2.3x),
+            both cameras + tactile 114 vs 83. Expert (``cmaskill rollout --policy expert --episodes 20
+            --seed 500 --no-cameras --workers 2 --env-options '{"physics": "fast"}'``): 20/20 at low,
+            20/20 at med, mean 217 / 218 steps. Not the same physics: never mix with data recorded
+            under "default".
         With physics="default" and hand-set fields the per-substep gains keep their 1/240 s values.
     camera_overrides: per camera name, fields of CameraSpec to change (eye, target, up, fov_deg, ...).
     """
