@@ -171,6 +171,8 @@ class EnvConfig:
             raise UserError(
                 f"unknown physics profile {self.physics!r}: use one of {', '.join(PHYSICS_PROFILES)}"
             )
+        if self.physics == "default":  # the fields are the user's (their defaults are this profile)
+            return
         for name in _PROFILE_FIELDS:
             value = PHYSICS_PROFILES[self.physics][name]
             current = getattr(self, name)

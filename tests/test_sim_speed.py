@@ -60,6 +60,8 @@ def test_physics_profiles_fill_the_fields() -> None:
     assert EnvConfig().substeps == 24 and EnvConfig().physics == "default"
     with pytest.raises(UserError, match="substeps"):
         EnvConfig(physics="fast", substeps=12)
+    custom = EnvConfig(timestep=1.0 / 120.0, substeps=12, ik_every=4)  # default profile: fields are free
+    assert (custom.substeps, custom.physics) == (12, "default")
     with pytest.raises(UserError, match="unknown physics profile 'turbo'"):
         EnvConfig(physics="turbo")
 
