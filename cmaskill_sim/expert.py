@@ -19,7 +19,7 @@ The script follows FurnitureBench's own leg expert (REFERENCE.md) in six primiti
 Inputs are only ``obs[parts_poses]``, ``obs[proprio]`` (and the part geometry the task defines); the
 actions are absolute end-effector targets (position 3 | rot6d 6 | gripper width 1, metres). Each
 episode varies approach offsets, heights, speeds and the twist angle from the expert's own seeded RNG;
-``noise`` adds Gaussian noise (m) to the commanded positions.
+``noise`` adds Gaussian noise (std in m) to the commanded positions of free-space moves.
 
 The script is a Python generator: each ``yield`` is one action, and ``self.obs`` always holds the
 latest observation when it resumes, so every phase re-measures the world: grasps are re-aimed just
@@ -248,11 +248,13 @@ class ScriptedExpert:
             rot_tol=c.rot_tol,
         )
 
-    def _action(self) -> Action:
+    def _action(self, noisy: bool = False) -> Action:
+        """The commanded pose as an action; ``noisy`` adds the position noise (free-space moves only:
+        near parts the script is precise, so noise varies the demos without breaking grasps)."""
         # stay inside the env's end-effector box so closed-loop increments never wind up outside it
         self.cmd_pos = np.clip(self.cmd_pos, EE_LOW, EE_HIGH)
         pos = self.cmd_pos
-        if self.noise > 0.0:
+        if noisy and self.noise > 0.0:
             pos = pos + self.rng.normal(0.0, self.noise, size=3)
         return np.concatenate([pos, matrix_to_rot6d(self.cmd_rot), [self.cmd_width]]).astype(np.float32)
 
@@ -264,9 +266,10 @@ class ScriptedExpert:
         settle: int = 6,
         tol: float | None = None,
         ang_speed: float | None = None,
+        noisy: bool = False,
     ) -> Script:
         """Move the commanded pose to (pos, rot) at bounded speed, then wait (at most ``settle`` steps)
-        until the measured pose is within tolerance."""
+        until the measured pose is within tolerance. ``noisy``: a free-space move (gets action noise)."""
         cfg = self.cfg
         speed = cfg.speed if speed is None else speed
         tol = cfg.pos_tol if tol is None else tol
@@ -285,7 +288,7 @@ class ScriptedExpert:
             self.cmd_rot = _axis_rot(e, frac * ang) @ self.cmd_rot if ang > 1e-9 else goal_rot
             if frac >= 1.0:
                 self.cmd_pos, self.cmd_rot = goal_pos.copy(), goal_rot.copy()
-            yield self._action()
+            yield self._action(noisy)
             if frac >= 1.0:
                 break
         for _ in range(settle):
@@ -345,7 +348,7 @@ class ScriptedExpert:
             )
             self.cmd_width = GRIPPER_OPEN
             grasp, rot = self._rim_grasp(local)
-            yield from self._goto(grasp + [0, 0, cfg.hover], rot)
+            yield from self._goto(grasp + [0, 0, cfg.hover], rot, noisy=True)
             # re-aim from a fresh measurement before going down (the top may have been knocked)
             grasp, rot = self._rim_grasp(local)
             yield from self._goto(grasp + [0, 0, cfg.hover], rot, settle=0)
@@ -373,7 +376,7 @@ class ScriptedExpert:
             yield from self._goto(ee_goal - stand_off, r_goal_ee, speed=cfg.speed * 0.6, settle=0)
             yield from self._goto(ee_goal, r_goal_ee, speed=cfg.slow_speed, settle=4)
             yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
-            yield from self._goto(self.cmd_pos + [0, 0, cfg.hover * 0.7], settle=0)
+            yield from self._goto(self.cmd_pos + [0, 0, cfg.hover * 0.7], settle=0, noisy=True)
             tp, tr = self._part(TOP_INDEX)
             yaw = _yaw_of(tr)
             yaw90 = (yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
@@ -400,7 +403,7 @@ class ScriptedExpert:
                 if self._leg_held():
                     return
             yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
-            yield from self._goto(self.cmd_pos + [0, 0, 0.05], settle=0)
+            yield from self._goto(self.cmd_pos + [0, 0, 0.05], settle=0, noisy=True)
             lp, lr = self._part(LEG_INDEX)
             if abs(lr[2, 2]) > 0.3 or lp[2] > 0.03:
                 return  # not lying flat on the table: no regrasp strategy, let the episode fail
@@ -424,7 +427,7 @@ class ScriptedExpert:
         rot = np.stack([np.cross(travel, approach), travel, approach], axis=1)
         along = self.rng.uniform(0.0, 0.008)  # grasp a little toward the body end, off the stud
         grasp = lp + along * u + np.array([0.0, 0.0, 0.004])
-        yield from self._goto(grasp - cfg.hover * approach + [0, 0, 0.02], rot)
+        yield from self._goto(grasp - cfg.hover * approach + [0, 0, 0.02], rot, noisy=True)
         # re-aim at the leg's current position (it may have been knocked) before going in
         lp, _ = self._part(LEG_INDEX)
         grasp = lp + along * u + np.array([0.0, 0.0, 0.004])
@@ -450,7 +453,7 @@ class ScriptedExpert:
         leg_goal = np.array([hole[0], hole[1], hole[2] + ASSEMBLED_Z + H_MAX + 0.03])
         mid = 0.5 * (self.cmd_pos + (leg_goal - rot_hold @ d_local))
         mid[2] = max(mid[2], self.cmd_pos[2])
-        yield from self._goto(mid, rot_hold, settle=0)
+        yield from self._goto(mid, rot_hold, settle=0, noisy=True)
         yield from self._goto(leg_goal - rot_hold @ d_local, rot_hold, settle=6)
 
     def _insert(self) -> Script:
@@ -485,7 +488,9 @@ class ScriptedExpert:
                 break
         yield from self._grip(GRIPPER_OPEN, min_steps=2, max_steps=5)
         back = -self.cmd_rot[:, 2]  # out along the approach axis
-        yield from self._goto(self.cmd_pos + 0.06 * back + [0, 0, 0.02], speed=cfg.slow_speed * 1.5, settle=0)
+        yield from self._goto(
+            self.cmd_pos + 0.06 * back + [0, 0, 0.02], speed=cfg.slow_speed * 1.5, settle=0, noisy=True
+        )
 
     def _screw(self) -> Script:
         """screw: grasp from above, twist clockwise, release, turn back; repeat until seated."""
@@ -494,7 +499,7 @@ class ScriptedExpert:
         lp, lr = self._part(LEG_INDEX)
         top = lp[2] + LEG_BODY_LEN / 2
         yaw = self._square_yaw(_yaw_of(lr), SCREW_YAW_START)
-        yield from self._goto(np.array([lp[0], lp[1], top + 0.03]), hand_down(yaw), settle=2)
+        yield from self._goto(np.array([lp[0], lp[1], top + 0.03]), hand_down(yaw), settle=2, noisy=True)
         stalls = 0
         for cycle in range(cfg.max_screw_cycles):
             lp, lr = self._part(LEG_INDEX)

@@ -53,17 +53,19 @@ def test_expert_assembles_one_seed_low() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("seed", "randomness"), [(0, "low"), (7, "low"), (11, "med"), (42, "med")])
-def test_expert_assembles_fixed_seeds(seed: int, randomness: str) -> None:
-    _check_success(_episode(seed, randomness))
+@pytest.mark.parametrize(
+    ("seed", "randomness", "noise"), [(0, "low", 0.0), (7, "low", 0.0), (11, "med", 0.0), (42, "med", 0.005)]
+)
+def test_expert_assembles_fixed_seeds(seed: int, randomness: str, noise: float) -> None:
+    _check_success(_episode(seed, randomness, noise))
 
 
 def test_expert_is_deterministic_and_seeds_differ() -> None:
     # the first 40 steps cover reach_base and grip_move_base: cheap, and already seed-dependent
-    def first_actions(seed: int) -> np.ndarray:
+    def first_actions(seed: int, noise: float = 0.0) -> np.ndarray:
         env = OneLegEnv(randomness="low", cameras=(), tactile=False)
         obs, _ = env.reset(seed=0)  # same world for both expert seeds
-        expert = ScriptedExpert(seed=seed)
+        expert = ScriptedExpert(seed=seed, noise=noise)
         expert.reset(obs)
         out = []
         for _ in range(40):
@@ -76,6 +78,10 @@ def test_expert_is_deterministic_and_seeds_differ() -> None:
     a0, a0_again, a1 = first_actions(5), first_actions(5), first_actions(6)
     np.testing.assert_array_equal(a0, a0_again)
     assert np.abs(a0 - a1).max() > 1e-3  # per-episode variation: different expert seeds, other demos
+    noisy = first_actions(5, noise=0.003)
+    # noise only on free-space moves: the first moves differ, positions only, by a few mm
+    pos_diff = np.abs(noisy[:, :3] - a0[:, :3]).max(axis=1)
+    assert pos_diff[:3].max() > 1e-3 and pos_diff.max() < 0.03
 
 
 def test_expert_rejects_bad_noise() -> None:
