@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import pybullet as p
 from pybullet_utils import bullet_client
@@ -364,7 +365,12 @@ class BulletSim:
             flags=flags,
             physicsClientId=self.cid,
         )
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
+        if not (rgba.flags.writeable and rgba.flags.c_contiguous and rgba.base is None):
+            rgba = rgba.copy()  # a buffer we may paint into
         if background is not None:
-            rgb[np.asarray(seg).reshape(height, width) < 0] = background
-        return rgb
+            # Paint whole RGBA pixels as one uint32 each (the same bytes as writing r, g, b, 255): ~10x
+            # faster than a masked (H, W, 3) assignment; the result is identical.
+            fill = np.frombuffer(bytes([*(int(c) for c in background[:3]), 255]), dtype=np.uint32)[0]
+            rgba.view(np.uint32).reshape(height, width)[np.asarray(seg).reshape(height, width) < 0] = fill
+        return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)  # drops alpha; ~10x faster than a strided copy
