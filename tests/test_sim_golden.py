@@ -34,9 +34,25 @@ SEED = 0
 CONFIG = {"randomness": "low", "image_size": 96, "tactile": True}
 
 
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def _platform() -> dict[str, str]:
-    # Bit-identity is promised for one build on one kind of CPU: float results may differ elsewhere.
-    return {"machine": platform.machine(), "pybullet": str(pybullet.getAPIVersion()), "numpy": np.__version__}
+    # Bit-identity is promised for one build on one kind of CPU: float results (numpy's BLAS kernels are
+    # picked per CPU) may differ elsewhere, so the test skips on another platform instead of failing.
+    return {
+        "machine": platform.machine(),
+        "cpu": _cpu_model(),
+        "pybullet": str(pybullet.getAPIVersion()),
+        "numpy": np.__version__,
+    }
 
 
 def _digest(obs: dict[str, np.ndarray], state: np.ndarray, extra: tuple[Any, ...]) -> str:
