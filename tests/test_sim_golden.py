@@ -9,8 +9,10 @@ observation key, the full float64 ``get_state()`` vector, the reward, the flags 
 The replay feeds the STORED actions, so the physics check does not depend on later changes to the
 expert; the expert is run beside it and its actions are compared separately.
 
-Regenerate only when the physics is meant to change (it never is for the defaults):
-``python tests/test_sim_golden.py --write``.
+After an intended change of the expert (the actions test fails, the physics test passes):
+``python tests/test_sim_golden.py --refresh-expert`` first checks that the stored actions still replay to
+the stored digests (the physics is unchanged), then records the new expert episode. Regenerating without
+that check (``--write``) is only for a deliberate physics change, which the defaults must never have.
 """
 
 from __future__ import annotations
@@ -130,7 +132,10 @@ def test_expert_actions_unchanged(golden_run) -> None:
         for t, (a, b) in enumerate(zip(golden["actions"], run["expert_actions"], strict=True))
         if not np.array_equal(a, b)
     ]
-    assert not bad, f"the expert's actions differ from the golden ones at steps {bad[:5]}..."
+    assert not bad, (
+        f"the expert's actions differ from the golden ones at steps {bad[:5]}...: if the expert was "
+        "changed on purpose (and the physics test passes), run python tests/test_sim_golden.py --refresh-expert"
+    )
 
 
 def _write() -> None:
@@ -149,7 +154,23 @@ def _write() -> None:
     print(f"wrote {GOLDEN}: {len(run['actions'])} steps")
 
 
+def _physics_unchanged() -> bool:
+    golden = _load()
+    return (
+        golden["platform"] == _platform() and run_episode(golden["actions"])["digests"] == golden["digests"]
+    )
+
+
 if __name__ == "__main__":
-    if "--write" not in sys.argv:
-        sys.exit("refusing to overwrite the golden file without --write")
-    _write()
+    if "--refresh-expert" in sys.argv:
+        if not _physics_unchanged():
+            sys.exit(
+                "the stored actions no longer replay to the stored digests: the physics changed, not refreshing"
+            )
+        _write()
+    elif "--write" in sys.argv:
+        _write()
+    else:
+        sys.exit(
+            "use --refresh-expert (after an intended expert change) or --write (a deliberate physics change)"
+        )
