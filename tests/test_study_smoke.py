@@ -1,0 +1,66 @@
+"""`cmaskill reproduce --budget smoke`: every stage of the study runs for real (simulator, expert,
+training, attention, segmentation, skills, rollouts) and the report shows each of them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from cli.main import run
+from cmaskill.study import STAGES
+
+
+@pytest.fixture(scope="module")
+def smoke_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("study") / "smoke"
+    assert (
+        run(["reproduce", "--budget", "smoke", "--out", str(out), "--workers", "2", "--device", "cpu"]) == 0
+    )
+    return out
+
+
+def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
+    state = json.loads((smoke_study / "study.json").read_text())
+    assert list(state["stages"]) == [name for name, _ in STAGES]
+    assert state["stages"]["collect"]["summary"]["successful_demos"] == 4
+    report = (smoke_study / "report.md").read_text()
+    for heading in (
+        "Expert demonstrations",
+        "Whole-trajectory policy",
+        "Where the policy looks",
+        "Unsupervised skill segmentation",
+        "Skill policies vs whole trajectory (expert labels",
+        "Skill policies vs whole trajectory (unsupervised labels",
+        "Closed-loop success",
+    ):
+        assert heading in report, heading
+    for line in report.splitlines():  # every figure the report shows exists
+        if line.startswith("!["):
+            assert (smoke_study / line.split("](", 1)[1].rstrip(")")).is_file(), line
+    html = (smoke_study / "report.html").read_text()
+    assert "<table>" in html and "<img" in html
+    for name in ("flat", "hierarchical_expert", "hierarchical_unsupervised"):
+        result = json.loads((smoke_study / "rollouts" / f"{name}.json").read_text())
+        assert result["episodes"] == 2 and all(s >= 100_000 for s in result["seeds"])
+
+
+def test_resume_skips_finished_stages(smoke_study: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    before = (smoke_study / "study.json").read_text()
+    assert run(["reproduce", "--budget", "smoke", "--out", str(smoke_study), "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("done earlier, skipped") == len(STAGES)
+    assert json.loads(before)["stages"] == json.loads((smoke_study / "study.json").read_text())["stages"]
+
+
+def test_an_existing_study_needs_resume(smoke_study: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["reproduce", "--budget", "smoke", "--out", str(smoke_study)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert run(["reproduce", "--budget", "cpu", "--out", str(smoke_study), "--resume"]) == 2
+
+
+def test_unknown_budget_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert run(["reproduce", "--budget", "huge", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "smoke, cpu, paper" in err and "Traceback" not in err
