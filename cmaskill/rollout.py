@@ -488,10 +488,20 @@ def evaluate(
         if workers == 1:
             saved = dict(_WORKER)
             _init_worker(job, subprocess=False)
+            # In-process episodes get the same torch thread count as a worker would: with the default
+            # (all cores) a learned policy's small batch-1 inference was ~35x slower on a loaded machine.
+            torch = None
+            if threads_per_worker > 0 and (policy_spec.kind != "expert" or "torch" in sys.modules):
+                import torch
+            prev_threads = torch.get_num_threads() if torch is not None else 0
+            if torch is not None:
+                torch.set_num_threads(threads_per_worker)
             try:
                 for i in range(episodes):
                     _collect(_run_episode(i))
             finally:
+                if torch is not None:
+                    torch.set_num_threads(prev_threads)
                 _close_worker()
                 _WORKER.update(saved)
         else:

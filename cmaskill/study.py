@@ -40,6 +40,8 @@ class StudyBudget:
     preset: str  # `cmaskill train` preset
     train_steps: int | None  # baseline steps (None = the preset's); skills share the same total
     policy: dict[str, Any] = field(default_factory=dict)  # PolicyConfig overrides
+    train_options: dict[str, Any] = field(default_factory=dict)  # further TrainConfig fields (all runs)
+    rollout_workers: int | None = None  # None = the study's --workers
     batch_size: int | None = None  # None = the preset's
     episodes: int = 50  # rollout episodes per policy
     rollout_max_steps: int | None = None  # None = the env's 700
@@ -56,6 +58,8 @@ BUDGETS: dict[str, StudyBudget] = {
         preset="cpu",
         train_steps=30,
         policy=_SMOKE_POLICY,
+        train_options={"val_items": 16, "mse_items": 4, "eval_every": 0},
+        rollout_workers=1,  # two 40-step episodes: a worker pool's start-up would cost more than them
         batch_size=8,
         episodes=2,
         rollout_max_steps=40,
@@ -181,7 +185,7 @@ def _train_config(s: Study, out: Path, **kw: Any) -> Any:
         out=str(out),
         resume=out.exists(),
         policy=dict(b.policy),
-        **kw,
+        **{**b.train_options, **kw},
     )
 
 
@@ -244,7 +248,7 @@ def _train_skills(labels: str) -> Callable[[Study], dict[str, Any]]:
                 batch_size=b.batch_size,
                 device=s.config.device,
                 seed=s.config.seed,
-                train_options={"policy": dict(b.policy)} if b.policy else {},
+                train_options={**b.train_options, **({"policy": dict(b.policy)} if b.policy else {})},
                 selector=SelectorConfig(epochs=b.selector_epochs),
                 resume=out.exists(),
             )
@@ -268,7 +272,7 @@ def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
             episodes=b.episodes,
             seed=UNSEEN_SEED_BASE + s.config.seed,
             randomness=s.config.randomness,
-            workers=min(s.config.resolved_workers(), b.episodes),
+            workers=min(b.rollout_workers or s.config.resolved_workers(), b.episodes),
             env_overrides=overrides,
         )
         path = s.rollout_json(name)
