@@ -453,7 +453,9 @@ class ScriptedExpert:
         leg_goal = np.array([hole[0], hole[1], hole[2] + ASSEMBLED_Z + H_MAX + 0.03])
         mid = 0.5 * (self.cmd_pos + (leg_goal - rot_hold @ d_local))
         mid[2] = max(mid[2], self.cmd_pos[2])
-        yield from self._goto(mid, rot_hold, settle=0, noisy=True)
+        # tip up at ~60 % of the usual turn rate: faster, the leg can squeeze out of the jaws
+        # (seen with the env's "fast" physics profile)
+        yield from self._goto(mid, rot_hold, settle=0, noisy=True, ang_speed=0.6 * self.cfg.ang_speed)
         yield from self._goto(leg_goal - rot_hold @ d_local, rot_hold, settle=6)
 
     def _insert(self) -> Script:
