@@ -38,6 +38,9 @@ def train_cmd(
         None, help="Steps between validation evaluations (default: the preset's)."
     ),
     num_workers: int = typer.Option(0, help="DataLoader worker processes."),
+    threads: int = typer.Option(
+        None, help="Torch intra-op threads (1 is far faster on a busy shared machine)."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the multi-modal CMA diffusion policy (works under `torchrun --nproc_per_node N` too)."""
@@ -57,6 +60,7 @@ def train_cmd(
         resume=resume,
         eval_every=eval_every,
         num_workers=num_workers,
+        threads=threads,
     )
     result = train(cfg, progress=progress)
     if result.world_size == 1 or os.environ.get("RANK", "0") == "0":

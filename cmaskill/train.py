@@ -88,6 +88,7 @@ class TrainConfig:
     checkpoint_every: int | None = None
     log_every: int = 10
     num_workers: int = 0  # DataLoader workers per process
+    threads: int | None = None  # torch intra-op threads (None = torch's default); 1 on a shared machine
     val_items: int = 256  # validation windows (evenly spaced over mask/valid) per eval
     mse_items: int = 32  # of those, windows whose chunk is sampled for the action MSE
     train_mask: str | None = "train"  # mask of the training demos (None = all demos)
@@ -127,6 +128,8 @@ class TrainConfig:
         for name in ("log_every", "val_items", "mse_items"):
             if getattr(self, name) < 1:
                 raise UserError(f"TrainConfig.{name}={getattr(self, name)} must be >= 1")
+        if self.threads is not None and self.threads < 1:
+            raise UserError(f"TrainConfig.threads={self.threads} must be >= 1")
         for name in ("eval_every", "checkpoint_every", "num_workers"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -453,6 +456,9 @@ def train(
     """
     t_start = time.time()
     make_dataset = dataset_factory or _default_dataset_factory
+    if cfg.threads is not None:
+        # measured here: with other jobs on the 2 cores, 2 OpenMP threads ran tiny ops ~10-60x slower
+        torch.set_num_threads(cfg.threads)
 
     # -- 1. setup: processes, device, seeds, run dir -------------------------------------------------
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
