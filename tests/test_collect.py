@@ -241,8 +241,13 @@ def test_a_worker_that_dies_stops_collect_instead_of_hanging(tmp_path: Path) -> 
     out = tmp_path / "dead.h5"
     with pytest.raises(RuntimeError, match="worker process"):
         collect(_cfg(out, n=6, workers=2, env_options={"fake_exit_at": 4}), progress=False)
-    with h5py.File(out, "r") as f:  # attempts before the dead one are kept (seed 0 and 3 fail)
-        assert len(f[schema.DATA]) == 2
+    # The file opens and keeps, in order, the successes committed before the worker died (seeds 0
+    # and 3 fail; 1 and 2 succeed). An episode still running on the other worker when the pool broke
+    # is lost with it, so attempt 2 may or may not have been committed.
+    with h5py.File(out, "r") as f:
+        group = f[schema.DATA]
+        kept = [int(group[d].attrs[schema.DEMO_ATTEMPT]) for d in sorted(group, key=schema.demo_index)]
+    assert kept in ([1], [1, 2])
 
 
 def test_collect_with_workers_from_a_stdin_script(tmp_path: Path) -> None:

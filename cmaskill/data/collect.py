@@ -416,55 +416,70 @@ class _InProcess:
         pass
 
 
-class _WorkerPool:
-    """A spawn-context multiprocessing.Pool that notices dead workers.
+_DEAD_WORKER = (
+    "a collect worker process died (see its error above; a script that calls collect with workers > 1 "
+    "needs an `if __name__ == '__main__':` guard); finished demos are kept - fix the cause, then rerun "
+    "with --resume"
+)
 
-    A plain Pool silently replaces a worker that dies (a segfault in the simulator, a failed start) and
-    waits forever for the task it held; here every wait checks that the original workers are alive.
+
+class _WorkerPool:
+    """Spawn-context worker processes that notice a dead worker instead of hanging.
+
+    Built on ``concurrent.futures.ProcessPoolExecutor``: a worker that dies (a segfault in the
+    simulator, a failed start) breaks the pool, and every pending result raises at once. (A
+    ``multiprocessing.Pool`` silently replaces such a worker, waits forever for its task, and its
+    ``terminate()`` can deadlock on the queue lock the dead worker held.)
     """
 
     class _Result:
-        def __init__(self, owner: _WorkerPool, result: Any) -> None:
-            self._owner, self._result = owner, result
+        def __init__(self, future: Any) -> None:
+            self._future = future
 
         def get(self) -> Episode:
-            while True:
-                try:
-                    return self._result.get(timeout=1.0)
-                except mp.TimeoutError:
-                    self._owner.check_alive()
+            from concurrent.futures.process import BrokenProcessPool
+
+            try:
+                return self._future.result()
+            except BrokenProcessPool:
+                raise RuntimeError(_DEAD_WORKER) from None
 
     def __init__(self, workers: int) -> None:
-        before = {p.pid for p in mp.active_children()}
+        from concurrent.futures import ProcessPoolExecutor
+
         main = sys.modules.get("__main__")
         main_file = getattr(main, "__file__", None)
         # spawn re-runs the parent's main file in each worker; a main read from stdin ("<stdin>") has no
         # file, so hide it while the workers start (they only need importable module-level functions)
-        hide = isinstance(main_file, str) and not os.path.isfile(main_file)
-        if hide:
-            del main.__file__  # type: ignore[union-attr]
-        try:
-            self._pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init)
-        finally:
-            if hide:
-                main.__file__ = main_file  # type: ignore[union-attr]
-        self._pids = {p.pid for p in mp.active_children()} - before
-
-    def check_alive(self) -> None:
-        alive = {p.pid for p in mp.active_children()}
-        if not self._pids <= alive:
-            raise RuntimeError(
-                f"{len(self._pids - alive)} collect worker process(es) died (see their error above; a "
-                "script that calls collect with workers > 1 needs an `if __name__ == '__main__':` guard); "
-                "finished demos are kept - fix the cause, then rerun with --resume"
-            )
+        self._hide = isinstance(main_file, str) and not os.path.isfile(main_file)
+        self._main, self._main_file = main, main_file
+        self._pool = ProcessPoolExecutor(
+            workers, mp_context=mp.get_context("spawn"), initializer=_worker_init
+        )
 
     def apply_async(self, fn: Callable[..., Episode], args: tuple[Any, ...]) -> _WorkerPool._Result:
-        return _WorkerPool._Result(self, self._pool.apply_async(fn, args))
+        # the executor starts its workers lazily, at submit: hide a file-less main then
+        if self._hide:
+            del self._main.__file__  # type: ignore[union-attr]
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return _WorkerPool._Result(self._pool.submit(fn, *args))
+        except BrokenProcessPool:
+            raise RuntimeError(_DEAD_WORKER) from None
+        finally:
+            if self._hide:
+                self._main.__file__ = self._main_file  # type: ignore[union-attr]
 
     def terminate(self) -> None:
-        self._pool.terminate()
-        self._pool.join()
+        # kill the workers (an interrupted or failed run does not wait for episodes in flight)
+        processes = list(getattr(self._pool, "_processes", {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            if proc.is_alive():
+                proc.kill()
+        for proc in processes:
+            proc.join(timeout=5)
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
