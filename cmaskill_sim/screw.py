@@ -43,6 +43,11 @@ ENGAGE_DEPTH = 0.001  # stud tip this far below the rim
 ENGAGE_ANGLE_DEG = 5.0
 ENGAGE_OFFSET = 0.003  # stud tip to sleeve axis (bore clearance is 2.5 mm)
 H_MAX = SLEEVE_HEIGHT - ENGAGE_DEPTH  # highest thread level (the thread start)
+# The thread catches only at its start: the stud tip 1..7 mm below the rim. A stud that went deeper
+# without engaging (tilted or off-axis on the way in) is cross-threaded and must be lifted out and
+# re-inserted; otherwise a leg pushed straight down would engage near the floor and count as
+# assembled with no turning (seen with a learned policy). The expert engages at 20 mm (tip 5 mm down).
+ENGAGE_WINDOW = 0.006
 PIVOT_DEPTH = 0.04  # second pivot this far down the axis from the first
 MAX_FORCE = 200.0  # N per constraint: the thread holds against the arm pushing down
 # Thread friction stand-in: each substep an engaged leg keeps only this fraction of its spin about the
@@ -154,7 +159,7 @@ class ScrewCoupling:
                 continue
             tip = rel_pos + rel_rot @ np.array([0.0, 0.0, STUD_TIP_Z])
             h0 = rel_pos[2] - ASSEMBLED_Z
-            if not (-0.003 <= h0 <= H_MAX):
+            if not (H_MAX - ENGAGE_WINDOW <= h0 <= H_MAX):
                 continue
             for hole, (hx, hy) in enumerate(HOLES):
                 if hole in self.couplings:

@@ -56,25 +56,36 @@ def _height(env: OneLegEnv) -> float:
 
 
 def test_engages_in_sleeve_and_settles_on_the_thread(env: OneLegEnv) -> None:
-    _place_leg_in_sleeve(env, h=0.015, yaw=0.3)
+    _place_leg_in_sleeve(env, h=0.020, yaw=0.3)
     assert env.screw.engaged_leg(0)
     _spin(env, 0.0, 3)
     h = _height(env)
-    assert 0.015 - LEAD - 1e-3 <= h <= 0.015 + 1e-3  # dropped at most one lead onto the thread
+    assert 0.020 - LEAD - 1e-3 <= h <= 0.020 + 1e-3  # dropped at most one lead onto the thread
     assert env._info()["stage"] == "leg_in_sleeve"
 
 
 def test_misaligned_or_off_axis_leg_does_not_engage(env: OneLegEnv) -> None:
-    _place_leg_in_sleeve(env, h=0.015, yaw=0.0, tilt_deg=12.0)
+    _place_leg_in_sleeve(env, h=0.020, yaw=0.0, tilt_deg=12.0)
     assert not env.screw.engaged_leg(0)
-    _place_leg_in_sleeve(env, h=0.015, yaw=0.0, offset=0.006)
+    _place_leg_in_sleeve(env, h=0.020, yaw=0.0, offset=0.006)
     assert not env.screw.engaged_leg(0)
     _place_leg_in_sleeve(env, h=0.030, yaw=0.0)  # stud tip above the rim
     assert not env.screw.engaged_leg(0)
 
 
+def test_a_stud_pushed_deep_without_engaging_never_counts_as_assembled(env: OneLegEnv) -> None:
+    # below the thread start the thread cannot catch: no engagement, and the assembled pose reached
+    # by pressing straight down is not a success
+    _place_leg_in_sleeve(env, h=0.010, yaw=0.0)
+    assert not env.screw.engaged_leg(0)
+    _place_leg_in_sleeve(env, h=0.0005, yaw=0.0)
+    assert not env.screw.engaged_leg(0)
+    env._update_task()
+    assert not env._info()["success"]
+
+
 def test_no_turning_no_descent(env: OneLegEnv) -> None:
-    _place_leg_in_sleeve(env, h=0.015, yaw=0.3)
+    _place_leg_in_sleeve(env, h=0.020, yaw=0.3)
     _spin(env, 0.0, 2)
     h0 = _height(env)
     _spin(env, 0.0, 20)
@@ -83,7 +94,7 @@ def test_no_turning_no_descent(env: OneLegEnv) -> None:
 
 
 def test_clockwise_turning_lowers_leg_by_the_lead_and_assembles(env: OneLegEnv) -> None:
-    _place_leg_in_sleeve(env, h=0.015, yaw=0.3)
+    _place_leg_in_sleeve(env, h=0.020, yaw=0.3)
     _spin(env, 0.0, 2)
     h0 = _height(env)
     _spin(env, -math.pi, 5)  # half a second at -pi rad/s: a quarter turn clockwise from above
@@ -91,7 +102,7 @@ def test_clockwise_turning_lowers_leg_by_the_lead_and_assembles(env: OneLegEnv) 
     assert 0.2 < turns < 0.3
     assert h0 - _height(env) == pytest.approx(turns * LEAD, abs=3e-4)
     assert not env._info()["success"]
-    _spin(env, -math.pi, 30)
+    _spin(env, -math.pi, 45)
     info = env._info()
     assert info["success"] and info["stage"] == "assembled"
     assert abs(_height(env)) < 1e-3
@@ -101,7 +112,7 @@ def test_clockwise_turning_lowers_leg_by_the_lead_and_assembles(env: OneLegEnv) 
 
 
 def test_wrong_direction_does_not_assemble(env: OneLegEnv) -> None:
-    _place_leg_in_sleeve(env, h=0.015, yaw=0.3)
+    _place_leg_in_sleeve(env, h=0.020, yaw=0.3)
     _spin(env, 0.0, 2)
     h0 = _height(env)
     _spin(env, math.pi, 40)  # counter-clockwise: unscrews up to the thread start, never in
@@ -111,7 +122,7 @@ def test_wrong_direction_does_not_assemble(env: OneLegEnv) -> None:
 
 
 def test_state_round_trip_keeps_the_coupling(env: OneLegEnv) -> None:
-    _place_leg_in_sleeve(env, h=0.015, yaw=0.3)
+    _place_leg_in_sleeve(env, h=0.020, yaw=0.3)
     _spin(env, -math.pi, 3)
     state = env.get_state()
     env.reset(seed=5)
