@@ -774,36 +774,3 @@ def preset_steps(preset: str) -> int:
     if preset not in PRESETS:
         raise UserError(f"preset {preset!r} invalid; choose one of {list(PRESETS)}")
     return int(PRESETS[preset]["steps"])
-
-
-def run_train_for_skill(
-    skills_cfg: Any,
-    plan: Any,
-    labels: Mapping[str, np.ndarray] | None,
-    out_dir: str | Path,
-    progress: bool = True,
-) -> TrainResult:
-    """Train the policy of one skill for ``cmaskill train-skills`` with this same ``train``.
-
-    ``skills_cfg``: a TrainSkillsConfig (data, preset, batch_size, device, seed, image_encoder,
-    r3m_weights, resume, train_options); ``plan``: a SkillPlan (index, name, modalities, steps).
-    Trains on the windows whose label (``labels``, or the expert primitive when None) is the plan's index.
-    """
-    options = dict(getattr(skills_cfg, "train_options", {}) or {})
-    cfg = TrainConfig(
-        data=str(skills_cfg.data),
-        modalities=tuple(plan.modalities),
-        preset=skills_cfg.preset,
-        steps=int(plan.steps),
-        batch_size=skills_cfg.batch_size,
-        image_encoder=skills_cfg.image_encoder,
-        r3m_weights=skills_cfg.r3m_weights,
-        device=skills_cfg.device,
-        seed=int(skills_cfg.seed),
-        out=str(out_dir),
-        resume=bool(skills_cfg.resume),
-        label_subset=(int(plan.index),),
-        name=str(plan.name),
-        **options,
-    )
-    return train(cfg, progress=progress, labels=labels)

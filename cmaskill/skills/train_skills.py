@@ -206,7 +206,9 @@ def _plan(
     elif cfg.baseline:
         total = _baseline_steps(cfg.baseline)
     else:
-        total = _preset_steps(cfg.preset)
+        from cmaskill.train import preset_steps
+
+        total = preset_steps(cfg.preset)
     steps = split_budget(total, train_frames, cfg.budget)
     have = _file_modalities(f)
     selections = None
@@ -237,14 +239,6 @@ def _plan(
         for i in range(lab.k)
     ]
     return plans, total, selections
-
-
-def _preset_steps(preset: str) -> int:
-    from cmaskill.train import PRESETS
-
-    if preset not in PRESETS:
-        raise UserError(f"preset={preset!r} invalid; choose one of {list(PRESETS)}")
-    return int(PRESETS[preset]["steps"])
 
 
 def _train_skill(cfg: TrainSkillsConfig, plan: SkillPlan, labels, out_dir: Path, progress: bool) -> dict:
