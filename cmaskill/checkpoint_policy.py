@@ -43,15 +43,14 @@ def _read(spec_or_path: Any) -> dict[str, Any]:
 
 
 def env_kwargs_from_env_args(env_args: Mapping[str, Any]) -> dict[str, Any]:
-    """EnvConfig kwargs recorded in a dataset's env_args (unknown keys and randomness dropped)."""
+    """EnvConfig kwargs recorded in a dataset's env_args (unknown keys and randomness dropped: the
+    rollout's ``--randomness`` decides). Reads env_args the way ``cmaskill replay`` does."""
+    from cmaskill.data.replay import env_kwargs_from_args
     from cmaskill_sim.env import EnvConfig
 
-    raw = env_args.get("env_kwargs") or env_args.get("collection", {}).get("env_kwargs") or {}
     known = {f.name for f in dataclasses.fields(EnvConfig)}
-    kwargs = {k: v for k, v in dict(raw).items() if k in known and k != "randomness"}
-    if "cameras" in kwargs:
-        kwargs["cameras"] = tuple(kwargs["cameras"])
-    return kwargs
+    raw = env_kwargs_from_args(dict(env_args))
+    return {k: v for k, v in raw.items() if k in known and k != "randomness"}
 
 
 def checkpoint_env_kwargs(spec: Any) -> dict[str, Any]:
