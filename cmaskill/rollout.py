@@ -57,7 +57,7 @@ class Policy(Protocol):
 class PolicySpec:
     """Picklable description of the policy to evaluate; turned into a policy by ``make_policy``.
 
-    kind: a registered kind ("expert" now; "checkpoint", "hierarchical" once their issues land).
+    kind: a registered kind ("expert", "checkpoint", "hierarchical"; see ``register_policy_kind``).
     path: checkpoint folder or file for learned kinds (None for the expert).
     device: torch device for learned kinds ("cpu", "cuda", "auto").
     options: kind-specific JSON-able settings (expert: ``noise``).
