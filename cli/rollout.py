@@ -27,6 +27,12 @@ def rollout(
     hierarchical: bool = typer.Option(False, "--hierarchical", help="Run a skills run hierarchically."),
     device: str = typer.Option("cpu", help="Torch device for learned policies: cpu, cuda or auto."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    inference_steps: int = typer.Option(
+        None, help="DDIM denoising steps per plan for learned policies (default: the checkpoint's)."
+    ),
+    action_steps: int = typer.Option(
+        None, help="Actions executed per plan before re-planning (default: the checkpoint's)."
+    ),
     env_options: str = typer.Option(
         None, help='Extra env settings as a JSON object, e.g. \'{"physics": "fast"}\' (EnvConfig fields).'
     ),
@@ -45,7 +51,8 @@ def rollout(
         options = json.loads(env_options) if env_options else {}
     except json.JSONDecodeError as exc:
         raise UserError(f"--env-options is not valid JSON ({exc}): {env_options!r}") from exc
-    spec = policy_spec_from_arg(policy, hierarchical=hierarchical, device=device)
+    sampler = {"num_inference_steps": inference_steps, "n_action_steps": action_steps}
+    spec = policy_spec_from_arg(policy, hierarchical=hierarchical, device=device, sampler=sampler)
     if seed is None:
         seed = 0 if spec.kind == "expert" else UNSEEN_SEED_BASE
     config = RolloutConfig(

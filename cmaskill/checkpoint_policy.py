@@ -28,9 +28,15 @@ def _device(spec: Any) -> str:
 
 def make_checkpoint_policy(spec: Any) -> Any:
     """Runner factory (kind "checkpoint"): ``spec.path`` is a `cmaskill train --out` dir or its policy/."""
+    return load_with_sampler(spec.path, _device(spec), getattr(spec, "options", None))
+
+
+def load_with_sampler(path: Any, device: str, options: Mapping[str, Any] | None) -> Any:
+    """``DiffusionPolicy.load`` with the spec's sampler options (``--inference-steps``/``--action-steps``)."""
     from cmaskill.policy import DiffusionPolicy
 
-    return DiffusionPolicy.load(spec.path, device=_device(spec))
+    policy = DiffusionPolicy.load(path, device=device)
+    return policy.set_sampler(**options) if options else policy
 
 
 def _read(spec_or_path: Any) -> dict[str, Any]:

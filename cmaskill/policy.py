@@ -39,6 +39,10 @@ WEIGHTS_FILE = "model.safetensors"
 IMAGE_ENCODERS: tuple[str, ...] = ("conv", "r3m")
 
 
+# PolicyConfig fields that only change how a trained policy samples (settable at rollout time).
+SAMPLER_FIELDS: tuple[str, ...] = ("num_inference_steps", "n_action_steps")
+
+
 @dataclass
 class PolicyConfig:
     """Architecture and diffusion settings of a DiffusionPolicy (JSON-able; saved in config.json)."""
@@ -391,6 +395,21 @@ class DiffusionPolicy(nn.Module):
             token_steps=net.cma.token_steps,
             layer_weights=weights,
         )
+
+    def set_sampler(self, **settings: int) -> DiffusionPolicy:
+        """Change inference-only settings of a trained policy in place (``SAMPLER_FIELDS``: DDIM steps
+        per plan, actions executed per plan); the weights do not depend on them. Returns ``self``."""
+        unknown = sorted(set(settings) - set(SAMPLER_FIELDS))
+        if unknown:
+            raise UserError(f"sampler settings {unknown} unknown; choose from {list(SAMPLER_FIELDS)}")
+        for key, value in settings.items():
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise UserError(f"sampler setting {key}={value!r} must be an integer")
+        config = PolicyConfig.from_dict({**self.config.to_dict(), **settings})
+        config.validate()
+        self.config = config
+        self.reset()
+        return self
 
     def reset(self) -> None:
         """Forget the observation history and queued actions (call at every episode start)."""

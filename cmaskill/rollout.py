@@ -146,15 +146,27 @@ def make_policy(spec: PolicySpec) -> Policy:
     return _resolve(_policy_kind(spec).make)(spec)
 
 
-def policy_spec_from_arg(policy: str, hierarchical: bool = False, device: str = "cpu") -> PolicySpec:
-    """The CLI's ``--policy`` value as a spec: "expert", or a path to a run/checkpoint (learned kinds)."""
+def policy_spec_from_arg(
+    policy: str, hierarchical: bool = False, device: str = "cpu", sampler: Mapping[str, int] | None = None
+) -> PolicySpec:
+    """The CLI's ``--policy`` value as a spec: "expert", or a path to a run/checkpoint (learned kinds).
+
+    ``sampler``: inference settings for learned policies (``cmaskill.policy.SAMPLER_FIELDS``)."""
+    sampler = {k: v for k, v in (sampler or {}).items() if v is not None}
     if policy == "expert":
         if hierarchical:
             raise UserError("--hierarchical needs --policy PATH (a trained skills run), not 'expert'")
+        if sampler:
+            raise UserError("--inference-steps/--action-steps apply to learned policies, not 'expert'")
         return PolicySpec(kind="expert", device=device)
     if not Path(policy).exists():
         raise UserError(f"--policy {policy!r}: neither 'expert' nor an existing checkpoint path")
-    return PolicySpec(kind="hierarchical" if hierarchical else "checkpoint", path=policy, device=device)
+    kind = "hierarchical" if hierarchical else "checkpoint"
+    if sampler and kind == "checkpoint":  # check now, not inside every worker
+        from cmaskill.policy import PolicyConfig, read_policy_config
+
+        PolicyConfig.from_dict({**read_policy_config(policy)["policy"], **sampler}).validate()
+    return PolicySpec(kind=kind, path=policy, device=device, options=dict(sampler))
 
 
 # Default first seed for learned policies: far above any collect seed (collect uses seed + attempt).

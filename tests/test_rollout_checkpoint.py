@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_train_fakes import write_demo_file
 
@@ -52,6 +53,41 @@ def test_tiny_checkpoint_rolls_out(tiny_run: Path) -> None:
     assert result["success_rate"] == 0.0
     assert set(result["stage_reached"]) == set(names.STAGES)
     json.dumps(result)  # JSON-able
+
+
+def test_sampler_options_are_honoured_at_load(tiny_run: Path) -> None:
+    from cmaskill.rollout import make_policy
+
+    spec = PolicySpec(kind="checkpoint", path=str(tiny_run), options={"n_action_steps": 3})
+    policy = make_policy(spec)
+    assert policy.config.n_action_steps == 3 and policy.config.num_inference_steps == 10
+    obs = {
+        names.WRIST_RGB: np.zeros((24, 24, 3), np.uint8),
+        names.PROPRIO: np.zeros(names.PROPRIO_DIM, np.float32),
+        names.TACTILE: np.zeros(names.TACTILE_DIM, np.float32),
+    }
+    policy.select_action(obs)
+    assert len(policy._action_queue) == 2  # planned 3, executed 1: re-plans every 3 steps
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--action-steps", "40"], "exceeds horizon"),
+        (["--inference-steps", "0"], "must be >= 1"),
+    ],
+)
+def test_rollout_with_bad_sampler_settings(
+    tiny_run: Path, args: list[str], needle: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = run(["rollout", "--policy", str(tiny_run), "--episodes", "1", "--no-progress", *args])
+    err = capsys.readouterr().err
+    assert code == 2 and needle in err and "Traceback" not in err
+
+
+def test_sampler_settings_are_refused_for_the_expert(capsys: pytest.CaptureFixture[str]) -> None:
+    code = run(["rollout", "--policy", "expert", "--episodes", "1", "--no-progress", "--action-steps", "4"])
+    assert code == 2 and "learned policies" in capsys.readouterr().err
 
 
 def test_training_seeds_unknown_without_collect_settings(tiny_run: Path) -> None:

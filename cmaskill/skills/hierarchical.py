@@ -160,7 +160,13 @@ def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
         import torch
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    return HierarchicalPolicy.load(spec.path, device=device)
+    options = getattr(spec, "options", None)
+    if not options:
+        return HierarchicalPolicy.load(spec.path, device=device)
+    from cmaskill.checkpoint_policy import load_with_sampler
+
+    # the same sampler settings for every skill policy
+    return HierarchicalPolicy.load(spec.path, device, lambda p, d: load_with_sampler(p, d, options))
 
 
 def needed_modalities(manifest: Mapping[str, Any], root: str | Path) -> list[str]:
