@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
 from cmaskill.data.collect import CollectConfig, collect
@@ -26,7 +25,6 @@ from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, evaluate
 
 def _rollout(spec: PolicySpec, episodes: int, workers: int, max_steps: int | None) -> dict[str, float]:
     overrides = {} if max_steps is None else {"max_steps": max_steps}
-    t0 = time.perf_counter()
     res = evaluate(
         spec,
         episodes=episodes,
@@ -35,11 +33,10 @@ def _rollout(spec: PolicySpec, episodes: int, workers: int, max_steps: int | Non
         env_overrides=overrides,
         progress=False,
     )
-    wall = time.perf_counter() - t0
-    steps = sum(int(e["steps"]) for e in res["per_episode"])
+    steps = sum(int(e["steps"]) for e in res["per_episode"])  # the runner's wall_s includes pool start-up
     return {
-        "episodes_per_min": round(60.0 * episodes / wall, 2),
-        "env_steps_per_s": round(steps / wall, 1),
+        "episodes_per_min": round(res["episodes_per_min"], 2),
+        "env_steps_per_s": round(steps / res["wall_s"], 1),
         "mean_steps": round(steps / episodes, 1),
         "policy_ms_per_step": round(float(res["policy_ms_per_step"]), 2),
         "successes": int(res["successes"]),
@@ -59,10 +56,8 @@ def main() -> None:
     result: dict[str, object] = {"workers": args.workers}
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "demos.h5"
-        t0 = time.perf_counter()
         s = collect(CollectConfig(n=args.demos, out=str(data), workers=args.workers), progress=False)
-        wall = time.perf_counter() - t0
-        result["collect_demos_per_min"] = round(60.0 * s["successful_demos"] / wall, 2)
+        result["collect_demos_per_min"] = round(60.0 * s["demos_per_s"], 2)
         result["collect_cpu_s_per_demo"] = s["episode_cpu_s_per_demo"]
 
         result["rollout_expert"] = _rollout(PolicySpec(kind="expert"), args.episodes, args.workers, None)

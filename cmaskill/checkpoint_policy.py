@@ -17,7 +17,8 @@ from cmaskill.errors import UserError
 from cmaskill_sim import names
 
 
-def _device(spec: Any) -> str:
+def spec_device(spec: Any) -> str:
+    """The torch device a runner spec asks for, with "auto" resolved (CUDA when present)."""
     device = getattr(spec, "device", "cpu") or "cpu"
     if device == "auto":
         import torch
@@ -28,7 +29,7 @@ def _device(spec: Any) -> str:
 
 def make_checkpoint_policy(spec: Any) -> Any:
     """Runner factory (kind "checkpoint"): ``spec.path`` is a `cmaskill train --out` dir or its policy/."""
-    return load_with_sampler(spec.path, _device(spec), getattr(spec, "options", None))
+    return load_with_sampler(spec.path, spec_device(spec), getattr(spec, "options", None))
 
 
 def load_with_sampler(path: Any, device: str, options: Mapping[str, Any] | None) -> Any:

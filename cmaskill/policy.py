@@ -140,6 +140,20 @@ class PolicyConfig:
         return cls(**dict(d))
 
 
+def with_sampler(config: PolicyConfig, **settings: int) -> PolicyConfig:
+    """A checked copy of ``config`` with other ``SAMPLER_FIELDS`` (DDIM steps per plan, actions
+    executed per plan): UserError for unknown names, non-integers and values the config forbids."""
+    unknown = sorted(set(settings) - set(SAMPLER_FIELDS))
+    if unknown:
+        raise UserError(f"sampler settings {unknown} unknown; choose from {list(SAMPLER_FIELDS)}")
+    for key, value in settings.items():
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise UserError(f"sampler setting {key}={value!r} must be an integer")
+    new = PolicyConfig.from_dict({**config.to_dict(), **settings})
+    new.validate()
+    return new
+
+
 @dataclass
 class AttentionOutput:
     """CMA attention of a batch of observation windows (L = To * N tokens, step-major).
@@ -397,17 +411,9 @@ class DiffusionPolicy(nn.Module):
         )
 
     def set_sampler(self, **settings: int) -> DiffusionPolicy:
-        """Change inference-only settings of a trained policy in place (``SAMPLER_FIELDS``: DDIM steps
-        per plan, actions executed per plan); the weights do not depend on them. Returns ``self``."""
-        unknown = sorted(set(settings) - set(SAMPLER_FIELDS))
-        if unknown:
-            raise UserError(f"sampler settings {unknown} unknown; choose from {list(SAMPLER_FIELDS)}")
-        for key, value in settings.items():
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise UserError(f"sampler setting {key}={value!r} must be an integer")
-        config = PolicyConfig.from_dict({**self.config.to_dict(), **settings})
-        config.validate()
-        self.config = config
+        """Change inference-only settings of a trained policy in place (see ``with_sampler``); the
+        weights do not depend on them. Returns ``self``."""
+        self.config = with_sampler(self.config, **settings)
         self.reset()
         return self
 

@@ -162,10 +162,17 @@ def policy_spec_from_arg(
     if not Path(policy).exists():
         raise UserError(f"--policy {policy!r}: neither 'expert' nor an existing checkpoint path")
     kind = "hierarchical" if hierarchical else "checkpoint"
-    if sampler and kind == "checkpoint":  # check now, not inside every worker
-        from cmaskill.policy import PolicyConfig, read_policy_config
+    if sampler:  # check now against every policy it applies to, not inside every worker
+        from cmaskill.policy import PolicyConfig, read_policy_config, with_sampler
 
-        PolicyConfig.from_dict({**read_policy_config(policy)["policy"], **sampler}).validate()
+        if hierarchical:
+            from cmaskill.skills.hierarchical import read_manifest
+
+            dirs = [Path(policy) / skill["dir"] for skill in read_manifest(policy)["skills"]]
+        else:
+            dirs = [Path(policy)]
+        for d in dirs:
+            with_sampler(PolicyConfig.from_dict(read_policy_config(d)["policy"]), **sampler)
     return PolicySpec(kind=kind, path=policy, device=device, options=dict(sampler))
 
 

@@ -152,3 +152,15 @@ def test_tiny_hierarchical_rollout(skills_run) -> None:
         assert stats["switches"] == len(stats["skill_sequence"]) - 1
         assert sum(s["steps"] for s in stats["skill_segments"]) == 20
         assert ep["primitives_visited"] == stats["skill_sequence"]
+
+
+def test_sampler_settings_reach_every_skill_policy(skills_run) -> None:
+    from cmaskill.errors import UserError
+    from cmaskill.rollout import make_policy, policy_spec_from_arg
+
+    root, _, _, _ = skills_run
+    spec = policy_spec_from_arg(str(root / "skills"), hierarchical=True, sampler={"n_action_steps": 2})
+    h = make_policy(spec)
+    assert [p.config.n_action_steps for p in h.policies] == [2] * len(h.policies)
+    with pytest.raises(UserError, match="exceeds horizon"):  # checked against each skill's config, up front
+        policy_spec_from_arg(str(root / "skills"), hierarchical=True, sampler={"n_action_steps": 8})

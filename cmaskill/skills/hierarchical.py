@@ -155,18 +155,12 @@ def read_manifest(root: str | Path) -> dict:
 # ---- the evaluation runner's "hierarchical" kind ----------------------------------------------------
 def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
     """Runner factory (kind "hierarchical"): ``spec.path`` is a train-skills run dir."""
-    device = getattr(spec, "device", "cpu") or "cpu"
-    if device == "auto":
-        import torch
+    from cmaskill.checkpoint_policy import load_with_sampler, spec_device
 
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    options = getattr(spec, "options", None)
-    if not options:
-        return HierarchicalPolicy.load(spec.path, device=device)
-    from cmaskill.checkpoint_policy import load_with_sampler
-
-    # the same sampler settings for every skill policy
-    return HierarchicalPolicy.load(spec.path, device, lambda p, d: load_with_sampler(p, d, options))
+    options = getattr(spec, "options", None)  # sampler settings, the same for every skill policy
+    return HierarchicalPolicy.load(
+        spec.path, spec_device(spec), lambda p, d: load_with_sampler(p, d, options)
+    )
 
 
 def needed_modalities(manifest: Mapping[str, Any], root: str | Path) -> list[str]:
