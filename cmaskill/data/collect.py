@@ -472,14 +472,22 @@ class _WorkerPool:
                 self._main.__file__ = self._main_file  # type: ignore[union-attr]
 
     def terminate(self) -> None:
-        # kill the workers (an interrupted or failed run does not wait for episodes in flight)
+        # kill the workers (an interrupted or failed run does not wait for episodes in flight); the
+        # executor's internals are read before shutdown(), which drops them
         processes = list(getattr(self._pool, "_processes", {}).values())
+        result_queue = getattr(self._pool, "_result_queue", None)
         self._pool.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
             if proc.is_alive():
                 proc.kill()
         for proc in processes:
             proc.join(timeout=5)
+        # A worker killed while sending an episode leaves half a message in the result pipe, and the
+        # executor's manager thread (joined at interpreter exit) would wait in recv() for the rest
+        # forever. With the workers gone, ours is the pipe's last write end: closing it ends that read
+        # with EOF, which the manager treats as a broken pool and exits.
+        if result_queue is not None:
+            result_queue._writer.close()
 
 
 def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
