@@ -259,7 +259,7 @@ def _train_skills(labels: str) -> Callable[[Study], dict[str, Any]]:
 
 def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
     def stage(s: Study) -> dict[str, Any]:
-        from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, evaluate
+        from cmaskill.rollout import PolicySpec, evaluate
 
         b = s.config.sizes
         if name == "flat":
@@ -270,7 +270,7 @@ def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
         result = evaluate(
             spec,
             episodes=b.episodes,
-            seed=UNSEEN_SEED_BASE + s.config.seed,
+            seed=_unseen_seed(s.config),
             randomness=s.config.randomness,
             workers=min(b.rollout_workers or s.config.resolved_workers(), b.episodes),
             env_overrides=overrides,
@@ -328,6 +328,28 @@ def _versions() -> dict[str, str]:
     }
 
 
+def _finished_output_present(study: Study, name: str) -> bool:
+    """Whether train or train-skills already has a complete output (collect tells by its summary)."""
+    if name == "train":
+        return (study.baseline / "done.json").is_file()
+    if name.startswith("train_skills_"):
+        manifest = study.skills(name.removeprefix("train_skills_")) / "skills.json"
+        return manifest.is_file() and bool(json.loads(manifest.read_text()).get("complete"))
+    return False  # attend, segment and rollouts always run
+
+
+def _output_wall_s(name: str, summary: dict[str, Any]) -> float | None:
+    """Wall time recorded by the output itself (train: its final run; skills: the skills' runs summed)."""
+    if name == "train":
+        return summary.get("wall_s")
+    if name.startswith("train_skills_"):
+        walls = [r.get("wall_s") for r in summary.get("skill_results", [])]
+        return round(sum(walls), 2) if walls and None not in walls else None
+    if name == "collect" and summary.get("new_demos"):
+        return summary.get("wall_s")
+    return None
+
+
 def reproduce(config: StudyConfig, progress: bool = True) -> Path:
     """Run (or resume) the whole study in ``config.out``; returns the path of ``report.md``."""
     root = Path(config.out)
@@ -358,9 +380,19 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
             continue
         if progress:
             print(f"[reproduce] {name} ...", flush=True)
+        reused = _finished_output_present(study, name)
         t0 = time.perf_counter()
         summary = run(study)
-        state["stages"][name] = {"wall_s": round(time.perf_counter() - t0, 2), "summary": summary}
+        state["stages"][name] = {
+            "wall_s": round(time.perf_counter() - t0, 2),
+            "commit": state["versions"]["commit"],
+            "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            # a stage that found its output complete (an earlier run, or one copied in) only re-read it:
+            # its wall time here is not the work's; the output's own record is kept beside it
+            "reused_output": reused or (name == "collect" and summary.get("new_attempts") == 0),
+            "output_wall_s": _output_wall_s(name, summary),
+            "summary": summary,
+        }
         study.save()
         if progress:
             print(f"[reproduce] {name}: {state['stages'][name]['wall_s']:.1f} s", flush=True)
@@ -368,6 +400,12 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
     if progress:
         print(f"[reproduce] report: {report} (and {report.with_suffix('.html')})")
     return report
+
+
+def _unseen_seed(config: StudyConfig) -> int:
+    from cmaskill.rollout import UNSEEN_SEED_BASE
+
+    return UNSEEN_SEED_BASE + config.seed
 
 
 # ---- report ---------------------------------------------------------------------------------------
@@ -423,9 +461,27 @@ def _report_blocks(study: Study) -> list[Block]:
             ),
         ),
     ]
-    # stages, wall time, versions
-    rows = [[name, v["wall_s"]] for name, v in st.items()]
-    blocks += [("h", 2, "Stages"), _table(["stage", "wall time (s)"], rows)]
+    c = study.config
+    attempts = st.get("collect", {}).get("summary", {}).get("attempts", b.demos)
+    blocks.append(
+        (
+            "p",
+            f"Seeds: collect env seeds {c.seed}-{c.seed + attempts - 1}; training seed {c.seed}; "
+            f"rollout env seeds {_unseen_seed(c)}-{_unseen_seed(c) + b.episodes - 1} (none is a demo's).",
+        )
+    )
+    # stages, wall time, provenance, versions
+    rows = []
+    for name, v in st.items():
+        note = ""
+        if v.get("reused_output"):
+            own = v.get("output_wall_s")
+            note = "output found complete and reused" + (f"; its own run took {own:.0f} s" if own else "")
+        rows.append([name, v["wall_s"], v.get("commit", "?"), v.get("finished", "?"), note])
+    blocks += [
+        ("h", 2, "Stages"),
+        _table(["stage", "wall time (s)", "commit", "finished", "note"], rows),
+    ]
     ver = study.state.get("versions", {})
     blocks.append(("p", "Versions: " + ", ".join(f"{k} {v}" for k, v in ver.items())))
 

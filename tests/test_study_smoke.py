@@ -25,6 +25,8 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
     state = json.loads((smoke_study / "study.json").read_text())
     assert list(state["stages"]) == [name for name, _ in STAGES]
     assert state["stages"]["collect"]["summary"]["successful_demos"] == 4
+    assert not any(v["reused_output"] for v in state["stages"].values())  # all computed here
+    assert all(v["commit"] and v["finished"] for v in state["stages"].values())
     report = (smoke_study / "report.md").read_text()
     for heading in (
         "Expert demonstrations",
@@ -36,6 +38,7 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
         "Closed-loop success",
     ):
         assert heading in report, heading
+    assert "Seeds: collect env seeds 0-3; training seed 0; rollout env seeds 100000-100001" in report
     for line in report.splitlines():  # every figure the report shows exists
         if line.startswith("!["):
             assert (smoke_study / line.split("](", 1)[1].rstrip(")")).is_file(), line
@@ -64,3 +67,20 @@ def test_unknown_budget_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert run(["reproduce", "--budget", "huge", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "smoke, cpu, paper" in err and "Traceback" not in err
+
+
+def test_a_stage_whose_output_is_complete_is_marked_reused(
+    smoke_study: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A study folder with a finished baseline in it (a resumed study, or outputs copied in) re-reads
+    that output; the report must not pass the re-read's seconds off as the training's."""
+    state_file = smoke_study / "study.json"
+    state = json.loads(state_file.read_text())
+    trained = state["stages"].pop("train")
+    state_file.write_text(json.dumps(state))
+    assert run(["reproduce", "--budget", "smoke", "--out", str(smoke_study), "--resume"]) == 0
+    redo = json.loads(state_file.read_text())["stages"]["train"]
+    assert redo["reused_output"] is True
+    assert redo["output_wall_s"] == pytest.approx(trained["summary"]["wall_s"])
+    assert redo["summary"] == trained["summary"]
+    assert "output found complete and reused" in (smoke_study / "report.md").read_text()
