@@ -477,7 +477,9 @@ def _report_blocks(study: Study) -> list[Block]:
         if v.get("reused_output"):
             own = v.get("output_wall_s")
             note = "output found complete and reused" + (f"; its own run took {own:.0f} s" if own else "")
-        rows.append([name, v["wall_s"], v.get("commit", "?"), v.get("finished", "?"), note])
+        rows.append(
+            [name, v["wall_s"], v.get("commit", "not recorded"), v.get("finished", "not recorded"), note]
+        )
     blocks += [
         ("h", 2, "Stages"),
         _table(["stage", "wall time (s)", "commit", "finished", "note"], rows),
@@ -497,7 +499,7 @@ def _report_blocks(study: Study) -> list[Block]:
                         c.get("attempts"),
                         f"{100 * c.get('successful_demos', 0) / max(1, c.get('attempts', 1)):.0f} %",
                         round(c.get("file_bytes", 0) / 1e6, 1),
-                        c.get("wall_s"),
+                        c.get("wall_s") if c.get("new_demos") else "file found complete",
                     ]
                 ],
             ),
@@ -507,7 +509,7 @@ def _report_blocks(study: Study) -> list[Block]:
         blocks += [
             ("h", 2, "Whole-trajectory policy (baseline)"),
             _table(
-                ["preset", "steps", "train loss", "valid loss", "action MSE", "steps/s"],
+                ["preset", "steps", "train loss", "valid loss", "action MSE", "steps/s", "wall (min)"],
                 [
                     [
                         t["preset"],
@@ -516,6 +518,7 @@ def _report_blocks(study: Study) -> list[Block]:
                         t["val_loss"],
                         t["action_mse"],
                         t["steps_per_s"],
+                        round(t["wall_s"] / 60, 1) if t.get("wall_s") else "n/a",
                     ]
                 ],
             ),
@@ -593,9 +596,15 @@ def _report_blocks(study: Study) -> list[Block]:
                     f"{r['successes']}/{r['episodes']}",
                     f"{100 * r['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})",
                     stages,
+                    r.get("policy_ms_per_step", "n/a"),
+                    r.get("episodes_per_min", "n/a"),
                 ]
             )
-        blocks.append(_table(["policy", "successes", "success (95 % CI)", "furthest stage reached"], rows))
+        header = ["policy", "successes", "success (95 % CI)", "furthest stage reached", "policy ms/step"]
+        blocks.append(_table([*header, "episodes/min"], rows))
+        blocks.append(
+            ("p", "Per-episode results (seeds, stages, skill sequences, switches): `rollouts/*.json`.")
+        )
     return blocks
 
 

@@ -38,6 +38,7 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
         "Closed-loop success",
     ):
         assert heading in report, heading
+    assert "| policy ms/step | episodes/min |" in report
     assert "Seeds: collect env seeds 0-3; training seed 0; rollout env seeds 100000-100001" in report
     for line in report.splitlines():  # every figure the report shows exists
         if line.startswith("!["):
