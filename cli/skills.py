@@ -48,6 +48,9 @@ def train_skills_cmd(
         None, help="Extra TrainConfig fields as JSON, e.g. '{\"eval_every\": 100}'."
     ),
     resume: bool = typer.Option(False, "--resume", help="Keep finished skill runs, resume unfinished ones."),
+    plan: bool = typer.Option(
+        False, "--plan", help="Only check the inputs and print each skill's steps, frames and modalities."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Print progress."),
 ) -> None:
     """Train one diffusion policy per skill, the skill selector, and compare with --baseline."""
@@ -56,7 +59,13 @@ def train_skills_cmd(
     from cmaskill.errors import UserError
     from cmaskill.skills.selector import SelectorConfig
     from cmaskill.skills.switching import SwitchRule
-    from cmaskill.skills.train_skills import TrainSkillsConfig, format_report, train_skills
+    from cmaskill.skills.train_skills import (
+        TrainSkillsConfig,
+        format_plan,
+        format_report,
+        plan_skills,
+        train_skills,
+    )
 
     try:
         options = json.loads(train_options) if train_options else {}
@@ -86,5 +95,9 @@ def train_skills_cmd(
         train_options=options,
         resume=resume,
     )
+    if plan:  # choosing a --threshold before an hour of training: see what it keeps
+        plans, total, _ = plan_skills(cfg)
+        typer.echo(format_plan(plans, total))
+        return
     manifest = train_skills(cfg, progress=progress)
     typer.echo(format_report(manifest))

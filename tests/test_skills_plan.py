@@ -157,6 +157,22 @@ def test_plan_attention_selection(demo_file, tmp_path) -> None:
         )
 
 
+def test_cli_plan_prints_selection_and_trains_nothing(demo_file, tmp_path, capsys) -> None:
+    att = _attention_file(tmp_path / "att.h5", demo_file)
+    out = tmp_path / "skills"
+    args = ["train-skills", "--data", demo_file, "--modalities", "attention", "--attention", att]
+    assert run([*args, "--total-steps", "60", "--out", str(out), "--plan"]) == 0
+    text = capsys.readouterr().out
+    rows = [ln.split() for ln in text.splitlines() if ln.strip()[:1].isdigit()]
+    assert [r[1] for r in rows] == list(names.PRIMITIVES)
+    assert [r[2] for r in rows] == ["10"] * 6  # steps
+    assert [r[-1] for r in rows] == ["proprio"] * 3 + ["proprio,tactile"] * 3
+    assert "kept: mean importance >= 0.250" in text
+    assert not out.exists()
+    assert run([*args, "--threshold", "0.95", "--out", str(out), "--plan"]) == 2  # the same checks as a run
+    assert "no modality" in capsys.readouterr().err
+
+
 def test_config_bad_values(demo_file) -> None:
     with pytest.raises(UserError, match="needs --attention"):
         TrainSkillsConfig(data=demo_file, modalities="attention")

@@ -276,6 +276,28 @@ def plan_skills(cfg: TrainSkillsConfig) -> tuple[list[SkillPlan], int, SkillLabe
     return plans, total, lab
 
 
+def format_plan(plans: Sequence[SkillPlan], total: int) -> str:
+    """The plan of a train-skills run as a table: steps, frames, mean attention importance, modalities."""
+    mods = names.MODALITIES
+    lines = [f"plan: {len(plans)} skills, {total} steps in total"]
+    lines.append(
+        f"  {'skill':<18} {'steps':>7} {'train':>6} {'valid':>6}  "
+        + " ".join(f"{m:>9}" for m in mods)
+        + "  modalities"
+    )
+    for p in plans:
+        imp = (p.selection or {}).get("mean_importance", {})
+        cells = " ".join(f"{imp[m]:>9.3f}" if m in imp else f"{'-':>9}" for m in mods)
+        lines.append(
+            f"  {p.index} {p.name:<16} {p.steps:>7} {p.train_frames:>6} {p.valid_frames:>6}  {cells}  "
+            + ",".join(p.modalities)
+        )
+    threshold = next((p.selection["threshold"] for p in plans if p.selection), None)
+    if threshold is not None:
+        lines.append(f"kept: mean importance >= {threshold:.3f} within the skill (attention)")
+    return "\n".join(lines)
+
+
 def format_report(manifest: Mapping[str, Any]) -> str:
     """A short human-readable summary of a finished train-skills run."""
     lines = [f"skills run: {len(manifest['skills'])} skills, {manifest['total_steps']} steps in total"]
