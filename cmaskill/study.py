@@ -259,25 +259,26 @@ def _train_skills(labels: str) -> Callable[[Study], dict[str, Any]]:
 
 def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
     def stage(s: Study) -> dict[str, Any]:
-        from cmaskill.rollout import PolicySpec, evaluate
+        from cmaskill.rollout import PolicySpec, RolloutConfig, run_rollout
 
         b = s.config.sizes
         if name == "flat":
             spec = PolicySpec(kind="checkpoint", path=str(s.baseline))
         else:
             spec = PolicySpec(kind="hierarchical", path=str(s.skills(name.removeprefix("hierarchical_"))))
-        overrides = {} if b.rollout_max_steps is None else {"max_steps": b.rollout_max_steps}
-        result = evaluate(
-            spec,
-            episodes=b.episodes,
-            seed=_unseen_seed(s.config),
-            randomness=s.config.randomness,
-            workers=min(b.rollout_workers or s.config.resolved_workers(), b.episodes),
-            env_overrides=overrides,
-        )
         path = s.rollout_json(name)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2, default=str) + "\n")
+        # the runner `cmaskill rollout` uses: same JSON, and the check against the demos' seeds
+        result = run_rollout(
+            RolloutConfig(
+                policy=spec,
+                episodes=b.episodes,
+                seed=_unseen_seed(s.config),
+                randomness=s.config.randomness,
+                workers=min(b.rollout_workers or s.config.resolved_workers(), b.episodes),
+                json_path=str(path),
+                env_options={} if b.rollout_max_steps is None else {"max_steps": b.rollout_max_steps},
+            )
+        )
         return {k: v for k, v in result.items() if k != "per_episode"}
 
     return stage
@@ -463,11 +464,15 @@ def _report_blocks(study: Study) -> list[Block]:
     ]
     c = study.config
     attempts = st.get("collect", {}).get("summary", {}).get("attempts", b.demos)
+    rolls = [v["summary"] for k, v in st.items() if k.startswith("rollout_")]
+    overlap = sorted({x for r in rolls for x in r.get("seed_overlap", [])})
+    checked = bool(rolls) and all("seed_overlap" in r for r in rolls)  # older studies did not check
     blocks.append(
         (
             "p",
             f"Seeds: collect env seeds {c.seed}-{c.seed + attempts - 1}; training seed {c.seed}; "
-            f"rollout env seeds {_unseen_seed(c)}-{_unseen_seed(c) + b.episodes - 1} (none is a demo's).",
+            f"rollout env seeds {_unseen_seed(c)}-{_unseen_seed(c) + b.episodes - 1}"
+            + (f" (seeds that were also demos': {overlap or 'none'})." if checked else "."),
         )
     )
     # stages, wall time, provenance, versions

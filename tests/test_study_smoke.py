@@ -39,7 +39,10 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
     ):
         assert heading in report, heading
     assert "| policy ms/step | episodes/min |" in report
-    assert "Seeds: collect env seeds 0-3; training seed 0; rollout env seeds 100000-100001" in report
+    assert (
+        "Seeds: collect env seeds 0-3; training seed 0; rollout env seeds 100000-100001 (seeds that were also demos': none)"
+        in report
+    )
     for line in report.splitlines():  # every figure the report shows exists
         if line.startswith("!["):
             assert (smoke_study / line.split("](", 1)[1].rstrip(")")).is_file(), line
