@@ -477,7 +477,8 @@ def _report_blocks(study: Study) -> list[Block]:
     )
     # stages, wall time, provenance, versions
     rows = []
-    for name, v in st.items():
+    for name in [n for n, _ in STAGES if n in st]:  # pipeline order, also for stages redone later
+        v = st[name]
         note = ""
         if v.get("reused_output"):
             own = v.get("output_wall_s")
