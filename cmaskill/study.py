@@ -332,22 +332,29 @@ def _versions() -> dict[str, str]:
 def _finished_output_present(study: Study, name: str) -> bool:
     """Whether train or train-skills already has a complete output (collect tells by its summary)."""
     if name == "train":
-        return (study.baseline / "done.json").is_file()
+        from cmaskill.train import finished_run
+
+        steps = int(_train_config(study, study.baseline).resolved("steps"))
+        return finished_run(study.baseline, steps) is not None
     if name.startswith("train_skills_"):
-        manifest = study.skills(name.removeprefix("train_skills_")) / "skills.json"
-        return manifest.is_file() and bool(json.loads(manifest.read_text()).get("complete"))
+        from cmaskill.skills.hierarchical import read_manifest
+
+        try:
+            read_manifest(study.skills(name.removeprefix("train_skills_")))  # raises unless complete
+        except UserError:
+            return False
+        return True
     return False  # attend, segment and rollouts always run
 
 
 def _output_wall_s(name: str, summary: dict[str, Any]) -> float | None:
-    """Wall time recorded by the output itself (train: its final run; skills: the skills' runs summed)."""
+    """Wall time recorded by a training output itself (train: its final run; skills: the skills' runs
+    summed), shown for a stage that reused it."""
     if name == "train":
         return summary.get("wall_s")
     if name.startswith("train_skills_"):
         walls = [r.get("wall_s") for r in summary.get("skill_results", [])]
         return round(sum(walls), 2) if walls and None not in walls else None
-    if name == "collect" and summary.get("new_demos"):
-        return summary.get("wall_s")
     return None
 
 
@@ -606,8 +613,15 @@ def _report_blocks(study: Study) -> list[Block]:
                     r.get("episodes_per_min", "n/a"),
                 ]
             )
-        header = ["policy", "successes", "success (95 % CI)", "furthest stage reached", "policy ms/step"]
-        blocks.append(_table([*header, "episodes/min"], rows))
+        header = [
+            "policy",
+            "successes",
+            "success (95 % CI)",
+            "furthest stage reached",
+            "policy ms/step",
+            "episodes/min",
+        ]
+        blocks.append(_table(header, rows))
         blocks.append(
             ("p", "Per-episode results (seeds, stages, skill sequences, switches): `rollouts/*.json`.")
         )

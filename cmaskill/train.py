@@ -444,6 +444,18 @@ def _infinite(loader: DataLoader, sampler: Any, start_epoch: int):  # noqa: ANN2
 
 
 # ---- the training run -----------------------------------------------------------------------------
+
+
+def finished_run(out: str | Path, steps: int) -> dict[str, Any] | None:
+    """The ``done.json`` record of the run in ``out`` when it has trained ``steps`` steps or more (a
+    ``--resume`` of it has nothing left to do), else None."""
+    done_file = Path(out) / DONE_FILE
+    if not done_file.is_file():
+        return None
+    done = json.loads(done_file.read_text())
+    return done if int(done.get("steps", -1)) >= steps else None
+
+
 def train(
     cfg: TrainConfig,
     progress: bool = True,
@@ -485,10 +497,8 @@ def train(
         raise UserError(
             f"--out {out} already holds a run; pass --resume to continue it or choose another --out"
         )
-    if cfg.resume and (out / DONE_FILE).is_file():
-        done = json.loads((out / DONE_FILE).read_text())
-        if int(done.get("steps", -1)) >= steps:
-            return TrainResult(**{k: done[k] for k in TrainResult.__dataclass_fields__ if k in done})
+    if cfg.resume and (done := finished_run(out, steps)) is not None:
+        return TrainResult(**{k: done[k] for k in TrainResult.__dataclass_fields__ if k in done})
     torch.manual_seed(cfg.seed + rank)
     np.random.seed(cfg.seed + rank)
 
