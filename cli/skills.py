@@ -28,6 +28,11 @@ def train_skills_cmd(
         None, help="Keep modalities with mean importance >= T in a skill (default 1/(2N))."
     ),
     baseline: str = typer.Option(None, help="Run dir of the whole-trajectory policy to compare against."),
+    init_from: str = typer.Option(
+        None,
+        help="Start every skill policy from this finished run (pretrain, then specialise); its steps "
+        "count in the total: by default the skills get the baseline's steps minus its.",
+    ),
     out: str = typer.Option("runs/skills", help="Output run directory."),
     preset: str = typer.Option("cpu", help="Training preset of each skill policy: cpu or paper."),
     batch_size: int = typer.Option(None, help="Batch size (default: the preset's)."),
@@ -63,6 +68,7 @@ def train_skills_cmd(
         TrainSkillsConfig,
         format_plan,
         format_report,
+        init_run_steps,
         plan_skills,
         train_skills,
     )
@@ -82,6 +88,7 @@ def train_skills_cmd(
         attention=attention,
         threshold=threshold,
         baseline=baseline,
+        init_from=init_from,
         out=out,
         preset=preset,
         batch_size=batch_size,
@@ -97,7 +104,7 @@ def train_skills_cmd(
     )
     if plan:  # choosing a --threshold before an hour of training: see what it keeps
         plans, total, _ = plan_skills(cfg)
-        typer.echo(format_plan(plans, total))
+        typer.echo(format_plan(plans, total, init_run_steps(cfg)))
         return
     manifest = train_skills(cfg, progress=progress)
     typer.echo(format_report(manifest))

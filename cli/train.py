@@ -37,6 +37,11 @@ def train_cmd(
     eval_every: int = typer.Option(
         None, help="Steps between validation evaluations (default: the preset's)."
     ),
+    lr: float = typer.Option(None, help="Peak learning rate (default: the preset's; cpu 5e-4)."),
+    init_from: str = typer.Option(
+        None,
+        help="Start from this finished run's policy (same modalities and preset) instead of random weights.",
+    ),
     num_workers: int = typer.Option(0, help="DataLoader worker processes."),
     threads: int = typer.Option(
         None, help="Torch intra-op threads (1 is far faster on a busy shared machine)."
@@ -59,6 +64,8 @@ def train_cmd(
         out=out,
         resume=resume,
         eval_every=eval_every,
+        lr=lr,
+        init_from=init_from,
         num_workers=num_workers,
         threads=threads,
     )

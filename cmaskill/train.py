@@ -86,6 +86,10 @@ class TrainConfig:
     seed: int = 0
     out: str = "runs/train"
     resume: bool = False
+    # start from another finished run's policy (same modalities and network) instead of random
+    # weights: the skill policies' "pretrain, then specialise" variant. Its steps count in no budget
+    # here; the caller adds them (train-skills does).
+    init_from: str | None = None
     eval_every: int | None = None  # None = the preset's; 0 = never (except at the end)
     checkpoint_every: int | None = None
     log_every: int = 10
@@ -130,6 +134,8 @@ class TrainConfig:
         for name in ("log_every", "val_items", "mse_items"):
             if getattr(self, name) < 1:
                 raise UserError(f"TrainConfig.{name}={getattr(self, name)} must be >= 1")
+        if self.init_from:
+            read_policy_config(self.init_from)  # a clear error now for a path that is not a policy
         if self.threads is not None and self.threads < 1:
             raise UserError(f"TrainConfig.threads={self.threads} must be >= 1")
         for name in ("eval_every", "checkpoint_every", "num_workers"):
@@ -446,6 +452,32 @@ def _infinite(loader: DataLoader, sampler: Any, start_epoch: int):  # noqa: ANN2
 # ---- the training run -----------------------------------------------------------------------------
 
 
+def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.device | str = "cpu") -> int:
+    """Copy a finished run's weights into ``policy`` (``--init-from``): network, normaliser, and its EMA
+    weights as the starting point of both the trained and the EMA copy (the EMA net is the policy that
+    was evaluated). The two must have the same modalities, input shapes and policy config.
+    Returns the steps the source was trained for (0 when it does not say)."""
+    doc = read_policy_config(init_from)
+    if (
+        doc["policy"].get("modalities") != list(policy.config.modalities)
+        or doc["shape_meta"] != policy.shape_meta
+    ):
+        raise UserError(
+            f"--init-from {init_from} was trained on modalities {doc['policy'].get('modalities')} with shapes "
+            f"{doc['shape_meta']}, but this run has {list(policy.config.modalities)} with {policy.shape_meta}; "
+            "initialise from a run with the same modalities or drop --init-from"
+        )
+    if doc["policy"] != policy.config.to_dict():
+        raise UserError(
+            f"--init-from {init_from} has another policy config (network sizes, horizon, encoder); "
+            "use the same --preset/options as that run or drop --init-from"
+        )
+    source = DiffusionPolicy.load(init_from, device)
+    policy.load_state_dict(source.state_dict())
+    policy.net.load_state_dict(policy.ema_net.state_dict())
+    return int(doc.get("metadata", {}).get("steps_trained") or 0)
+
+
 def finished_run(out: str | Path, steps: int) -> dict[str, Any] | None:
     """The ``done.json`` record of the run in ``out`` when it has trained ``steps`` steps or more (a
     ``--resume`` of it has nothing left to do), else None."""
@@ -621,6 +653,8 @@ def train(
         _load_optimizer(opt, ckpt)
         start_step = int(json.loads((ckpt / "train_state.json").read_text())["step"])
         del loaded
+    if cfg.init_from and ckpt is None:  # a resume continues its own weights instead
+        meta["init_steps_trained"] = init_weights(policy, cfg.init_from, device)
     torch.manual_seed(cfg.seed + rank + start_step)  # diffusion noise: different per rank and resume
     net: torch.nn.Module = policy.net
     if distributed:

@@ -221,3 +221,32 @@ def test_bad_baseline_and_train_options(demo_file, tmp_path, capsys) -> None:
         == 2
     )
     assert "train-options" in capsys.readouterr().err
+
+
+def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
+    from cmaskill.train import TrainConfig, train
+
+    tiny = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
+    init = str(tmp_path / "init")
+    train(
+        TrainConfig(
+            data=demo_file,
+            out=init,
+            modalities="proprio,tactile",
+            steps=3,
+            batch_size=8,
+            eval_every=0,
+            policy=tiny,
+        ),
+        progress=False,
+    )
+    # the init run's steps are part of the equal budget: baseline 3 steps - init 3 steps leaves none
+    with pytest.raises(UserError, match="nothing is left"):
+        plan_skills(TrainSkillsConfig(data=demo_file, baseline=init, init_from=init))
+    plans, total, _ = plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60))
+    assert total == 60 and [p.steps for p in plans] == [10] * 6
+    with pytest.raises(UserError, match="other modalities"):
+        plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60, modalities="proprio"))
+    argv = ["train-skills", "--data", demo_file, "--init-from", init, "--total-steps", "60", "--plan"]
+    assert run(argv + ["--out", str(tmp_path / "o")]) == 0
+    assert "starting from the --init-from run's 3 steps" in capsys.readouterr().out

@@ -227,3 +227,25 @@ def test_validation_metrics_are_reproducible(demo_file: Path) -> None:
     first = validation_metrics(policy, ds, idx, batch_size=8, mse_items=4)
     assert first == validation_metrics(policy, ds, idx, batch_size=8, mse_items=4)
     assert all(v > 0 for v in first)
+
+
+def test_init_from_starts_from_the_other_runs_ema_weights(demo_file: Path, tmp_path: Path) -> None:
+    source = tmp_path / "source"
+    train(tiny_cfg(demo_file, source, steps=4), progress=False)
+    src = DiffusionPolicy.load(source).state_dict()
+    # a vanishing lr keeps the weights where they started: the source's EMA net (and its normaliser)
+    tuned = train(tiny_cfg(demo_file, tmp_path / "tuned", lr=1e-12, init_from=str(source)), progress=False)
+    fresh = train(tiny_cfg(demo_file, tmp_path / "fresh", lr=1e-12), progress=False)
+    got, scratch = tuned.policy.state_dict(), fresh.policy.state_dict()
+    ema_keys = [k for k in src if k.startswith("ema_net.")]
+    assert ema_keys and all(torch.allclose(got[k], src[k], atol=1e-6) for k in ema_keys)
+    assert all(torch.allclose(got["net." + k[len("ema_net.") :]], src[k], atol=1e-6) for k in ema_keys)
+    assert not all(torch.allclose(scratch[k], src[k], atol=1e-6) for k in ema_keys)
+    assert tuned.policy.metadata["init_steps_trained"] == 4
+    with pytest.raises(UserError, match="init-from .* modalities"):
+        train(
+            tiny_cfg(demo_file, tmp_path / "other", modalities="proprio", init_from=str(source)),
+            progress=False,
+        )
+    with pytest.raises(UserError, match="not a policy checkpoint"):
+        tiny_cfg(demo_file, tmp_path / "x", init_from=str(tmp_path))

@@ -186,23 +186,25 @@ def plot_curves(
     out: Path,
     result: dict[str, Any] | None = None,
     column: str = "val_loss",
+    init_steps: int = 0,
 ) -> Path:
     """comparison.png. Left: validation loss against total steps spent: a skill's step s is drawn at
     s / its_steps x total (all skills progress together, so at the right end the skill set has used
     the same total as the baseline); each skill on its own validation frames, the baseline on all.
+    Skills started from an ``init_steps``-step run (``--init-from``) begin at that x.
     Right: the final per-primitive losses on identical windows and noise (``result``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    total = baseline_steps or int(sum(skill_steps))
+    total = baseline_steps or init_steps + int(sum(skill_steps))
     fig, axes = plt.subplots(1, 2 if result else 1, figsize=(12 if result else 7, 4.5), squeeze=False)
     ax = axes[0, 0]
     for d, n, s in zip(skill_dirs, skill_names, skill_steps, strict=True):
         x, y = _read_curve(d, column)
         if len(x):
-            ax.plot(x / s * total, y, marker=".", label=f"skill {n} (own frames)")
+            ax.plot(init_steps + x / s * (total - init_steps), y, marker=".", label=f"skill {n} (own frames)")
     if baseline_dir is not None:
         x, y = _read_curve(baseline_dir, column)
         if len(x):
@@ -211,7 +213,10 @@ def plot_curves(
     ax.set_ylabel(f"validation loss ({column}, fixed noise)")
     ax.set_yscale("log")
     ax.legend(fontsize=7)
-    ax.set_title("learning curves at equal total budget", fontsize=10)
+    title = "learning curves at equal total budget"
+    if init_steps:
+        title += f" (skills start from the {init_steps}-step run)"
+    ax.set_title(title, fontsize=10)
     if result:
         ax = axes[0, 1]
         rows = result["primitives"]
@@ -232,6 +237,7 @@ def plot_curves(
 def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: bool = True) -> dict[str, Any]:
     """Load the baseline and the trained skill policies, score them, write tables and the figure."""
     from cmaskill.policy import DiffusionPolicy, read_policy_config, resolve_policy_dir
+    from cmaskill.skills.train_skills import init_run_steps
 
     baseline = DiffusionPolicy.load(cfg.baseline, "cpu")
     skills = [DiffusionPolicy.load(out / p.dir, "cpu") for p in plans]
@@ -251,6 +257,7 @@ def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: boo
         int(meta.get("steps_trained") or 0) or None,
         out,
         result,
+        init_steps=init_run_steps(cfg),
     )
     if progress:
         print((out / "comparison.md").read_text())

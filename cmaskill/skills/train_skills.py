@@ -63,6 +63,9 @@ class TrainSkillsConfig:
     attention: attention file from ``cmaskill attend`` (needed for ``modalities=attention``).
     threshold: selection threshold (None = 1/(2N)).
     baseline: run dir of the whole-trajectory policy to compare against (optional).
+    init_from: a finished run every skill policy starts from instead of random weights ("pretrain,
+        then specialise"); its steps count in the budget, so by default the skills share the
+        baseline's steps minus the init run's, and every skill must use the init run's modalities.
     out: run directory. preset, batch_size, device, seed, image_encoder, r3m_weights: passed to each
         skill's ``cmaskill train``. train_options: further TrainConfig fields (JSON-able).
     selector: selector architecture/training and its switching rule.
@@ -78,6 +81,7 @@ class TrainSkillsConfig:
     attention: str | None = None
     threshold: float | None = None
     baseline: str | None = None
+    init_from: str | None = None
     out: str = "runs/skills"
     preset: str = "cpu"
     batch_size: int | None = None
@@ -117,7 +121,17 @@ class TrainSkillsConfig:
         except TypeError:
             raise UserError(f"train_options must be JSON-able, got {self.train_options!r}") from None
         # fields train-skills sets itself per skill must not be overridden through train_options
-        owned = {"data", "modalities", "steps", "out", "label_subset", "labels", "name", "resume"}
+        owned = {
+            "data",
+            "modalities",
+            "steps",
+            "out",
+            "label_subset",
+            "labels",
+            "name",
+            "resume",
+            "init_from",
+        }
         clash = sorted(owned & set(self.train_options))
         if clash:
             raise UserError(f"train_options may not set {clash}; train-skills sets them per skill")
@@ -187,6 +201,20 @@ def _baseline_steps(baseline: str) -> int:
     raise UserError(f"cannot read the training steps of baseline {baseline}; pass --total-steps")
 
 
+def init_run_steps(cfg: TrainSkillsConfig) -> int:
+    """Steps the --init-from run was trained for (0 without one)."""
+    if not cfg.init_from:
+        return 0
+    from cmaskill.policy import read_policy_config
+
+    steps = read_policy_config(cfg.init_from).get("metadata", {}).get("steps_trained")
+    if not isinstance(steps, int) or steps < 1:
+        raise UserError(
+            f"--init-from {cfg.init_from} does not record its training steps; use a `cmaskill train` run"
+        )
+    return steps
+
+
 def _plan(
     cfg: TrainSkillsConfig, f, lab: SkillLabels
 ) -> tuple[list[SkillPlan], int, list[SkillSelection] | None]:
@@ -201,10 +229,17 @@ def _plan(
         )
     if cfg.baseline:
         _check_baseline(cfg)  # fail now, not after hours of training
+    init_steps = init_run_steps(cfg)
     if cfg.total_steps is not None:
         total = int(cfg.total_steps)
     elif cfg.baseline:
-        total = _baseline_steps(cfg.baseline)
+        # equal budget: the init run's steps were spent on every skill's behalf
+        total = _baseline_steps(cfg.baseline) - init_steps
+        if total < 1:
+            raise UserError(
+                f"baseline {cfg.baseline} trained {total + init_steps} steps, no more than --init-from "
+                f"{cfg.init_from} ({init_steps}): nothing is left for the skills; pass --total-steps"
+            )
     else:
         from cmaskill.train import preset_steps
 
@@ -219,6 +254,16 @@ def _plan(
         per_skill = [s.modalities for s in selections]
     else:
         per_skill = [[m for m in names.MODALITIES if m in cfg.modalities.split(",")]] * lab.k
+    if cfg.init_from:
+        from cmaskill.policy import read_policy_config
+
+        init_mods = read_policy_config(cfg.init_from)["policy"].get("modalities")
+        other = [lab.skill_names[i] for i, mods in enumerate(per_skill) if list(mods) != init_mods]
+        if other:
+            raise UserError(
+                f"--init-from {cfg.init_from} was trained on {init_mods}, but skills {other} would use other "
+                "modalities; pass --modalities with the init run's modalities or drop --init-from"
+            )
     for i, mods in enumerate(per_skill):
         lacking = [m for m in mods if m not in have]
         if lacking:
@@ -258,6 +303,7 @@ def _train_skill(cfg: TrainSkillsConfig, plan: SkillPlan, labels, out_dir: Path,
         r3m_weights=cfg.r3m_weights,
         device=cfg.device,
         seed=cfg.seed,
+        init_from=cfg.init_from,
         out=str(out_dir),
         resume=cfg.resume,
         label_subset=(plan.index,),
@@ -276,10 +322,11 @@ def plan_skills(cfg: TrainSkillsConfig) -> tuple[list[SkillPlan], int, SkillLabe
     return plans, total, lab
 
 
-def format_plan(plans: Sequence[SkillPlan], total: int) -> str:
+def format_plan(plans: Sequence[SkillPlan], total: int, init_steps: int = 0) -> str:
     """The plan of a train-skills run as a table: steps, frames, mean attention importance, modalities."""
     mods = names.MODALITIES
-    lines = [f"plan: {len(plans)} skills, {total} steps in total"]
+    after = f", each skill starting from the --init-from run's {init_steps} steps" if init_steps else ""
+    lines = [f"plan: {len(plans)} skills, {total} steps in total{after}"]
     lines.append(
         f"  {'skill':<18} {'steps':>7} {'train':>6} {'valid':>6}  "
         + " ".join(f"{m:>9}" for m in mods)
@@ -301,6 +348,8 @@ def format_plan(plans: Sequence[SkillPlan], total: int) -> str:
 def format_report(manifest: Mapping[str, Any]) -> str:
     """A short human-readable summary of a finished train-skills run."""
     lines = [f"skills run: {len(manifest['skills'])} skills, {manifest['total_steps']} steps in total"]
+    if manifest.get("init_from"):
+        lines[0] += f", each started from {manifest['init_from']} ({manifest['init_steps']} steps)"
     for s in manifest["skills"]:
         lines.append(f"  {s['index']} {s['name']:<16} {s['steps']:>8} steps  {','.join(s['modalities'])}")
     m = manifest.get("selector_metrics") or {}
@@ -409,6 +458,8 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         "labels": lab.source,
         "label_method": lab.method,
         "total_steps": total,
+        "init_from": cfg.init_from,
+        "init_steps": init_run_steps(cfg),
         "budget": cfg.budget,
         "modalities_mode": cfg.modalities,
         "selection_rule": SELECTION_RULE,
