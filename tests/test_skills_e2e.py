@@ -164,3 +164,26 @@ def test_sampler_settings_reach_every_skill_policy(skills_run) -> None:
     assert [p.config.n_action_steps for p in h.policies] == [2] * len(h.policies)
     with pytest.raises(UserError, match="exceeds horizon"):  # checked against each skill's config, up front
         policy_spec_from_arg(str(root / "skills"), hierarchical=True, sampler={"n_action_steps": 8})
+
+
+def test_skills_started_from_the_flat_run(skills_run) -> None:
+    root, data, _, _ = skills_run
+    cfg = TrainSkillsConfig(
+        data=data,
+        modalities="proprio,tactile",
+        init_from=str(root / "flat"),
+        total_steps=6,
+        baseline=str(root / "flat"),
+        out=str(root / "skills_ft"),
+        device="cpu",
+        train_options=TINY,
+        selector=SelectorConfig(epochs=2, hidden=(32,), batch_size=32),
+        compare_windows=16,
+    )
+    manifest = train_skills(cfg, progress=False)
+    assert manifest["init_steps"] == 12 and manifest["total_steps"] == 6
+    assert [s["steps"] for s in manifest["skills"]] == [1] * 6
+    for s in manifest["skills"]:
+        meta = json.loads((root / "skills_ft" / s["dir"] / "policy" / "config.json").read_text())["metadata"]
+        assert meta["init_steps_trained"] == 12 and meta["train_config"]["init_from"] == str(root / "flat")
+    assert (root / "skills_ft" / "comparison.png").is_file()
