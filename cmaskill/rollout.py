@@ -27,7 +27,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -237,9 +237,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def primitives_in_order(visited: list[str]) -> bool:
-    """True when the collapsed primitive sequence ``visited`` is exactly names.PRIMITIVES in order."""
-    return list(visited) == list(names.PRIMITIVES)
+def primitives_in_order(visited: list[str], order: Sequence[str] | None = None) -> bool:
+    """True when the collapsed primitive sequence ``visited`` is exactly ``order`` (default
+    names.PRIMITIVES; a hierarchical policy's own skill names, which need not be the expert's)."""
+    return list(visited) == list(order or names.PRIMITIVES)
 
 
 # ---- the episode loop -------------------------------------------------------------------------------
@@ -371,6 +372,7 @@ def _run_episode(index: int) -> dict[str, Any]:
         "steps": steps,
         "stage": stage,
         "primitives_visited": visited,
+        "primitives_in_order": primitives_in_order(visited, getattr(policy, "skill_names", None)),
         "primitive_steps": primitive_steps,
         "screw_turns": float(info.get("screw_turns", 0.0)),
         "policy_ms_per_step": 1000.0 * policy_s / max(steps, 1),
@@ -441,7 +443,9 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "mean_steps_success": float(np.mean([r["steps"] for r in succ])) if succ else None,
         "max_steps_success": max((r["steps"] for r in succ), default=None),
         "stage_reached": stage_reached,
-        "primitives_in_order_success": sum(1 for r in succ if primitives_in_order(r["primitives_visited"])),
+        "primitives_in_order_success": sum(
+            1 for r in succ if r.get("primitives_in_order", primitives_in_order(r["primitives_visited"]))
+        ),
         "policy_ms_per_step": float(np.mean([r["policy_ms_per_step"] for r in records])) if n else 0.0,
         "seeds": [r["seed"] for r in records],
         "errors": sum(1 for r in records if r.get("error")),
@@ -684,7 +688,7 @@ def format_summary(result: Mapping[str, Any]) -> str:
     if any(r.get("primitives_visited") for r in result.get("per_episode", [])):
         lines.append(
             f"in order       {result['primitives_in_order_success']}/{result['successes']} successes "
-            "visit the six primitives in order"
+            "visit the primitives (or the policy's skills) in order"
         )
     if result.get("errors"):
         lines.append(f"errors         {result['errors']} episodes crashed the simulator (see per_episode)")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_skills_plan import _attention_file, make_demo_file
 
-from cmaskill.rollout import PolicySpec, evaluate
+from cmaskill.rollout import PolicySpec, evaluate, primitives_in_order
 from cmaskill.skills.hierarchical import HierarchicalPolicy
 from cmaskill.skills.selector import SelectorConfig
 from cmaskill.skills.train_skills import TrainSkillsConfig, train_skills
@@ -136,7 +136,7 @@ def test_hierarchy_loads_and_honours_subsets(skills_run) -> None:
 
 
 def test_tiny_hierarchical_rollout(skills_run) -> None:
-    root, _, _, _ = skills_run
+    root, _, manifest, _ = skills_run
     res = evaluate(
         PolicySpec(kind="hierarchical", path=str(root / "skills")),
         episodes=2,
@@ -152,6 +152,12 @@ def test_tiny_hierarchical_rollout(skills_run) -> None:
         assert stats["switches"] == len(stats["skill_sequence"]) - 1
         assert sum(s["steps"] for s in stats["skill_segments"]) == 20
         assert ep["primitives_visited"] == stats["skill_sequence"]
+        # "in order" is judged against the policy's own skills (unsupervised ones have other names)
+        assert ep["primitives_in_order"] == (
+            ep["primitives_visited"] == [s["name"] for s in manifest["skills"]]
+        )
+    assert primitives_in_order(["skill0", "skill1"], ["skill0", "skill1"])
+    assert not primitives_in_order(["skill0", "skill1"])
 
 
 def test_sampler_settings_reach_every_skill_policy(skills_run) -> None:
