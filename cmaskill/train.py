@@ -452,22 +452,31 @@ def _infinite(loader: DataLoader, sampler: Any, start_epoch: int):  # noqa: ANN2
 # ---- the training run -----------------------------------------------------------------------------
 
 
+def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | None:
+    """How a saved policy's config.json (``doc``) differs from ``policy``: "modalities" (other
+    modalities or input shapes), "config" (another network or sampler), or None (weights fit)."""
+    if (
+        doc["policy"].get("modalities") != list(policy.config.modalities)
+        or doc["shape_meta"] != policy.shape_meta
+    ):
+        return "modalities"
+    return "config" if doc["policy"] != policy.config.to_dict() else None
+
+
 def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.device | str = "cpu") -> int:
     """Copy a finished run's weights into ``policy`` (``--init-from``): network, normaliser, and its EMA
     weights as the starting point of both the trained and the EMA copy (the EMA net is the policy that
     was evaluated). The two must have the same modalities, input shapes and policy config.
     Returns the steps the source was trained for (0 when it does not say)."""
     doc = read_policy_config(init_from)
-    if (
-        doc["policy"].get("modalities") != list(policy.config.modalities)
-        or doc["shape_meta"] != policy.shape_meta
-    ):
+    mismatch = _network_mismatch(doc, policy)
+    if mismatch == "modalities":
         raise UserError(
             f"--init-from {init_from} was trained on modalities {doc['policy'].get('modalities')} with shapes "
             f"{doc['shape_meta']}, but this run has {list(policy.config.modalities)} with {policy.shape_meta}; "
             "initialise from a run with the same modalities or drop --init-from"
         )
-    if doc["policy"] != policy.config.to_dict():
+    if mismatch == "config":
         raise UserError(
             f"--init-from {init_from} has another policy config (network sizes, horizon, encoder); "
             "use the same --preset/options as that run or drop --init-from"
@@ -636,15 +645,13 @@ def train(
     start_step = 0
     if ckpt is not None:
         saved = read_policy_config(ckpt / "policy")
-        if (
-            saved["policy"]["modalities"] != list(policy_cfg.modalities)
-            or saved["shape_meta"] != policy.shape_meta
-        ):
+        mismatch = _network_mismatch(saved, policy)
+        if mismatch == "modalities":
             raise UserError(
                 f"--resume: checkpoint in {out} was trained on modalities {saved['policy']['modalities']} with shapes "
                 f"{saved['shape_meta']}, but this data/config gives {list(policy_cfg.modalities)} with {policy.shape_meta}; use another --out"
             )
-        if saved["policy"] != policy_cfg.to_dict():
+        if mismatch == "config":
             raise UserError(
                 f"--resume: the checkpoint in {out} has another policy config; resume with the same --preset/options or use another --out"
             )

@@ -69,19 +69,23 @@ def skills_run(tmp_path_factory):
         progress=False,
     )
     att = _attention_file(root / "att.h5", data)
-    cfg = TrainSkillsConfig(
-        data=data,
-        modalities="attention",
-        attention=att,
-        baseline=str(root / "flat"),
-        out=str(root / "skills"),
-        device="cpu",
-        train_options=TINY,
-        selector=SelectorConfig(epochs=20, hidden=(32,), batch_size=32),
-        compare_windows=16,
-    )
+    cfg = tiny_skills_config(root, data, "skills", modalities="attention", attention=att, selector_epochs=20)
     manifest = train_skills(cfg, progress=False)
     return root, data, manifest, base
+
+
+def tiny_skills_config(root, data, out: str, selector_epochs: int, **kw) -> TrainSkillsConfig:
+    """Tiny skill policies on ``data``, compared with the module's tiny flat run ``root/flat``."""
+    return TrainSkillsConfig(
+        data=data,
+        baseline=str(root / "flat"),
+        out=str(root / out),
+        device="cpu",
+        train_options=TINY,
+        selector=SelectorConfig(epochs=selector_epochs, hidden=(32,), batch_size=32),
+        compare_windows=16,
+        **kw,
+    )
 
 
 def test_train_skills_outputs(skills_run) -> None:
@@ -174,17 +178,14 @@ def test_sampler_settings_reach_every_skill_policy(skills_run) -> None:
 
 def test_skills_started_from_the_flat_run(skills_run) -> None:
     root, data, _, _ = skills_run
-    cfg = TrainSkillsConfig(
-        data=data,
+    cfg = tiny_skills_config(
+        root,
+        data,
+        "skills_ft",
         modalities="proprio,tactile",
         init_from=str(root / "flat"),
         total_steps=6,
-        baseline=str(root / "flat"),
-        out=str(root / "skills_ft"),
-        device="cpu",
-        train_options=TINY,
-        selector=SelectorConfig(epochs=2, hidden=(32,), batch_size=32),
-        compare_windows=16,
+        selector_epochs=2,
     )
     manifest = train_skills(cfg, progress=False)
     assert manifest["init_steps"] == 12 and manifest["total_steps"] == 6
