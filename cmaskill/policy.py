@@ -423,14 +423,18 @@ class DiffusionPolicy(nn.Module):
         self._action_queue: deque[np.ndarray] = deque()
         self.last_attention = None
 
-    @torch.no_grad()
-    def select_action(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> np.ndarray:
-        """One env observation (images uint8 HxWx3, low-dim 1-D) -> one action (A,) float32.
-
-        Re-plans when the queue is empty: samples a chunk from the last To observations (the first
-        observation repeated at episode start, as the dataset pads) and queues actions
-        [To-1, To-1+n_action_steps). Sets ``last_attention`` {modality: weight} for that plan.
+    def prime(self, observations: Sequence[Mapping[str, Any]]) -> None:
+        """Reset, then take ``observations`` (oldest first) as the steps seen before the next
+        ``select_action``: a hierarchical policy hands a newly active skill the steps its predecessor
+        ran, as the skill's training windows hold them, instead of a history that restarts at the switch.
         """
+        self.reset()
+        keep = self.config.obs_steps - 1  # the next select_action adds the current step
+        for obs in list(observations)[-keep:] if keep else []:
+            self._remember(obs)
+
+    def _remember(self, obs: Mapping[str, Any]) -> None:
+        """Append one observation to the history (the first one fills it, as the dataset pads)."""
         frame = {}
         for m in self.config.modalities:
             if m not in obs:
@@ -442,6 +446,16 @@ class DiffusionPolicy(nn.Module):
             self._obs_history.extend([frame] * self.config.obs_steps)
         else:
             self._obs_history.append(frame)
+
+    @torch.no_grad()
+    def select_action(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> np.ndarray:
+        """One env observation (images uint8 HxWx3, low-dim 1-D) -> one action (A,) float32.
+
+        Re-plans when the queue is empty: samples a chunk from the last To observations (the first
+        observation repeated at episode start, as the dataset pads) and queues actions
+        [To-1, To-1+n_action_steps). Sets ``last_attention`` {modality: weight} for that plan.
+        """
+        self._remember(obs)
         if not self._action_queue:
             window = {m: np.stack([f[m] for f in self._obs_history])[None] for m in self.config.modalities}
             chunk, attention = self._sample(window, generator, True, None)

@@ -117,6 +117,29 @@ def test_select_action_queue_and_attention() -> None:
         policy.select_action({k: v for k, v in obs.items() if k != names.TACTILE})
 
 
+def test_prime_hands_over_the_history() -> None:
+    """prime(previous steps) + select_action(now) plans on [previous..., now], as a training window
+    that starts at a skill's first step holds them; the queue of the old plan is gone."""
+    policy = small_policy((names.PROPRIO,))
+    seen = []
+    original = policy._sample
+
+    def recording(window, *args, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        seen.append(window[names.PROPRIO][0, :, 0].copy())
+        return original(window, *args, **kwargs)
+
+    policy._sample = recording  # type: ignore[method-assign]
+    obs = [{names.PROPRIO: np.full(16, float(i), np.float32)} for i in range(4)]
+    policy.reset()
+    policy.select_action(obs[0])  # leaves 7 queued actions
+    policy.prime(obs[:3])
+    policy.select_action(obs[3])
+    assert len(seen) == 2 and seen[1].tolist() == [2.0, 3.0]  # replanned at once, on obs 2 and 3
+    policy.prime([])
+    policy.select_action(obs[1])
+    assert seen[2].tolist() == [1.0, 1.0]  # no history: the first observation repeated
+
+
 def test_save_load_predict_is_bit_exact(tmp_path: Path) -> None:
     policy = small_policy()
     # make the EMA differ from the trained net so both must round-trip

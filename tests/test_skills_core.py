@@ -158,6 +158,11 @@ class FakeSkillPolicy:
     def reset(self) -> None:
         self.resets += 1
         self.queue = []
+        self.primed: list = []
+
+    def prime(self, observations: list) -> None:
+        self.reset()
+        self.primed = list(observations)
 
     def select_action(self, obs: dict) -> np.ndarray:
         for m in self.modalities:
@@ -189,12 +194,15 @@ class ScriptedSelector(SkillSelector):
 def test_hierarchical_flushes_queue_on_switch() -> None:
     pols = [FakeSkillPolicy(0, [names.PROPRIO]), FakeSkillPolicy(1, [names.TACTILE])]
     h = HierarchicalPolicy(ScriptedSelector([0, 0, 1, 1, 1, 1, 1], 2), pols)
-    obs = {names.PROPRIO: np.zeros(16), names.TACTILE: np.zeros(38)}
-    acts = [h.select_action(obs)[0] for _ in range(7)]
+    obs = [{names.PROPRIO: np.full(16, t), names.TACTILE: np.zeros(38)} for t in range(7)]
+    acts = [h.select_action(o)[0] for o in obs]
     # skill 0 acts for 3 steps (switch confirmed at step 3), then skill 1 acts at once
     assert acts == [0, 0, 0, 1, 1, 1, 1]
-    # skill 0 had 1 queued action left when the switch came; skill 1 was reset on entry
+    # skill 0 had 1 queued action left when the switch came; skill 1 was reset on entry and handed
+    # the steps skill 0 ran as its observation history
     assert pols[1].resets == 2 and len(pols[1].queue) == 0
+    assert [o[names.PROPRIO][0] for o in pols[1].primed] == [0, 1, 2]
+    assert [o[names.PROPRIO][0] for o in pols[0].primed] == [0]  # step 0: the first observation
     assert h.primitive == "s1"
     assert h.last_attention == {names.TACTILE: 1.0}
     info = h.episode_stats()

@@ -5,13 +5,15 @@ Follows the evaluation runner's policy protocol (``reset``, ``select_action(obs)
 as a flat policy; ``episode_stats()`` (the runner's per-episode ``policy_stats``) adds the skill sequence and the switch count.
 
 On a switch the incoming skill policy is reset: its action queue is flushed (a chunk planned for the
-previous skill is never executed under the new one) and its observation history restarts (it did not
-see the steps the previous skill ran).
+previous skill is never executed under the new one). Its observation history is handed the steps the
+previous skill ran (``prime``), because a skill's training windows start at its first step with the
+observations before it, not with the first observation repeated.
 """
 
 from __future__ import annotations
 
 import json
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -24,6 +26,7 @@ from cmaskill.skills.switching import SkillSwitcher, SwitchRule
 
 MANIFEST_FILE = "skills.json"
 MANIFEST_VERSION = 1
+HANDOVER_STEPS = 8  # observations kept to hand to an incoming skill (>= any skill's obs_steps - 1)
 
 
 def policy_modalities(policy: Any) -> list[str] | None:
@@ -68,6 +71,7 @@ class HierarchicalPolicy:
         self.last_probs: np.ndarray | None = None
         self._sequence: list[list] = []  # [skill name, first step, steps]
         self._t = 0
+        self._recent: deque[Mapping[str, np.ndarray]] = deque(maxlen=HANDOVER_STEPS)
 
     def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         """One env observation -> (10,) action of the active skill's policy."""
@@ -75,8 +79,14 @@ class HierarchicalPolicy:
         self.last_probs = probs
         active = self.switcher.update(int(np.argmax(probs)))
         if active != self.active:
-            # Flush: the new skill plans from scratch on the current observation.
-            self.policies[active].reset()
+            # Flush: the new skill plans from scratch on the current observation, with the history
+            # of the steps before it (the episode's first observation stands in before step 0).
+            incoming = self.policies[active]
+            prime = getattr(incoming, "prime", None)
+            if prime is not None:
+                prime(list(self._recent) or [obs])
+            else:
+                incoming.reset()
             self.active = active
             self._sequence.append([self.skill_names[active], self._t, 0])
         policy = self.policies[active]
@@ -85,6 +95,7 @@ class HierarchicalPolicy:
         self.last_attention = getattr(policy, "last_attention", None)
         self._sequence[-1][2] += 1
         self._t += 1
+        self._recent.append(obs)
         return action
 
     @property
