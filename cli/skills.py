@@ -31,7 +31,8 @@ def train_skills_cmd(
     init_from: str = typer.Option(
         None,
         help="Start every skill policy from this finished run (pretrain, then specialise); its steps "
-        "count in the total: by default the skills get the baseline's steps minus its.",
+        "count in the total: by default the skills get the baseline's steps minus its. Skills may see a "
+        "subset of its modalities (--modalities attention).",
     ),
     out: str = typer.Option("runs/skills", help="Output run directory."),
     preset: str = typer.Option("cpu", help="Training preset of each skill policy: cpu or paper."),

@@ -40,7 +40,7 @@ def train_cmd(
     lr: float = typer.Option(None, help="Peak learning rate (default: the preset's; cpu 5e-4)."),
     init_from: str = typer.Option(
         None,
-        help="Start from this finished run's policy (same modalities and preset) instead of random weights.",
+        help="Start from this finished run's policy (same preset; its modalities or a subset) instead of random weights.",
     ),
     num_workers: int = typer.Option(0, help="DataLoader worker processes."),
     threads: int = typer.Option(

@@ -516,6 +516,43 @@ class DiffusionPolicy(nn.Module):
         return policy.to(device).eval()
 
 
+def state_dict_for_modalities(policy: DiffusionPolicy, keep: Sequence[str]) -> dict[str, torch.Tensor]:
+    """``policy``'s weights (both nets and the normaliser) for the same network on the modalities
+    ``keep``, a subset of its own: without the other modalities' encoders and normaliser entries, the
+    rows of their CMA modality embeddings, and the columns of their tokens in every U-Net FiLM layer.
+
+    The result loads (strictly) into a DiffusionPolicy with the same config on ``keep``; its U-Net
+    computes what ``policy``'s does with the dropped tokens' condition set to zero, and its CMA attends
+    over the kept tokens only. The start of a skill policy that sees a subset of the modalities of
+    the whole-trajectory run it is specialised from (``train-skills --init-from --modalities attention``).
+    """
+    mods = list(policy.config.modalities)
+    unknown = [m for m in keep if m not in mods]
+    if unknown or not keep:
+        raise UserError(f"modalities {list(keep)} are not a non-empty subset of the policy's {mods}")
+    cfg = policy.config
+    kept = [mods.index(m) for m in keep]
+    d, n, s = cfg.token_dim, len(mods), cfg.step_embed_dim
+    # the condition is (step embedding, CMA tokens step-major), each token d wide
+    cols = list(range(s)) + [
+        s + (t * n + j) * d + c for t in range(cfg.obs_steps) for j in kept for c in range(d)
+    ]
+    dropped = set(mods) - set(keep)
+    out: dict[str, torch.Tensor] = {}
+    for key, value in policy.state_dict().items():
+        parts = key.split(".")
+        if parts[1] == "encoders" and parts[2] in dropped:
+            continue
+        if parts[0] == "normalizer" and parts[1].rsplit("_", 1)[0] in dropped:
+            continue
+        if key.endswith("cma.modality_embed"):
+            value = value[kept]
+        elif ".unet." in key and key.endswith("cond_proj.1.weight"):
+            value = value[:, cols]
+        out[key] = value.clone()
+    return out
+
+
 def resolve_policy_dir(directory: str | Path) -> Path:
     """A policy dir (config.json + model.safetensors) or a run dir whose ``policy/`` is one."""
     directory = Path(directory)

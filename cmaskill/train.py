@@ -30,7 +30,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from cmaskill.data import schema
 from cmaskill.errors import UserError
-from cmaskill.policy import DiffusionPolicy, PolicyConfig, read_policy_config
+from cmaskill.policy import DiffusionPolicy, PolicyConfig, read_policy_config, state_dict_for_modalities
 from cmaskill_sim import names
 
 DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
@@ -463,18 +463,35 @@ def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | 
     return "config" if doc["policy"] != policy.config.to_dict() else None
 
 
+def _is_subset_of(doc: Mapping[str, Any], policy: DiffusionPolicy) -> bool:
+    """True when ``policy`` is the saved policy's network on a subset of its modalities (same config
+    otherwise, same input shapes for the modalities kept)."""
+    mods = doc["policy"].get("modalities") or []
+    ours = list(policy.config.modalities)
+    same_rest = {k: v for k, v in doc["policy"].items() if k != "modalities"} == {
+        k: v for k, v in policy.config.to_dict().items() if k != "modalities"
+    }
+    return (
+        same_rest
+        and all(m in mods for m in ours)
+        and all(doc["shape_meta"].get(m) == policy.shape_meta[m] for m in ours)
+    )
+
+
 def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.device | str = "cpu") -> int:
     """Copy a finished run's weights into ``policy`` (``--init-from``): network, normaliser, and its EMA
     weights as the starting point of both the trained and the EMA copy (the EMA net is the policy that
-    was evaluated). The two must have the same modalities, input shapes and policy config.
+    was evaluated). The two must have the same policy config and input shapes; ``policy`` may use a
+    subset of the source's modalities (the others' weights are dropped: ``state_dict_for_modalities``).
     Returns the steps the source was trained for (0 when it does not say)."""
     doc = read_policy_config(init_from)
     mismatch = _network_mismatch(doc, policy)
-    if mismatch == "modalities":
+    subset = mismatch == "modalities" and _is_subset_of(doc, policy)
+    if mismatch == "modalities" and not subset:
         raise UserError(
             f"--init-from {init_from} was trained on modalities {doc['policy'].get('modalities')} with shapes "
             f"{doc['shape_meta']}, but this run has {list(policy.config.modalities)} with {policy.shape_meta}; "
-            "initialise from a run with the same modalities or drop --init-from"
+            "initialise from a run with the same modalities (or a superset, same network) or drop --init-from"
         )
     if mismatch == "config":
         raise UserError(
@@ -482,7 +499,8 @@ def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.d
             "use the same --preset/options as that run or drop --init-from"
         )
     source = DiffusionPolicy.load(init_from, device)
-    policy.load_state_dict(source.state_dict())
+    weights = state_dict_for_modalities(source, policy.config.modalities) if subset else source.state_dict()
+    policy.load_state_dict(weights)
     policy.net.load_state_dict(policy.ema_net.state_dict())
     return int(doc.get("metadata", {}).get("steps_trained") or 0)
 

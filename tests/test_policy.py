@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cmaskill.errors import UserError
-from cmaskill.policy import DiffusionPolicy, PolicyConfig, ema_decay
+from cmaskill.policy import DiffusionPolicy, PolicyConfig, ema_decay, state_dict_for_modalities
 from cmaskill_sim import names
 
 SHAPES = {
@@ -138,6 +138,29 @@ def test_prime_hands_over_the_history() -> None:
     policy.prime([])
     policy.select_action(obs[1])
     assert seen[2].tolist() == [1.0, 1.0]  # no history: the first observation repeated
+
+
+def test_state_dict_for_a_subset_of_modalities() -> None:
+    """The weights of a 4-modality policy restricted to proprio + tactile load strictly into that
+    network; its U-Net gives exactly the source's output with the dropped tokens' condition at zero."""
+    source = small_policy()
+    keep = (names.PROPRIO, names.TACTILE)
+    target = small_policy(keep, seed=1)
+    target.load_state_dict(state_dict_for_modalities(source, keep))  # strict: every key, every shape
+    src, got = source.state_dict(), target.state_dict()
+    assert all(torch.equal(got[k], src[k]) for k in got if ".encoders." in k or ".cma.layers." in k)
+    assert torch.equal(got["net.cma.modality_embed"], src["net.cma.modality_embed"][[2, 3]])
+    to, d = source.config.obs_steps, source.config.token_dim
+    tokens = torch.randn(3, to, len(keep), d)
+    full = torch.zeros(3, to, len(names.MODALITIES), d)
+    full[:, :, 2:] = tokens  # proprio and tactile are the last two modalities in canonical order
+    x, steps = torch.randn(3, source.config.horizon, 10), torch.tensor([0, 5, 9])
+    with torch.no_grad():
+        want = source.net.unet(x, steps, full.flatten(1))
+        have = target.net.unet(x, steps, tokens.flatten(1))
+    assert torch.allclose(have, want, atol=1e-5)
+    with pytest.raises(UserError, match="subset"):
+        state_dict_for_modalities(target, (names.FRONT_RGB,))
 
 
 def test_save_load_predict_is_bit_exact(tmp_path: Path) -> None:

@@ -245,8 +245,10 @@ def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
         plan_skills(TrainSkillsConfig(data=demo_file, baseline=init, init_from=init))
     plans, total, _ = plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60))
     assert total == 60 and [p.steps for p in plans] == [10] * 6
-    with pytest.raises(UserError, match="other modalities"):
-        plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60, modalities="proprio"))
+    # skills may see a subset of the init run's modalities, not one it lacks
+    plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60, modalities="proprio"))
+    with pytest.raises(UserError, match="modalities it lacks"):
+        plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60, modalities="wrist_rgb"))
     argv = ["train-skills", "--data", demo_file, "--init-from", init, "--total-steps", "60", "--plan"]
     assert run(argv + ["--out", str(tmp_path / "o")]) == 0
     assert "starting from the --init-from run's 3 steps" in capsys.readouterr().out

@@ -242,10 +242,18 @@ def test_init_from_starts_from_the_other_runs_ema_weights(demo_file: Path, tmp_p
     assert all(torch.allclose(got["net." + k[len("ema_net.") :]], src[k], atol=1e-6) for k in ema_keys)
     assert not all(torch.allclose(scratch[k], src[k], atol=1e-6) for k in ema_keys)
     assert tuned.policy.metadata["init_steps_trained"] == 4
+    # a subset of the source's modalities starts from the source's weights for those
+    sub = train(
+        tiny_cfg(demo_file, tmp_path / "sub", modalities="proprio", lr=1e-12, init_from=str(source)),
+        progress=False,
+    ).policy.state_dict()
+    assert torch.allclose(
+        sub["ema_net.cma.layers.0.attn.qkv.weight"], src["ema_net.cma.layers.0.attn.qkv.weight"]
+    )
+    assert not any(".encoders.tactile." in k for k in sub)
+    # ... but not a superset: the source lacks the weights
+    sub_run = str(tmp_path / "sub")
     with pytest.raises(UserError, match="init-from .* modalities"):
-        train(
-            tiny_cfg(demo_file, tmp_path / "other", modalities="proprio", init_from=str(source)),
-            progress=False,
-        )
+        train(tiny_cfg(demo_file, tmp_path / "other", init_from=sub_run), progress=False)
     with pytest.raises(UserError, match="not a policy checkpoint"):
         tiny_cfg(demo_file, tmp_path / "x", init_from=str(tmp_path))

@@ -65,7 +65,7 @@ class TrainSkillsConfig:
     baseline: run dir of the whole-trajectory policy to compare against (optional).
     init_from: a finished run every skill policy starts from instead of random weights ("pretrain,
         then specialise"); its steps count in the budget, so by default the skills share the
-        baseline's steps minus the init run's, and every skill must use the init run's modalities.
+        baseline's steps minus the init run's; every skill uses the init run's modalities or a subset.
     out: run directory. preset, batch_size, device, seed, image_encoder, r3m_weights: passed to each
         skill's ``cmaskill train``. train_options: further TrainConfig fields (JSON-able).
     selector: selector architecture/training and its switching rule.
@@ -258,11 +258,12 @@ def _plan(
         from cmaskill.policy import read_policy_config
 
         init_mods = read_policy_config(cfg.init_from)["policy"].get("modalities")
-        other = [lab.skill_names[i] for i, mods in enumerate(per_skill) if list(mods) != init_mods]
+        # a skill may see a subset of the init run's modalities (the others' weights are dropped)
+        other = [lab.skill_names[i] for i, mods in enumerate(per_skill) if not set(mods) <= set(init_mods)]
         if other:
             raise UserError(
-                f"--init-from {cfg.init_from} was trained on {init_mods}, but skills {other} would use other "
-                "modalities; pass --modalities with the init run's modalities or drop --init-from"
+                f"--init-from {cfg.init_from} was trained on {init_mods}, but skills {other} would use "
+                "modalities it lacks; pass --modalities within the init run's or drop --init-from"
             )
     for i, mods in enumerate(per_skill):
         lacking = [m for m in mods if m not in have]
