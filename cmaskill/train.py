@@ -453,29 +453,23 @@ def _infinite(loader: DataLoader, sampler: Any, start_epoch: int):  # noqa: ANN2
 
 
 def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | None:
-    """How a saved policy's config.json (``doc``) differs from ``policy``: "modalities" (other
-    modalities or input shapes), "config" (another network or sampler), or None (weights fit)."""
-    if (
-        doc["policy"].get("modalities") != list(policy.config.modalities)
-        or doc["shape_meta"] != policy.shape_meta
-    ):
-        return "modalities"
-    return "config" if doc["policy"] != policy.config.to_dict() else None
-
-
-def _is_subset_of(doc: Mapping[str, Any], policy: DiffusionPolicy) -> bool:
-    """True when ``policy`` is the saved policy's network on a subset of its modalities (same config
-    otherwise, same input shapes for the modalities kept)."""
-    mods = doc["policy"].get("modalities") or []
-    ours = list(policy.config.modalities)
+    """How a saved policy's config.json (``doc``) differs from ``policy``: None (the weights fit),
+    "config" (another network or sampler), "subset" (``policy`` is the same network on a strict subset
+    of the saved modalities, with their input shapes: the weights fit after
+    ``state_dict_for_modalities``) or "modalities" (other modalities or input shapes)."""
+    saved, ours = doc["policy"].get("modalities") or [], list(policy.config.modalities)
+    if saved == ours and doc["shape_meta"] == policy.shape_meta:
+        return "config" if doc["policy"] != policy.config.to_dict() else None
     same_rest = {k: v for k, v in doc["policy"].items() if k != "modalities"} == {
         k: v for k, v in policy.config.to_dict().items() if k != "modalities"
     }
-    return (
+    if (
         same_rest
-        and all(m in mods for m in ours)
+        and set(ours) < set(saved)
         and all(doc["shape_meta"].get(m) == policy.shape_meta[m] for m in ours)
-    )
+    ):
+        return "subset"
+    return "modalities"
 
 
 def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.device | str = "cpu") -> int:
@@ -486,8 +480,7 @@ def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.d
     Returns the steps the source was trained for (0 when it does not say)."""
     doc = read_policy_config(init_from)
     mismatch = _network_mismatch(doc, policy)
-    subset = mismatch == "modalities" and _is_subset_of(doc, policy)
-    if mismatch == "modalities" and not subset:
+    if mismatch == "modalities":
         raise UserError(
             f"--init-from {init_from} was trained on modalities {doc['policy'].get('modalities')} with shapes "
             f"{doc['shape_meta']}, but this run has {list(policy.config.modalities)} with {policy.shape_meta}; "
@@ -499,7 +492,11 @@ def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.d
             "use the same --preset/options as that run or drop --init-from"
         )
     source = DiffusionPolicy.load(init_from, device)
-    weights = state_dict_for_modalities(source, policy.config.modalities) if subset else source.state_dict()
+    weights = (
+        state_dict_for_modalities(source, policy.config.modalities)
+        if mismatch == "subset"
+        else source.state_dict()
+    )
     policy.load_state_dict(weights)
     policy.net.load_state_dict(policy.ema_net.state_dict())
     return int(doc.get("metadata", {}).get("steps_trained") or 0)
@@ -664,7 +661,7 @@ def train(
     if ckpt is not None:
         saved = read_policy_config(ckpt / "policy")
         mismatch = _network_mismatch(saved, policy)
-        if mismatch == "modalities":
+        if mismatch in ("modalities", "subset"):  # a checkpoint resumes only on its own modalities
             raise UserError(
                 f"--resume: checkpoint in {out} was trained on modalities {saved['policy']['modalities']} with shapes "
                 f"{saved['shape_meta']}, but this data/config gives {list(policy_cfg.modalities)} with {policy.shape_meta}; use another --out"
