@@ -30,6 +30,11 @@ def collect(
     noise: float | None = typer.Option(
         None, help="Expert position noise in m (std, 0..0.01; default: the expert's own)."
     ),
+    insert_offset: float | None = typer.Option(
+        None,
+        help="The expert ends its carry up to this far (m, 0..0.01) off the sleeve axis and corrects it "
+        "while inserting, so the demos show the correction (default: the expert's own).",
+    ),
     keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
     live_images: bool = typer.Option(
         False, help="Render cameras during the run (default: re-render successes from states)."
@@ -54,6 +59,7 @@ def collect(
         image_size=image_size,
         cameras=_split(cameras),
         noise=noise,
+        insert_offset=insert_offset,
         keep_failures=keep_failures,
         live_images=live_images,
         max_attempts=max_attempts,

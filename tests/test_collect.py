@@ -115,11 +115,18 @@ def test_overwrite_replaces_only_after_a_demo_is_committed(tmp_path: Path) -> No
         ("image_size", 4, "image_size"),
         ("cameras", ("top_rgb",), "cameras"),
         ("source", "nope", "source"),
+        ("insert_offset", 0.05, "insert_offset"),
     ],
 )
 def test_bad_settings_are_user_errors(tmp_path: Path, field: str, value: object, match: str) -> None:
     with pytest.raises(UserError, match=match):
         _cfg(tmp_path / "x.h5", **{field: value})
+
+
+def test_expert_settings_are_passed_and_recorded(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path / "x.h5", noise=0.002, insert_offset=0.006)
+    assert cfg.expert_kwargs() == {"noise": 0.002, "insert_offset": 0.006}
+    assert cfg.settings()["expert_kwargs"] == cfg.expert_kwargs()  # so --resume cannot mix them
 
 
 def test_resume_and_overwrite_together_are_refused(tmp_path: Path) -> None:

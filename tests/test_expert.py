@@ -9,25 +9,41 @@ import pytest
 from cmaskill.rollout import PolicySpec, evaluate, primitives_in_order
 from cmaskill_sim import names
 from cmaskill_sim.env import OneLegEnv
-from cmaskill_sim.expert import ScriptedExpert
+from cmaskill_sim.expert import LEG_INDEX, ScriptedExpert
+from cmaskill_sim.screw import STUD_TIP_Z
 
 
-def _episode(seed: int, randomness: str = "low", noise: float = 0.0) -> dict:
+def _stud_error(expert: ScriptedExpert) -> float:
+    """Horizontal distance (m) of the leg's stud tip from the sleeve axis, from privileged poses."""
+    hole, _ = expert._hole_world()
+    lp, lr = expert._part(LEG_INDEX)
+    return float(np.linalg.norm((lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z]) - hole)[:2]))
+
+
+def _episode(seed: int, randomness: str = "low", noise: float = 0.0, insert_offset: float = 0.0) -> dict:
     env = OneLegEnv(randomness=randomness, cameras=(), tactile=False)
     try:
         obs, info = env.reset(seed=seed)
-        expert = ScriptedExpert(seed=seed, noise=noise)
+        expert = ScriptedExpert(seed=seed, noise=noise, insert_offset=insert_offset)
         expert.reset(obs)
-        labels, actions = [], []
+        labels, actions, insert_errors = [], [], []
         for _ in range(env.config.max_steps):
             action = expert.act(obs)
             assert action.shape == (names.ACTION_DIM,) and action.dtype == np.float32
             labels.append(expert.primitive)
             actions.append(action)
+            if expert.primitive == "insert":
+                insert_errors.append(_stud_error(expert))
             obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
                 break
-        return {"info": info, "labels": labels, "actions": np.array(actions), "stats": expert.episode_stats()}
+        return {
+            "info": info,
+            "labels": labels,
+            "actions": np.array(actions),
+            "stats": expert.episode_stats(),
+            "insert_errors": insert_errors,
+        }
     finally:
         env.close()
 
@@ -87,6 +103,21 @@ def test_expert_is_deterministic_and_seeds_differ() -> None:
 def test_expert_rejects_bad_noise() -> None:
     with pytest.raises(ValueError, match="noise"):
         ScriptedExpert(seed=0, noise=-1.0)
+    with pytest.raises(ValueError, match="insert_offset"):
+        ScriptedExpert(seed=0, insert_offset=0.05)
+
+
+def test_insert_offset_demos_show_the_correction() -> None:
+    plain, offset = _episode(3), _episode(3, insert_offset=0.006)
+    _check_success(offset)
+    # the carry lands on the axis without the offset, millimetres off it with, and the insert servo
+    # brings the stud back over the axis within a few steps
+    assert plain["insert_errors"][0] < 0.001
+    assert 0.002 < offset["insert_errors"][0] < 0.008
+    assert max(offset["insert_errors"][3:]) < 0.001
+    # the offset comes from its own random stream: everything before the carry's last move is the same
+    n = plain["labels"].index("grip_move_leg") + 5
+    np.testing.assert_array_equal(plain["actions"][:n], offset["actions"][:n])
 
 
 def test_runner_with_real_env_same_for_1_and_2_workers() -> None:

@@ -210,6 +210,7 @@ class CollectConfig:
     tactile: bool = True
     max_steps: int = names.MAX_EPISODE_STEPS
     noise: float | None = None  # expert action noise; None = the expert's default
+    insert_offset: float | None = None  # expert's carry-end error radius (m); None = the expert's default
     keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
     live_images: bool = False  # render cameras during the run (default: afterwards from the states)
     max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
@@ -245,6 +246,10 @@ class CollectConfig:
             raise UserError(f"max_steps must be in [1, 100000], got {self.max_steps!r}")
         if self.noise is not None and self.noise < 0:
             raise UserError(f"noise must be >= 0, got {self.noise!r}")
+        if self.insert_offset is not None and not 0 <= self.insert_offset <= 0.01:
+            raise UserError(
+                f"insert_offset must be in [0, 0.01] m, got {self.insert_offset!r} (e.g. --insert-offset 0.006)"
+            )
         if self.max_attempts is not None and self.max_attempts < 1:
             raise UserError(f"max_attempts must be >= 1, got {self.max_attempts!r}")
         if self.resume and self.overwrite:
@@ -272,7 +277,12 @@ class CollectConfig:
         return kw
 
     def expert_kwargs(self) -> dict[str, Any]:
-        return {} if self.noise is None else {"noise": float(self.noise)}
+        kw: dict[str, Any] = {}
+        if self.noise is not None:
+            kw["noise"] = float(self.noise)
+        if self.insert_offset is not None:
+            kw["insert_offset"] = float(self.insert_offset)
+        return kw
 
     def settings(self) -> dict[str, Any]:
         """Everything that determines the demos (JSON-able); a resumed run must match it exactly."""
