@@ -301,6 +301,32 @@ def _attention_weights(policy: Policy) -> dict[str, float] | None:
     return None
 
 
+class _InsertionApproach:
+    """How close an episode's insertion came: the stud tip's offset from the sleeve axis (mm), its height
+    over the rim and the leg's tilt at the last step before the tip first came within 3 mm of the rim
+    height near a sleeve (that step: before the thread snaps an engaged leg onto the axis).
+    ``result`` stays None for an episode whose leg never got there (or an env without ``info["stud"]``)."""
+
+    NEAR_RIM_MM = 3.0
+    NEAR_AXIS_MM = 30.0
+
+    def __init__(self) -> None:
+        self.result: dict[str, float] | None = None
+        self._prev: dict[str, float] | None = None
+
+    def update(self, stud: Mapping[str, float] | None, step: int) -> None:
+        if self.result is not None:
+            return
+        if (
+            stud is not None
+            and stud["above_rim_mm"] < self.NEAR_RIM_MM
+            and stud["offset_mm"] < self.NEAR_AXIS_MM
+        ):
+            before = self._prev if self._prev is not None else stud
+            self.result = {"step": step, **{k: round(float(v), 2) for k, v in before.items()}}
+        self._prev = dict(stud) if stud is not None else None
+
+
 def _run_episode(index: int) -> dict[str, Any]:
     job: _Job = _WORKER["job"]
     if _WORKER.get("policy") is None:  # once per worker
@@ -331,6 +357,7 @@ def _run_episode(index: int) -> dict[str, Any]:
 
     visited: list[str] = []
     primitive_steps: dict[str, int] = {}
+    approach = _InsertionApproach()
     policy_s = 0.0
     steps = 0
     success = bool(info.get("success", False))
@@ -351,6 +378,7 @@ def _run_episode(index: int) -> dict[str, Any]:
             steps += 1
             success = success or bool(info.get("success", False))
             stage = str(info.get("stage", stage))
+            approach.update(info.get("stud"), steps)
             if writer is not None:
                 text = f"seed {seed}  step {steps}  {primitive or ''}  [{stage}]"
                 writer.add(camera_images(obs), text, _attention_weights(policy))
@@ -375,6 +403,7 @@ def _run_episode(index: int) -> dict[str, Any]:
         "primitives_in_order": primitives_in_order(visited, getattr(policy, "skill_names", None)),
         "primitive_steps": primitive_steps,
         "screw_turns": float(info.get("screw_turns", 0.0)),
+        "insertion": approach.result,
         "policy_ms_per_step": 1000.0 * policy_s / max(steps, 1),
         "wall_s": time.perf_counter() - t_start,
         "error": error,
@@ -449,6 +478,45 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "policy_ms_per_step": float(np.mean([r["policy_ms_per_step"] for r in records])) if n else 0.0,
         "seeds": [r["seed"] for r in records],
         "errors": sum(1 for r in records if r.get("error")),
+        "insertion": _summarize_insertion(records),
+    }
+
+
+# the thread catches a stud tip within 3 mm of the sleeve axis (cmaskill_sim.screw.ENGAGE_OFFSET)
+CATCH_RADIUS_MM = 3.0
+
+
+def _summarize_insertion(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Median approach offset of successes and failures, and the failures binned by how far off the
+    sleeve axis their stud came down (``never_near``: the leg never got to the rim)."""
+
+    def median(rs: list[dict[str, Any]]) -> float | None:
+        vals = [r["insertion"]["offset_mm"] for r in rs if r.get("insertion")]
+        return round(float(np.median(vals)), 2) if vals else None
+
+    failed = [r for r in records if not r["success"]]
+    bins = {
+        "never_near": 0,
+        f"under_{CATCH_RADIUS_MM:g}mm": 0,
+        f"{CATCH_RADIUS_MM:g}_to_10mm": 0,
+        "over_10mm": 0,
+    }
+    for r in failed:
+        off = (r.get("insertion") or {}).get("offset_mm")
+        key = (
+            "never_near"
+            if off is None
+            else f"under_{CATCH_RADIUS_MM:g}mm"
+            if off < CATCH_RADIUS_MM
+            else f"{CATCH_RADIUS_MM:g}_to_10mm"
+            if off <= 10.0
+            else "over_10mm"
+        )
+        bins[key] += 1
+    return {
+        "median_offset_mm_success": median([r for r in records if r["success"]]),
+        "median_offset_mm_failure": median(failed),
+        "failures_by_offset": bins,
     }
 
 
@@ -689,6 +757,17 @@ def format_summary(result: Mapping[str, Any]) -> str:
         lines.append(
             f"in order       {result['primitives_in_order_success']}/{result['successes']} successes "
             "visit the primitives (or the policy's skills) in order"
+        )
+    ins = result.get("insertion")
+    if ins and (ins["median_offset_mm_success"] is not None or ins["median_offset_mm_failure"] is not None):
+
+        def fmt(v: float | None) -> str:
+            return "-" if v is None else f"{v:.1f} mm"
+
+        lines.append(
+            f"insertion      stud offset from the sleeve axis at the rim, median: successes "
+            f"{fmt(ins['median_offset_mm_success'])}, failures {fmt(ins['median_offset_mm_failure'])}; "
+            "failures by offset " + "  ".join(f"{k}:{v}" for k, v in ins["failures_by_offset"].items())
         )
     if result.get("errors"):
         lines.append(f"errors         {result['errors']} episodes crashed the simulator (see per_episode)")

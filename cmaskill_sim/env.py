@@ -34,7 +34,7 @@ from cmaskill_sim.robot import (
     ControlConfig,
     PandaRobot,
 )
-from cmaskill_sim.screw import SPIN_KEEP, ScrewCoupling
+from cmaskill_sim.screw import SPIN_KEEP, ScrewCoupling, stud_near_sleeve
 from cmaskill_sim.sensors import DEFAULT_CAMERAS, Camera, CameraSpec, Tactile
 
 _SPEC_FIELDS = ("eye", "target", "up", "fov_deg", "mount", "near", "far")
@@ -431,6 +431,22 @@ class OneLegEnv(gym.Env):
         obs[names.PARTS_POSES] = np.concatenate(poses).astype(np.float32)
         return obs
 
+    def _stud(self) -> dict[str, float] | None:
+        """The upright leg whose stud tip is nearest a sleeve axis: offset and height in mm, tilt in deg
+        (None while every leg lies flat). Tells how close an insertion came, step by step."""
+        best = None
+        for li in range(len(self.legs)):
+            near = stud_near_sleeve(*self.screw.rel_pose(li))
+            if near is not None and (best is None or near[0] < best[0]):
+                best = near
+        if best is None:
+            return None
+        return {
+            "offset_mm": 1000.0 * best[0],
+            "above_rim_mm": 1000.0 * best[1],
+            "tilt_deg": math.degrees(best[2]),
+        }
+
     def _info(self) -> dict[str, Any]:
         return {
             "success": bool(self._success),
@@ -438,4 +454,5 @@ class OneLegEnv(gym.Env):
             "stage_index": int(self._stage),
             "screw_turns": float(self.screw.turns()),
             "steps": int(self._steps),
+            "stud": self._stud(),
         }

@@ -74,6 +74,22 @@ def leg_in_top(
     return rel_pos, r_top.T @ quat_to_matrix(leg_quat)
 
 
+UPRIGHT_COS = math.cos(math.radians(30.0))  # legs tilted more than this are not being inserted
+
+
+def stud_near_sleeve(rel_pos: np.ndarray, rel_rot: np.ndarray) -> tuple[float, float, float] | None:
+    """Where a leg's stud tip is against the nearest sleeve, from the leg pose in the top's frame:
+    (horizontal distance from the sleeve axis, height above the sleeve rim, tilt from the axis in rad),
+    lengths in m; None for a leg tilted more than 30 deg (lying, not being inserted)."""
+    if rel_rot[2, 2] < UPRIGHT_COS:
+        return None
+    tip = rel_pos + rel_rot @ np.array([0.0, 0.0, STUD_TIP_Z])
+    offset = min(math.hypot(tip[0] - hx, tip[1] - hy) for hx, hy in HOLES)
+    # the leg centre's height over its height with the tip at the rim (= tip height over the rim)
+    above = float(rel_pos[2]) - ASSEMBLED_Z - SLEEVE_HEIGHT
+    return offset, above, math.acos(min(1.0, float(rel_rot[2, 2])))
+
+
 def _relative_yaw(top_quat: tuple[float, ...], leg_quat: tuple[float, ...]) -> float:
     """Yaw (rad) of the leg about the top's z axis, from R_rel = R_top^T R_leg (pure floats: per substep)."""
     tx, ty, tz, tw = top_quat

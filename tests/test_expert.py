@@ -139,6 +139,8 @@ def test_runner_with_real_env_same_for_1_and_2_workers() -> None:
     assert recs1 == recs2
     assert all(r["steps"] == 120 and r["primitives_visited"][0] == names.PRIMITIVES[0] for r in recs1)
     assert len({r["final_obs_digest"] for r in recs1}) == 3  # different seeds, different end states
+    # the expert brings the stud down onto the sleeve axis (the env's info["stud"], seen by the runner)
+    assert all(r["insertion"] is not None and r["insertion"]["offset_mm"] < 1.0 for r in recs1), recs1
 
 
 @pytest.mark.slow

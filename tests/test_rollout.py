@@ -231,3 +231,56 @@ def test_cli_rejects_bad_input(capsys) -> None:
     assert run(["rollout", "--randomness", "high", "--episodes", "1"]) == 2
     assert "randomness" in capsys.readouterr().err
     assert run(["rollout", "--no-cameras", "--video", "v", "--episodes", "1"]) == 2
+
+
+def test_stud_near_sleeve_measures_offset_height_and_tilt() -> None:
+    from cmaskill_sim.screw import ASSEMBLED_Z, ENGAGE_OFFSET, HOLES, SLEEVE_HEIGHT, stud_near_sleeve
+
+    assert rollout.CATCH_RADIUS_MM == pytest.approx(1000 * ENGAGE_OFFSET)
+    hx, hy = HOLES[2]
+    upright = np.eye(3)
+    # upright over sleeve 2, stud tip 2 mm off its axis and 5 mm above the rim
+    pos = np.array([hx + 0.002, hy, ASSEMBLED_Z + SLEEVE_HEIGHT + 0.005])
+    offset, above, tilt = stud_near_sleeve(pos, upright)
+    assert offset == pytest.approx(0.002) and above == pytest.approx(0.005) and tilt == pytest.approx(0.0)
+    c, s = math.cos(math.radians(10)), math.sin(math.radians(10))
+    tilted = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    assert stud_near_sleeve(pos, tilted)[2] == pytest.approx(math.radians(10))
+    lying = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    assert stud_near_sleeve(pos, lying) is None
+
+
+def test_insertion_approach_is_the_step_before_the_rim() -> None:
+    approach = rollout._InsertionApproach()
+    trace = [
+        None,  # legs lying
+        {"offset_mm": 40.0, "above_rim_mm": 1.0, "tilt_deg": 1.0},  # low, but far from any sleeve
+        {"offset_mm": 6.0, "above_rim_mm": 9.0, "tilt_deg": 2.0},
+        {"offset_mm": 0.1, "above_rim_mm": -1.0, "tilt_deg": 0.0},  # caught: snapped onto the axis
+        {"offset_mm": 9.0, "above_rim_mm": -9.0, "tilt_deg": 0.0},  # later steps change nothing
+    ]
+    for step, stud in enumerate(trace, start=1):
+        approach.update(stud, step)
+    assert approach.result == {"step": 4, "offset_mm": 6.0, "above_rim_mm": 9.0, "tilt_deg": 2.0}
+    never = rollout._InsertionApproach()
+    for step, stud in enumerate(trace[:3], start=1):
+        never.update(stud, step)
+    assert never.result is None
+
+
+def test_insertion_summary_bins_the_failures() -> None:
+    def rec(success: bool, offset: float | None) -> dict:
+        return {"success": success, "insertion": None if offset is None else {"offset_mm": offset}}
+
+    records = [
+        rec(True, 1.0),
+        rec(True, 2.0),
+        rec(False, None),
+        rec(False, 2.5),
+        rec(False, 5.0),
+        rec(False, 12),
+    ]
+    summary = rollout._summarize_insertion(records)
+    assert summary["median_offset_mm_success"] == 1.5
+    assert summary["median_offset_mm_failure"] == 5.0  # the never-near failure has no offset
+    assert summary["failures_by_offset"] == {"never_near": 1, "under_3mm": 1, "3_to_10mm": 1, "over_10mm": 1}
