@@ -300,6 +300,7 @@ class OneLegEnv(gym.Env):
         self.robot.set_target(a[_POS], _action_rot6d_to_matrix(a[_ROT6D]), a[9])
         cfg = self.config
         sim_step, screw_substep, ik_update = self.sim.step, self.screw.substep, self.robot.ik_update
+        self.screw.begin_step()
         for i in range(cfg.substeps):
             if i % cfg.ik_every == 0:
                 ik_update(min(1.0, (i + cfg.ik_every) / cfg.substeps))

@@ -14,6 +14,11 @@ measured change of the leg's yaw (relative to the top) updates ``phi`` and the p
 - Turning the wrong way raises the leg up to the thread start, then it spins there without rising.
 - No turning, no descent. At ``phi = 0`` the leg is seated: a fixed constraint holds it at the
   assembled pose (the thread jams), so it cannot be over-turned.
+- Engagement is tested once per env step, after its physics substeps. A released leg falls through the
+  whole catch window within one step (seen with learned policies: dropped 3 mm above the rim, the stud
+  went 25 mm down the bore in 0.1 s); a real thread stops it at its start. So a leg whose stud was above
+  the catch depth when the step began (``begin_step``) and is aligned in the bore below the window at its
+  end is engaged at the thread start, where the coupling lifts it: it still needs the full turns.
 """
 
 from __future__ import annotations
@@ -122,6 +127,8 @@ class ScrewCoupling:
         self.spin_keep = float(spin_keep)
         self.couplings: dict[int, _Coupling] = {}
         self._cos_tol = math.cos(math.radians(ENGAGE_ANGLE_DEG))
+        # per leg: was its stud above the catch depth when this env step began (see begin_step)
+        self._above_at_start: list[bool] = [False] * len(legs)
 
     # ---- queries ----------------------------------------------------------------------------------
     def rel_pose(self, leg_index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -150,6 +157,13 @@ class ScrewCoupling:
         return LEAD * c.phi / (2 * math.pi)
 
     # ---- engagement -------------------------------------------------------------------------------
+    def begin_step(self) -> None:
+        """Note which legs start this env step with the stud tip above the catch depth (call before the
+        substeps; within one step only, so snapshots need no extra state)."""
+        self._above_at_start = [
+            float(self.rel_pose(li)[0][2]) - ASSEMBLED_Z > H_MAX for li in range(len(self.legs))
+        ]
+
     def check_engage(self) -> None:
         """Engage any aligned leg whose stud is in a free sleeve (call after the physics substeps)."""
         (tx, ty, tz), (qx, qy, qz, qw) = self.sim.base_pose_tuple(self.top)
@@ -175,6 +189,8 @@ class ScrewCoupling:
                 continue
             tip = rel_pos + rel_rot @ np.array([0.0, 0.0, STUD_TIP_Z])
             h0 = rel_pos[2] - ASSEMBLED_Z
+            if h0 < H_MAX - ENGAGE_WINDOW and self._above_at_start[li]:
+                h0 = H_MAX  # fell through the window within this step: caught at the thread start
             if not (H_MAX - ENGAGE_WINDOW <= h0 <= H_MAX):
                 continue
             for hole, (hx, hy) in enumerate(HOLES):
@@ -191,6 +207,7 @@ class ScrewCoupling:
                 phi = min(phi, 2 * math.pi * H_MAX / LEAD)
                 self._attach(hole, _Coupling(li, phi, phi, yaw, False, []))
                 break
+        self._above_at_start = [False] * len(self.legs)  # used by this step's check only
 
     def _attach(self, hole: int, c: _Coupling) -> None:
         hx, hy = HOLES[hole]

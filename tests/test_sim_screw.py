@@ -197,3 +197,32 @@ def test_top_in_corner() -> None:
     assert task.top_in_corner(corner, cq)
     assert not task.top_in_corner(corner - [0.03, 0, 0], cq)
     assert not task.top_in_corner(corner, quat_from_axis_angle([0, 0, 1], math.radians(30)))
+
+
+def _fall_one_step(env: OneLegEnv, with_begin: bool = True) -> None:
+    """One env step's physics and engagement check for a leg let go above the sleeve."""
+    if with_begin:
+        env.screw.begin_step()
+    for _ in range(env.config.substeps):
+        env.sim.step()
+        env.screw.substep()
+    env.screw.check_engage()
+
+
+def test_a_leg_dropped_above_the_rim_is_caught_at_the_thread_start(env: OneLegEnv) -> None:
+    from cmaskill_sim.screw import H_MAX, SLEEVE_HEIGHT
+
+    # aligned, stud tip 3 mm above the rim, let go: within one 0.1 s step it falls past the whole
+    # catch window (1-7 mm below the rim), which a once-per-step test alone would miss
+    for with_begin in (False, True):
+        tp, tq = env.sim.base_pose(env.top)
+        pos = tp + quat_to_matrix(tq) @ np.array([*HOLES[HOLE], ASSEMBLED_Z + SLEEVE_HEIGHT + 0.003])
+        env.sim.reset_base(env.legs[0], pos, quat_multiply(tq, quat_from_axis_angle([0, 0, 1], 0.3)))
+        _fall_one_step(env, with_begin)
+        if not with_begin:
+            assert _height(env) < H_MAX - 0.006 and not env.screw.engaged_leg(0)  # fell through
+            env.screw.reset()
+    assert env.screw.engaged_leg(0)
+    _spin(env, 0.0, 3)
+    assert H_MAX - LEAD - 1e-3 <= _height(env) <= H_MAX + 1e-3  # lifted onto the thread's first turn
+    assert env._info()["stage"] == "leg_in_sleeve" and not env._info()["success"]
