@@ -495,24 +495,18 @@ def _summarize_insertion(records: list[dict[str, Any]]) -> dict[str, Any]:
         return round(float(np.median(vals)), 2) if vals else None
 
     failed = [r for r in records if not r["success"]]
-    bins = {
-        "never_near": 0,
-        f"under_{CATCH_RADIUS_MM:g}mm": 0,
-        f"{CATCH_RADIUS_MM:g}_to_10mm": 0,
-        "over_10mm": 0,
-    }
+    catch = f"under_{CATCH_RADIUS_MM:g}mm"
+    bins = {"never_near": 0, catch: 0, f"{CATCH_RADIUS_MM:g}_to_10mm": 0, "over_10mm": 0}
     for r in failed:
         off = (r.get("insertion") or {}).get("offset_mm")
-        key = (
-            "never_near"
-            if off is None
-            else f"under_{CATCH_RADIUS_MM:g}mm"
-            if off < CATCH_RADIUS_MM
-            else f"{CATCH_RADIUS_MM:g}_to_10mm"
-            if off <= 10.0
-            else "over_10mm"
-        )
-        bins[key] += 1
+        if off is None:
+            bins["never_near"] += 1
+        elif off < CATCH_RADIUS_MM:
+            bins[catch] += 1
+        elif off <= 10.0:
+            bins[f"{CATCH_RADIUS_MM:g}_to_10mm"] += 1
+        else:
+            bins["over_10mm"] += 1
     return {
         "median_offset_mm_success": median([r for r in records if r["success"]]),
         "median_offset_mm_failure": median(failed),
