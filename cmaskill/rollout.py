@@ -495,16 +495,16 @@ def _summarize_insertion(records: list[dict[str, Any]]) -> dict[str, Any]:
         return round(float(np.median(vals)), 2) if vals else None
 
     failed = [r for r in records if not r["success"]]
-    catch = f"under_{CATCH_RADIUS_MM:g}mm"
-    bins = {"never_near": 0, catch: 0, f"{CATCH_RADIUS_MM:g}_to_10mm": 0, "over_10mm": 0}
+    caught, near = f"under_{CATCH_RADIUS_MM:g}mm", f"{CATCH_RADIUS_MM:g}_to_10mm"
+    bins = {"never_near": 0, caught: 0, near: 0, "over_10mm": 0}
     for r in failed:
         off = (r.get("insertion") or {}).get("offset_mm")
         if off is None:
             bins["never_near"] += 1
         elif off < CATCH_RADIUS_MM:
-            bins[catch] += 1
+            bins[caught] += 1
         elif off <= 10.0:
-            bins[f"{CATCH_RADIUS_MM:g}_to_10mm"] += 1
+            bins[near] += 1
         else:
             bins["over_10mm"] += 1
     return {

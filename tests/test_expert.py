@@ -9,15 +9,7 @@ import pytest
 from cmaskill.rollout import PolicySpec, evaluate, primitives_in_order
 from cmaskill_sim import names
 from cmaskill_sim.env import OneLegEnv
-from cmaskill_sim.expert import LEG_INDEX, ScriptedExpert
-from cmaskill_sim.screw import STUD_TIP_Z
-
-
-def _stud_error(expert: ScriptedExpert) -> float:
-    """Horizontal distance (m) of the leg's stud tip from the sleeve axis, from privileged poses."""
-    hole, _ = expert._hole_world()
-    lp, lr = expert._part(LEG_INDEX)
-    return float(np.linalg.norm((lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z]) - hole)[:2]))
+from cmaskill_sim.expert import ScriptedExpert
 
 
 def _episode(seed: int, randomness: str = "low", noise: float = 0.0, insert_offset: float = 0.0) -> dict:
@@ -32,8 +24,8 @@ def _episode(seed: int, randomness: str = "low", noise: float = 0.0, insert_offs
             assert action.shape == (names.ACTION_DIM,) and action.dtype == np.float32
             labels.append(expert.primitive)
             actions.append(action)
-            if expert.primitive == "insert":
-                insert_errors.append(_stud_error(expert))
+            if expert.primitive == "insert":  # stud tip to sleeve axis (m) in the state acted on
+                insert_errors.append(info["stud"]["offset_mm"] / 1000.0)
             obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
                 break
