@@ -174,3 +174,19 @@ def test_dataloader_workers_read_the_same_windows(coded_file: Path) -> None:
     assert torch.equal(
         torch.cat([b["action"] for b in batches]), torch.stack([ds[i]["action"] for i in range(len(ds))])
     )
+
+
+def test_images_in_memory_give_the_same_items_as_reading_the_file(
+    coded_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from_file = WindowDataset(coded_file, ALL, mask=None, images_in_memory=False)
+    in_memory = WindowDataset(coded_file, ALL, mask=None, images_in_memory=True)
+    assert not from_file._images and set(in_memory._images) == {names.FRONT_RGB, names.WRIST_RGB}
+    for i in range(len(from_file)):
+        a, b = from_file[i], in_memory[i]
+        for m in ALL:
+            assert torch.equal(a["obs"][m], b["obs"][m]), (i, m)
+    # the default holds images in memory while they fit the budget, and reads the file beyond it
+    assert WindowDataset(coded_file, ALL, mask=None)._images
+    monkeypatch.setattr("cmaskill.data.dataset.IMAGE_MEMORY_BUDGET", 100)
+    assert not WindowDataset(coded_file, ALL, mask=None)._images

@@ -67,6 +67,10 @@ def mask_demos(f: h5py.File, mask: str | None) -> list[str]:
     return schema.sorted_demo_names(listed)
 
 
+# decoded images up to this size are held in memory by default (WindowDataset.images_in_memory)
+IMAGE_MEMORY_BUDGET = 2 * 1024**3
+
+
 class WindowDataset(Dataset):
     """Windows of ``obs_steps`` observations and ``horizon`` actions, one per (demo, step).
 
@@ -74,7 +78,10 @@ class WindowDataset(Dataset):
     ``primitive`` / ``label`` int64 at step t, ``demo_index`` (into :attr:`demo_keys`) and ``t`` int64.
     ``primitives`` keeps only steps whose expert label is in the set; ``labels`` (demo name -> (N,)
     int array) replaces ``label``; ``label_subset`` keeps only steps whose label is in the subset.
-    Low-dim arrays are read once into memory; images are read per item from the lazily opened file.
+    Low-dim arrays are read once into memory. Images too when ``images_in_memory`` is True, or None and
+    their decoded size is at most ``IMAGE_MEMORY_BUDGET`` (50 demos at 96x96: ~0.6 GB); otherwise they
+    are read (and un-gzipped) per item from the lazily opened file, which costs about a fifth of a
+    ``cpu``-preset training step.
     """
 
     def __init__(
@@ -87,6 +94,7 @@ class WindowDataset(Dataset):
         primitives: Sequence[int] | None = None,
         labels: Mapping[str, np.ndarray] | None = None,
         label_subset: Sequence[int] | None = None,
+        images_in_memory: bool | None = None,
     ) -> None:
         if isinstance(modalities, str):
             modalities = [modalities]
@@ -136,6 +144,17 @@ class WindowDataset(Dataset):
                     self._primitive.append(data[d][schema.PRIMITIVE][()].astype(np.int64))
                 else:  # a robomimic file without labels: -1 = unknown
                     self._primitive.append(np.full(int(n), -1, dtype=np.int64))
+            image_bytes = sum(
+                int(self.lengths.sum()) * int(np.prod(self.shape_meta[m])) for m in self.image_modalities
+            )
+            if images_in_memory is None:
+                images_in_memory = image_bytes <= IMAGE_MEMORY_BUDGET
+            # {modality: one uint8 array per demo}; empty = read per item from the file
+            self._images: dict[str, list[np.ndarray]] = {}
+            if images_in_memory:
+                self._images = {
+                    m: [data[d][schema.OBS][m][()] for d in self.demo_keys] for m in self.image_modalities
+                }
 
         if labels is not None:
             self._label = []
@@ -194,6 +213,8 @@ class WindowDataset(Dataset):
 
     def _read_frames(self, i: int, key: str, idx: np.ndarray) -> np.ndarray:
         # read the contiguous in-range block once, then repeat rows for the padding
+        if key in self._images:
+            return self._images[key][i][idx]
         lo, hi = int(idx.min()), int(idx.max()) + 1
         block = self._dataset(i, key)[lo:hi]
         return np.ascontiguousarray(block[idx - lo])
