@@ -42,6 +42,10 @@ def train_cmd(
         None,
         help="Start from this finished run's policy (same preset; its modalities or a subset) instead of random weights.",
     ),
+    primitive_balance: float = typer.Option(
+        None,
+        help="Window sampling by primitive label: 0 uniform, 1 every primitive equally often (default: the preset's; cpu 0.5, paper 0).",
+    ),
     num_workers: int = typer.Option(0, help="DataLoader worker processes."),
     threads: int = typer.Option(
         None, help="Torch intra-op threads (1 is far faster on a busy shared machine)."
@@ -68,6 +72,7 @@ def train_cmd(
         init_from=init_from,
         num_workers=num_workers,
         threads=threads,
+        primitive_balance=primitive_balance,
     )
     result = train(cfg, progress=progress)
     if result.world_size == 1 or os.environ.get("RANK", "0") == "0":

@@ -48,6 +48,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "batch_size": 32,
         "eval_every": 10_000,
         "checkpoint_every": 10_000,
+        "primitive_balance": 0.0,  # windows shuffled uniformly, as Diffusion Policy
     },
     "cpu": {
         "policy": {"down_dims": (64, 128, 256), "conv_width": 16, "crop_ratio": 0.9},
@@ -59,6 +60,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "batch_size": 32,
         "eval_every": 1_000,
         "checkpoint_every": 1_000,
+        # screwing is 60 % of the expert's frames but no policy failure happens there; the misses are
+        # in the carry and insertion (19 % of frames). Square-root balancing gives those 28 %.
+        "primitive_balance": 0.5,
     },
 }
 
@@ -94,6 +98,9 @@ class TrainConfig:
     checkpoint_every: int | None = None
     log_every: int = 10
     num_workers: int = 0  # DataLoader workers per process
+    # sampling of training windows by label (primitive, or segment labels): label l gets the share
+    # f_l^(1-b) (normalised; f_l = its share of windows): 0 = uniform shuffling, 1 = labels equally often
+    primitive_balance: float | None = None  # None = the preset's
     threads: int | None = None  # torch intra-op threads (None = torch's default); 1 on a shared machine
     val_items: int = 256  # validation windows (evenly spaced over mask/valid) per eval
     mse_items: int = 32  # of those, windows whose chunk is sampled for the action MSE
@@ -136,6 +143,10 @@ class TrainConfig:
                 raise UserError(f"TrainConfig.{name}={getattr(self, name)} must be >= 1")
         if self.init_from:
             read_policy_config(self.init_from)  # a clear error now for a path that is not a policy
+        if self.primitive_balance is not None and not 0.0 <= self.primitive_balance <= 1.0:
+            raise UserError(
+                f"TrainConfig.primitive_balance={self.primitive_balance} must be in [0, 1] (0 = uniform, 1 = equal shares)"
+            )
         if self.threads is not None and self.threads < 1:
             raise UserError(f"TrainConfig.threads={self.threads} must be >= 1")
         for name in ("eval_every", "checkpoint_every", "num_workers"):
@@ -262,6 +273,9 @@ class CachedFeatureWindows(Dataset):
     def __len__(self) -> int:
         return len(self.base)
 
+    def window_labels(self) -> np.ndarray:
+        return self.base.window_labels()
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         item = self.base[i]
         demo = self.demo_keys[int(item["demo_index"])]
@@ -271,6 +285,41 @@ class CachedFeatureWindows(Dataset):
         for cam in self.cameras:
             obs[cam] = torch.from_numpy(self.features[demo][cam][idx])
         return {**item, "obs": obs}
+
+
+def balanced_window_weights(labels: np.ndarray, balance: float) -> np.ndarray | None:
+    """Per-window sampling weights giving label l the share f_l^(1-balance) / sum_k f_k^(1-balance),
+    f_l = its share of the windows. None (plain shuffling) for balance 0, a single label, or windows
+    of unknown label (< 0)."""
+    labels = np.asarray(labels)
+    if balance == 0.0 or labels.size == 0 or (labels < 0).any():
+        return None
+    values, inverse, counts = np.unique(labels, return_inverse=True, return_counts=True)
+    if len(values) < 2:
+        return None
+    share = (counts / counts.sum()) ** (1.0 - balance)
+    share /= share.sum()
+    return (share / counts)[inverse]
+
+
+class WeightedWindowSampler(torch.utils.data.Sampler):
+    """``num_samples`` window indices per epoch drawn with replacement, P(i) proportional to
+    ``weights[i]``; the draw depends only on (seed, epoch, rank), so runs repeat and ranks differ."""
+
+    def __init__(self, weights: np.ndarray, num_samples: int, seed: int, rank: int = 0) -> None:
+        self.weights = torch.as_tensor(weights, dtype=torch.float64)
+        self.num_samples, self.seed, self.rank, self.epoch = int(num_samples), int(seed), int(rank), 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __iter__(self):  # noqa: ANN204 - iterator of ints
+        gen = torch.Generator().manual_seed(self.seed + 1_000_003 * self.epoch + 7_919 * self.rank)
+        draw = torch.multinomial(self.weights, self.num_samples, replacement=True, generator=gen)
+        return iter(draw.tolist())
+
+    def __len__(self) -> int:
+        return self.num_samples
 
 
 def _default_dataset_factory(**kwargs: Any) -> Dataset:
@@ -703,6 +752,7 @@ def train(
                 "eval_every": eval_every,
                 "checkpoint_every": ckpt_every,
                 "warmup_steps": min(cfg.warmup_steps, max(1, steps // 10)),
+                "primitive_balance": float(cfg.resolved("primitive_balance")),
                 "image_encoder": policy_cfg.image_encoder,
             },
             "world_size": world_size,
@@ -721,8 +771,14 @@ def train(
     val_indices = _evenly_spaced(len(valid_ds), cfg.val_items) if valid_ds is not None else []
 
     # -- 5. loader: shuffled windows, one shard per rank ---------------------------------------------
-    if distributed:
-        sampler: Any = torch.utils.data.distributed.DistributedSampler(
+    balance = float(cfg.resolved("primitive_balance"))
+    weights = balanced_window_weights(train_ds.window_labels(), balance) if balance else None
+    if weights is not None:
+        sampler: Any = WeightedWindowSampler(
+            weights, len(train_ds) // world_size, seed=cfg.seed + start_step, rank=rank
+        )
+    elif distributed:
+        sampler = torch.utils.data.distributed.DistributedSampler(
             train_ds, num_replicas=world_size, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True
         )
     else:

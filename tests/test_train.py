@@ -7,6 +7,7 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from test_models import official_r3m_file
@@ -15,7 +16,7 @@ from test_train_fakes import FakeWindowDataset, write_demo_file
 from cli.main import run
 from cmaskill.errors import UserError
 from cmaskill.policy import DiffusionPolicy
-from cmaskill.train import TrainConfig, train
+from cmaskill.train import TrainConfig, WeightedWindowSampler, balanced_window_weights, train
 from cmaskill_sim import names
 
 TINY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
@@ -112,6 +113,8 @@ def test_fake_and_real_dataset_agree(demo_file: Path) -> None:
         a, b = real[i], fake[i]
         assert torch.equal(a["action"], b["action"]) and int(a["t"]) == int(b["t"])
         assert all(torch.equal(a["obs"][m], b["obs"][m]) for m in a["obs"])
+    assert np.array_equal(real.window_labels(), fake.window_labels())
+    assert real.window_labels().tolist() == [int(real[i]["label"]) for i in range(len(real))]
 
 
 def test_resume_continues_and_checks_the_checkpoint(demo_file: Path, tmp_path: Path) -> None:
@@ -210,6 +213,8 @@ def test_config_validation() -> None:
         TrainConfig(data="x.h5", device="tpu")
     with pytest.raises(UserError, match="unknown PolicyConfig"):
         TrainConfig(data="x.h5", policy={"depth": 3})
+    with pytest.raises(UserError, match="primitive_balance"):
+        TrainConfig(data="x.h5", primitive_balance=1.5)
     cfg = TrainConfig(data="x.h5", modalities="tactile,proprio")
     assert cfg.policy_config().modalities == (names.PROPRIO, names.TACTILE)
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
@@ -257,3 +262,32 @@ def test_init_from_starts_from_the_other_runs_ema_weights(demo_file: Path, tmp_p
         train(tiny_cfg(demo_file, tmp_path / "other", init_from=sub_run), progress=False)
     with pytest.raises(UserError, match="not a policy checkpoint"):
         tiny_cfg(demo_file, tmp_path / "x", init_from=str(tmp_path))
+
+
+def test_primitive_balance_gives_each_label_its_stated_share() -> None:
+    labels = np.array([0] * 60 + [1] * 30 + [2] * 10)
+    for balance, expected in ((0.5, np.sqrt([0.6, 0.3, 0.1])), (1.0, np.ones(3))):
+        w = balanced_window_weights(labels, balance)
+        share = np.array([w[labels == k].sum() for k in range(3)])
+        assert np.allclose(share / share.sum(), expected / expected.sum())
+    assert balanced_window_weights(labels, 0.0) is None  # plain shuffling
+    assert balanced_window_weights(np.full(5, 3), 1.0) is None  # one label: nothing to balance
+    assert balanced_window_weights(np.array([0, -1, 1]), 1.0) is None  # unknown labels
+
+
+def test_weighted_sampler_repeats_per_seed_and_epoch_and_follows_the_weights() -> None:
+    labels = np.array([0] * 90 + [1] * 10)
+    sampler = WeightedWindowSampler(balanced_window_weights(labels, 1.0), 2000, seed=3)
+    first = list(sampler)
+    assert len(first) == len(sampler) == 2000 and first == list(sampler)
+    assert abs(np.mean(labels[first]) - 0.5) < 0.05  # the rare label drawn as often as the common one
+    sampler.set_epoch(1)
+    assert list(sampler) != first
+    other_rank = WeightedWindowSampler(sampler.weights.numpy(), 2000, seed=3, rank=1)
+    assert list(other_rank) != first
+
+
+def test_the_resolved_balance_is_saved_with_the_run(demo_file: Path, tmp_path: Path) -> None:
+    train(tiny_cfg(demo_file, tmp_path / "bal", steps=2, primitive_balance=1.0), progress=False)
+    doc = json.loads((tmp_path / "bal" / "config.json").read_text())
+    assert doc["resolved"]["primitive_balance"] == 1.0

@@ -120,6 +120,9 @@ class FakeWindowDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    def window_labels(self) -> np.ndarray:
+        return np.array([int(self.demos[d]["label"][t]) for d, t in self.index], dtype=np.int64)
+
     def __getitem__(self, i: int) -> dict:
         d, t = self.index[i]
         demo = self.demos[d]

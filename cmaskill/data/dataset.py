@@ -275,6 +275,14 @@ class WindowDataset(Dataset):
         cat = np.concatenate(arrays, axis=0)
         return cat.min(axis=0), cat.max(axis=0)
 
+    def window_labels(self) -> np.ndarray:
+        """(len,) int64 label (external or primitive; -1 unknown) at step t of every window, in item order."""
+        if not len(self):
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate(self._label)[
+            np.cumsum(np.r_[0, self.lengths[:-1]])[self._index_demo] + self._index_t
+        ]
+
     def demo_labels(self, demo_index: int) -> np.ndarray:
         """(N,) int64 labels (external or primitive) of one selected demo."""
         return self._label[demo_index]
