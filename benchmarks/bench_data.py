@@ -1,4 +1,5 @@
-"""Data-layer throughput: windows/s through a DataLoader (0 and 2 workers), write speed, bytes per demo.
+"""Data-layer throughput: windows/s through a DataLoader (images read per item with 0 and 2 workers, and
+held in memory), write speed, bytes per demo.
 
     python benchmarks/bench_data.py                      # a fake file (random images: worst case for gzip)
     python benchmarks/bench_data.py --file data/one_leg.h5 --json
@@ -24,8 +25,10 @@ from cmaskill.data.info import describe
 from cmaskill_sim import names
 
 
-def windows_per_s(path: Path, workers: int, batches: int, batch_size: int = 32) -> float:
-    ds = WindowDataset(path, names.MODALITIES, mask=None)
+def windows_per_s(
+    path: Path, workers: int, batches: int, batch_size: int = 32, in_memory: bool = False
+) -> float:
+    ds = WindowDataset(path, names.MODALITIES, mask=None, images_in_memory=in_memory)
     loader = DataLoader(
         ds, batch_size=batch_size, shuffle=True, num_workers=workers, persistent_workers=workers > 0
     )
@@ -81,6 +84,11 @@ def main() -> None:
         result["kb_per_step"] = round(desc["file_bytes"] / 1e3 / max(desc["samples"]["total"], 1), 2)
         for workers in (0, 2):
             result[f"windows_per_s_workers{workers}"] = round(windows_per_s(path, workers, args.batches), 1)
+        # what training uses while the decoded images fit WindowDataset's memory budget
+        t0 = time.perf_counter()
+        WindowDataset(path, names.MODALITIES, mask=None, images_in_memory=True)
+        result["images_to_memory_s"] = round(time.perf_counter() - t0, 2)
+        result["windows_per_s_in_memory"] = round(windows_per_s(path, 0, args.batches, in_memory=True), 1)
     if args.json:
         print(json.dumps(result, indent=2))
     else:

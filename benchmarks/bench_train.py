@@ -4,7 +4,7 @@
     python benchmarks/bench_train.py --quick    # fewer repetitions
     python benchmarks/bench_train.py --json out.json
 
-Figures (batch 32, horizon 16, obs steps 2, AdamW step, torch's default thread count):
+Figures (batch 32, horizon 16, obs steps 2, fused AdamW step, torch's default thread count):
 - U-Net only (global cond 1024, as the reference measurement): s/step at [256,512,1024] and
   [64,128,256], with the ratio to the reference (1.0 s and 94 ms measured here on the reference class).
 - Whole policy training step (encoders + CMA + U-Net + EMA update) on in-memory batches:
@@ -93,7 +93,9 @@ def policy_step(preset: str, reps: int) -> float:
     policy = make_policy(preset)
     features = policy.config.image_encoder == "r3m"
     batch = batch_for(policy, BATCH, features)
-    opt = torch.optim.AdamW([p for p in policy.net.parameters() if p.requires_grad], lr=1e-4)
+    opt = torch.optim.AdamW(  # fused, as cmaskill.train uses
+        [p for p in policy.net.parameters() if p.requires_grad], lr=1e-4, fused=True
+    )
     count = [0]
 
     def step() -> None:
