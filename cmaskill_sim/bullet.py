@@ -9,6 +9,11 @@ Physics runs at a small fixed timestep with several ``stepSimulation`` calls per
 
 from __future__ import annotations
 
+import ctypes
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import cv2
@@ -17,6 +22,30 @@ import pybullet as p
 from pybullet_utils import bullet_client
 
 from cmaskill_sim.paths import urdf_path
+
+
+@contextmanager
+def native_stdout_muted() -> Iterator[None]:
+    """Send what C code prints on stdout inside the block to /dev/null.
+
+    PyBullet prints ``argv[0]=`` at every connect, straight from C: one line per episode would run
+    through a rollout's output and progress bar. Python's own prints before the block, and stderr
+    (where PyBullet's warnings and errors go), are untouched.
+    """
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    os.close(devnull)
+    try:
+        yield
+    finally:
+        try:  # C stdio buffers stdout when it is not a terminal: drain it while it still goes nowhere
+            ctypes.CDLL(None).fflush(None)
+        except (OSError, AttributeError):
+            pass
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 @dataclass(frozen=True)
@@ -35,7 +64,8 @@ class BulletSim:
     """A PyBullet physics server plus a registry of bodies by name."""
 
     def __init__(self, timestep: float, gravity: float = -9.81, solver_iterations: int = 50) -> None:
-        self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        with native_stdout_muted():
+            self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
         # Hot paths call pybullet directly with this id: BulletClient's per-call attribute wrapping
         # costs ~7 us a call, about a third of a control step's Python time.
         self.cid: int = self.client._client

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ctypes
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -188,3 +190,12 @@ def test_config_json_round_trip() -> None:
     assert EnvConfig.from_dict(d) == cfg
     with pytest.raises(UserError, match="unknown env config keys"):
         EnvConfig.from_dict({**d, "bogus": 1})
+
+
+def test_creating_envs_prints_nothing_on_stdout(capfd) -> None:
+    # pybullet's C code prints "argv[0]=" at every connect; a rollout makes one env per episode
+    for _ in range(2):
+        env = OneLegEnv(EnvConfig(cameras=()))
+        env.close()
+    ctypes.CDLL(None).fflush(None)  # what C buffered must show up now, not at exit
+    assert capfd.readouterr().out == ""

@@ -368,11 +368,6 @@ def _diff(stored: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> s
 def _worker_init() -> None:
     # Ctrl-C goes to the whole process group: only the parent handles it and stops the pool.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    # pybullet prints banners on stdout at every connect, which would break the parent's progress bar;
-    # warnings and errors still reach stderr
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, 1)
-    os.close(devnull)
     try:  # Linux: die with the parent, so a SIGKILLed collect leaves no orphan simulators running
         import ctypes
 
