@@ -9,10 +9,17 @@ observation key, the full float64 ``get_state()`` vector, the reward, the flags 
 The replay feeds the STORED actions, so the physics check does not depend on later changes to the
 expert; the expert is run beside it and its actions are compared separately.
 
+Float results differ between CPU kinds (numpy picks its SIMD kernels at run time, and one "AMD EPYC"
+is not another), so the file holds one recording per platform and the test runs against the one made on
+this platform, or skips. ``python tests/test_sim_golden.py --add-platform`` records this platform's
+episode: do it only on a commit whose physics is known unchanged (its tests passed on a recorded
+platform).
+
 After an intended change of the expert (the actions test fails, the physics test passes):
 ``python tests/test_sim_golden.py --refresh-expert`` first checks that the stored actions still replay to
-the stored digests (the physics is unchanged), then records the new expert episode. Regenerating without
-that check (``--write``) is only for a deliberate physics change, which the defaults must never have.
+the stored digests (the physics is unchanged), then records the new expert episode (other platforms'
+recordings are dropped: their expert actions are stale). Regenerating without that check (``--write``) is
+only for a deliberate physics change, which the defaults must never have.
 """
 
 from __future__ import annotations
@@ -46,12 +53,34 @@ def _cpu_model() -> str:
     return platform.processor()
 
 
+def _cpu_id() -> str:
+    # virtual machines often name only the vendor line ("AMD EPYC"): family and model tell generations apart
+    fields = {}
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() in ("cpu family", "model") and key.strip() not in fields:
+                fields[key.strip()] = value.strip()
+    except OSError:
+        pass
+    return f"family {fields.get('cpu family', '?')} model {fields.get('model', '?')}"
+
+
+def _numpy_simd() -> str:
+    try:  # the kernels numpy dispatches to on this CPU (private, but the only place numpy says it)
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:
+        return "unknown"
+    return ",".join(sorted(k for k, on in __cpu_features__.items() if on))
+
+
 def _platform() -> dict[str, str]:
-    # Bit-identity is promised for one build on one kind of CPU: float results (numpy's BLAS kernels are
-    # picked per CPU) may differ elsewhere, so the test skips on another platform instead of failing.
+    # Bit-identity is promised for one build on one kind of CPU; elsewhere the test skips, not fails.
     return {
         "machine": platform.machine(),
         "cpu": _cpu_model(),
+        "cpu_id": _cpu_id(),
+        "numpy_simd": _numpy_simd(),
         "pybullet": str(pybullet.getAPIVersion()),
         "numpy": np.__version__,
     }
@@ -96,22 +125,33 @@ def run_episode(actions: list[np.ndarray] | None) -> dict[str, Any]:
 
 def _load() -> dict[str, Any]:
     d = json.loads(GOLDEN.read_text())
-    d["actions"] = [np.array(a, dtype=np.float32) for a in d["actions"]]
+    for rec in d["recordings"]:
+        rec["actions"] = [np.array(a, dtype=np.float32) for a in rec["actions"]]
     return d
+
+
+def _this_platform(golden: dict[str, Any]) -> dict[str, Any] | None:
+    here = _platform()
+    return next((rec for rec in golden["recordings"] if rec["platform"] == here), None)
 
 
 @pytest.fixture(scope="module")
 def golden_run() -> tuple[dict[str, Any], dict[str, Any]]:
-    golden = _load()
-    if golden["platform"] != _platform():
-        pytest.skip(f"golden digests were recorded on {golden['platform']}, this is {_platform()}")
-    return golden, run_episode(golden["actions"])
+    rec = _this_platform(_load())
+    if rec is None:
+        pytest.skip(
+            f"no golden recording for this platform {_platform()}: python tests/test_sim_golden.py "
+            "--add-platform records one (on a commit whose physics is known unchanged)"
+        )
+    return rec, run_episode(rec["actions"])
 
 
-def test_golden_episode_is_a_full_assembly() -> None:
-    golden = _load()
-    assert golden["final_info"]["success"] is True
-    assert len(golden["actions"]) == len(golden["digests"]) - 1 >= 150
+def test_golden_episodes_are_full_assemblies() -> None:
+    recordings = _load()["recordings"]
+    assert recordings
+    for rec in recordings:
+        assert rec["final_info"]["success"] is True
+        assert len(rec["actions"]) == len(rec["digests"]) - 1 >= 150
 
 
 def test_physics_and_observations_bit_identical(golden_run) -> None:
@@ -138,39 +178,43 @@ def test_expert_actions_unchanged(golden_run) -> None:
     )
 
 
-def _write() -> None:
+def _record() -> dict[str, Any]:
     run = run_episode(None)
     assert run["final_info"]["success"], "the golden episode should be a successful assembly"
-    GOLDEN.parent.mkdir(parents=True, exist_ok=True)
-    out = {
-        "config": CONFIG,
-        "seed": SEED,
+    return {
         "platform": _platform(),
         "final_info": run["final_info"],
         "actions": [[float(v) for v in a] for a in run["actions"]],
         "digests": run["digests"],
     }
+
+
+def _save(recordings: list[dict[str, Any]]) -> None:
+    for rec in recordings:
+        rec["actions"] = [[float(v) for v in a] for a in rec["actions"]]
+    GOLDEN.parent.mkdir(parents=True, exist_ok=True)
+    out = {"config": CONFIG, "seed": SEED, "recordings": recordings}
     GOLDEN.write_text(json.dumps(out, indent=0) + "\n")
-    print(f"wrote {GOLDEN}: {len(run['actions'])} steps")
+    print(f"wrote {GOLDEN}: {len(recordings)} platform(s)")
 
 
-def _physics_unchanged() -> bool:
-    golden = _load()
-    return (
-        golden["platform"] == _platform() and run_episode(golden["actions"])["digests"] == golden["digests"]
-    )
+def _main(argv: list[str]) -> str | None:
+    golden = _load() if GOLDEN.exists() else {"recordings": []}
+    here = _this_platform(golden)
+    if "--write" in argv:  # a deliberate physics change: every other platform's recording is stale
+        _save([_record()])
+    elif "--add-platform" in argv:
+        if here is not None:
+            return "this platform has a recording already"
+        _save([*golden["recordings"], _record()])
+    elif "--refresh-expert" in argv:
+        if here is None or run_episode(here["actions"])["digests"] != here["digests"]:
+            return "no recording of this platform replays to its digests: the physics changed, not refreshing"
+        _save([_record()])
+    else:
+        return "use --add-platform (a platform without a recording), --refresh-expert (after an intended expert change) or --write (a deliberate physics change)"
+    return None
 
 
 if __name__ == "__main__":
-    if "--refresh-expert" in sys.argv:
-        if not _physics_unchanged():
-            sys.exit(
-                "the stored actions no longer replay to the stored digests: the physics changed, not refreshing"
-            )
-        _write()
-    elif "--write" in sys.argv:
-        _write()
-    else:
-        sys.exit(
-            "use --refresh-expert (after an intended expert change) or --write (a deliberate physics change)"
-        )
+    sys.exit(_main(sys.argv[1:]))
