@@ -43,27 +43,16 @@ SEED = 0
 CONFIG = {"randomness": "low", "image_size": 96, "tactile": True}
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def _cpu_id() -> str:
-    # virtual machines often name only the vendor line ("AMD EPYC"): family and model tell generations apart
-    fields = {}
+def _cpuinfo() -> dict[str, str]:
+    """The first CPU's fields from /proc/cpuinfo (empty where there is none)."""
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             key, _, value = line.partition(":")
-            if key.strip() in ("cpu family", "model") and key.strip() not in fields:
-                fields[key.strip()] = value.strip()
+            fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    return f"family {fields.get('cpu family', '?')} model {fields.get('model', '?')}"
+    return fields
 
 
 def _numpy_simd() -> str:
@@ -76,10 +65,12 @@ def _numpy_simd() -> str:
 
 def _platform() -> dict[str, str]:
     # Bit-identity is promised for one build on one kind of CPU; elsewhere the test skips, not fails.
+    info = _cpuinfo()
     return {
         "machine": platform.machine(),
-        "cpu": _cpu_model(),
-        "cpu_id": _cpu_id(),
+        "cpu": info.get("model name") or platform.processor(),
+        # virtual machines often name only the vendor line ("AMD EPYC"): family and model tell generations apart
+        "cpu_id": f"family {info.get('cpu family', '?')} model {info.get('model', '?')}",
         "numpy_simd": _numpy_simd(),
         "pybullet": str(pybullet.getAPIVersion()),
         "numpy": np.__version__,
@@ -184,7 +175,7 @@ def _record() -> dict[str, Any]:
     return {
         "platform": _platform(),
         "final_info": run["final_info"],
-        "actions": [[float(v) for v in a] for a in run["actions"]],
+        "actions": run["actions"],  # _save writes them as floats
         "digests": run["digests"],
     }
 
