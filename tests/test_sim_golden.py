@@ -10,10 +10,10 @@ The replay feeds the STORED actions, so the physics check does not depend on lat
 expert; the expert is run beside it and its actions are compared separately.
 
 Float results differ between CPU kinds (numpy picks its SIMD kernels at run time, and one "AMD EPYC"
-is not another), so the file holds one recording per platform and the test runs against the one made on
-this platform, or skips. ``python tests/test_sim_golden.py --add-platform`` records this platform's
-episode: do it only on a commit whose physics is known unchanged (its tests passed on a recorded
-platform).
+is not another), so each recording lists the platforms it was made on and the test runs against the one
+listing this platform, or skips. ``python tests/test_sim_golden.py --add-platform`` records this
+platform's episode (added to the recording it reproduces bit for bit, else stored as a new one): do it
+only on a commit whose physics is known unchanged (its tests passed on a recorded platform).
 
 After an intended change of the expert (the actions test fails, the physics test passes):
 ``python tests/test_sim_golden.py --refresh-expert`` first checks that the stored actions still replay to
@@ -123,7 +123,7 @@ def _load() -> dict[str, Any]:
 
 def _this_platform(golden: dict[str, Any]) -> dict[str, Any] | None:
     here = _platform()
-    return next((rec for rec in golden["recordings"] if rec["platform"] == here), None)
+    return next((rec for rec in golden["recordings"] if here in rec["platforms"]), None)
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +173,7 @@ def _record() -> dict[str, Any]:
     run = run_episode(None)
     assert run["final_info"]["success"], "the golden episode should be a successful assembly"
     return {
-        "platform": _platform(),
+        "platforms": [_platform()],
         "final_info": run["final_info"],
         "actions": run["actions"],  # _save writes them as floats
         "digests": run["digests"],
@@ -186,7 +186,8 @@ def _save(recordings: list[dict[str, Any]]) -> None:
     GOLDEN.parent.mkdir(parents=True, exist_ok=True)
     out = {"config": CONFIG, "seed": SEED, "recordings": recordings}
     GOLDEN.write_text(json.dumps(out, indent=0) + "\n")
-    print(f"wrote {GOLDEN}: {len(recordings)} platform(s)")
+    n_platforms = sum(len(rec["platforms"]) for rec in recordings)
+    print(f"wrote {GOLDEN}: {len(recordings)} recording(s) of {n_platforms} platform(s)")
 
 
 def _main(argv: list[str]) -> str | None:
@@ -197,7 +198,21 @@ def _main(argv: list[str]) -> str | None:
     elif "--add-platform" in argv:
         if here is not None:
             return "this platform has a recording already"
-        _save([*golden["recordings"], _record()])
+        new = _record()
+        same = next(
+            (
+                rec
+                for rec in golden["recordings"]
+                if rec["digests"] == new["digests"]
+                and all(np.array_equal(a, b) for a, b in zip(rec["actions"], new["actions"], strict=True))
+            ),
+            None,
+        )
+        if same is not None:  # this platform reproduces that episode bit for bit: list it there
+            same["platforms"].append(new["platforms"][0])
+            _save(golden["recordings"])
+        else:
+            _save([*golden["recordings"], new])
     elif "--refresh-expert" in argv:
         if here is None or run_episode(here["actions"])["digests"] != here["digests"]:
             return "no recording of this platform replays to its digests: the physics changed, not refreshing"
