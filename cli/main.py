@@ -17,7 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cli.train",  # train
     "cli.analysis",  # attend, segment
     "cli.skills",  # train-skills
-    "cli.rollout",  # rollout [--hierarchical]
+    "cli.rollout",  # rollout [--hierarchical], compare
     "cli.study",  # reproduce
     "cli.info_version",  # version
 )

@@ -72,3 +72,40 @@ def rollout(
     typer.echo(format_summary(result))
     if json_path:
         typer.echo(f"wrote {json_path}")
+
+
+@app.command()
+def compare(
+    results: list[str] = typer.Argument(
+        ...,
+        help="Rollout JSON files (`rollout --json`), one argument per policy; a comma list merges "
+        "several files of one policy (e.g. two seed ranges). The first is the reference.",
+    ),
+    names: str = typer.Option(None, help="Comma list of labels, one per policy (default: file names)."),
+    json_path: str = typer.Option(None, "--json", help="Also write the comparison to this JSON file."),
+) -> None:
+    """Compare policies evaluated on the same seeds: success with 95 % CIs, furthest stages, and a
+    paired exact McNemar test of each against the first."""
+    from cmaskill.rollout_compare import compare as compare_groups
+    from cmaskill.rollout_compare import format_comparison, load_group
+    from cmaskill_sim.errors import UserError
+
+    labels = [s.strip() for s in names.split(",")] if names else [None] * len(results)
+    if len(labels) != len(results):
+        raise UserError(
+            f"--names gives {len(labels)} labels for {len(results)} policies; give one per policy"
+        )
+    groups = [
+        load_group([p for p in arg.split(",") if p], label)
+        for arg, label in zip(results, labels, strict=True)
+    ]
+    result = compare_groups(groups)
+    typer.echo(format_comparison(result))
+    if json_path:
+        from pathlib import Path
+
+        out = Path(json_path)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        tmp.replace(out)  # a failed write never leaves a half file in place of an old one
+        typer.echo(f"wrote {json_path}")
