@@ -3,7 +3,7 @@
 ``train(TrainConfig(...)) -> TrainResult``. The run dir (``cfg.out``) receives:
 ``config.json`` (training + policy config, preset, data facts; written first), ``checkpoint/``
 (policy + optimiser state, replaced atomically every ``checkpoint_every`` steps; ``--resume`` reads it),
-``metrics.csv`` (step, train loss, lr; on eval rows also validation loss on ``mask/valid`` at fixed
+``metrics.csv`` (step, train loss, lr, the training steps/s since the previous row; on eval rows also validation loss on ``mask/valid`` at fixed
 noise seeds and the action MSE of sampled chunks), ``loss.png``, and at the very end ``policy/`` (the
 final policy, ``DiffusionPolicy.load(out)``) and the ``done.json`` marker. A run dir without
 ``done.json`` is incomplete.
@@ -810,6 +810,7 @@ def train(
     val_loss: float | None = None
     action_mse: float | None = None
     t_loop, steps_done = time.time(), 0
+    t_row, steps_at_row = t_loop, 0  # metrics.csv rate: training steps since the previous row only
     for step in range(start_step, steps):
         lr = _lr_at(step, base_lr, warmup, steps)
         for group in opt.param_groups:
@@ -833,12 +834,13 @@ def train(
             continue
         # -- logging, evaluation and checkpoints (rank 0 only; the others keep stepping) ---------
         evaluate_now = done_step == steps or (eval_every > 0 and done_step % eval_every == 0)
-        if done_step % cfg.log_every == 0 or evaluate_now:
+        logged = done_step % cfg.log_every == 0 or evaluate_now
+        if logged:
             row: dict[str, Any] = {
                 "step": done_step,
                 "train_loss": f"{np.mean(recent):.6g}",
                 "lr": f"{lr:.6g}",
-                "steps_per_s": f"{steps_done / (time.time() - t_loop):.4g}",
+                "steps_per_s": f"{(steps_done - steps_at_row) / max(1e-9, time.time() - t_row):.4g}",
             }
             recent = []
             if evaluate_now and val_indices:
@@ -855,6 +857,8 @@ def train(
             _write_metrics(metrics_path, rows)
         if checkpoint_now:
             _write_checkpoint(out, policy, opt, done_step, meta)
+        if logged:
+            t_row, steps_at_row = time.time(), steps_done  # evaluation and checkpoint time left out
     if bar is not None:
         bar.close()
     wall = time.time() - t_start

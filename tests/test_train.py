@@ -103,6 +103,26 @@ def test_tiny_overfit_loss_falls(demo_file: Path, tmp_path: Path) -> None:
     assert result.val_loss is not None and result.val_loss < 0.9 * first
 
 
+def test_metrics_rate_is_per_interval_and_leaves_out_evaluation(
+    demo_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """metrics.csv's steps_per_s is the training rate since the previous row, so a run that slows
+    down shows it; evaluation time is left out of it (done.json's overall rate includes it)."""
+    import cmaskill.train as train_mod
+
+    def slow_validation(*args: object, **kwargs: object) -> tuple[float, float]:
+        time.sleep(1.0)
+        return 0.5, 0.5
+
+    monkeypatch.setattr(train_mod, "validation_metrics", slow_validation)
+    out = tmp_path / "rate"
+    result = train(tiny_cfg(demo_file, out, steps=6, eval_every=2, log_every=2), progress=False)
+    overall = result.steps_per_s  # 6 steps and three 1-s evaluations: at most 2 steps/s
+    assert overall < 2.0
+    rates = [float(r["steps_per_s"]) for r in metrics(out)]
+    assert len(rates) == 3 and min(rates) > 2 * overall, (rates, overall)
+
+
 def test_fake_and_real_dataset_agree(demo_file: Path) -> None:
     from cmaskill.data.dataset import WindowDataset
 
