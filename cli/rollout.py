@@ -105,6 +105,7 @@ def compare(
         from pathlib import Path
 
         out = Path(json_path)
+        out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".tmp")
         tmp.write_text(json.dumps(result, indent=1))
         tmp.replace(out)  # a failed write never leaves a half file in place of an old one
