@@ -52,6 +52,17 @@ def _conditions(doc: Mapping[str, Any]) -> dict[str, Any]:
     return env
 
 
+def _require_same_randomness(
+    this: Mapping[str, Any], this_name: object, ref: Mapping[str, Any], ref_name: object, fix: str
+) -> None:
+    """A seed names an initial state only at one --randomness: refuse to pair or merge across two."""
+    if this.get("randomness") != ref.get("randomness"):
+        raise UserError(
+            f"{this_name} ran at randomness {this.get('randomness')!r} but {ref_name} at "
+            f"{ref.get('randomness')!r}: the same seed is another initial state; {fix}"
+        )
+
+
 def load_group(paths: Sequence[str | Path], label: str | None = None) -> dict[str, Any]:
     """One policy's episodes from one or more rollout JSON files, merged and sorted by seed."""
     paths = [Path(p) for p in paths]
@@ -64,11 +75,7 @@ def load_group(paths: Sequence[str | Path], label: str | None = None) -> dict[st
         cond = _conditions(doc)
         if conditions is None:
             conditions = cond
-        elif cond.get("randomness") != conditions.get("randomness"):
-            raise UserError(
-                f"{path} ran at randomness {cond.get('randomness')!r} but {paths[0]} at "
-                f"{conditions.get('randomness')!r}; merge only files of the same settings"
-            )
+        _require_same_randomness(cond, path, conditions, paths[0], "merge only files of the same settings")
         for r in doc["per_episode"]:
             seed = int(r["seed"])
             if seed in seen:
@@ -131,12 +138,13 @@ def compare(groups: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         raise UserError("give at least two rollout results to compare (one per policy)")
     ref = groups[0]
     for g in groups[1:]:
-        if g["conditions"].get("randomness") != ref["conditions"].get("randomness"):
-            raise UserError(
-                f"{g['name']} ran at randomness {g['conditions'].get('randomness')!r} and {ref['name']} at "
-                f"{ref['conditions'].get('randomness')!r}: the same seed is another initial state; "
-                "compare rollouts of the same --randomness"
-            )
+        _require_same_randomness(
+            g["conditions"],
+            g["name"],
+            ref["conditions"],
+            ref["name"],
+            "compare rollouts of the same --randomness",
+        )
     rows = []
     for i, g in enumerate(groups):
         s = summarize(g["records"])
