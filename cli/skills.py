@@ -53,6 +53,9 @@ def train_skills_cmd(
     train_options: str = typer.Option(
         None, help="Extra TrainConfig fields as JSON, e.g. '{\"eval_every\": 100}'."
     ),
+    compare_draws: int = typer.Option(
+        8, help="Noise draws per validation window in the --baseline comparison (same for both sides)."
+    ),
     resume: bool = typer.Option(False, "--resume", help="Keep finished skill runs, resume unfinished ones."),
     plan: bool = typer.Option(
         False, "--plan", help="Only check the inputs and print each skill's steps, frames and modalities."
@@ -98,9 +101,17 @@ def train_skills_cmd(
         device=device,
         seed=seed,
         selector=SelectorConfig(
-            seed=seed, switch=SwitchRule(confirm_steps=confirm_steps, regress_after=regress_after)
+            features=tuple(f.strip() for f in selector_features.split(",") if f.strip()),
+            progress=selector_progress,
+            seed=seed,
+            switch=SwitchRule(
+                confirm_steps=confirm_steps,
+                regress_after=regress_after,
+                max_jump=None if max_jump == 0 else max_jump,
+            ),
         ),
         train_options=options,
+        compare_draws=compare_draws,
         resume=resume,
     )
     if plan:  # choosing a --threshold before an hour of training: see what it keeps

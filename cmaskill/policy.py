@@ -338,11 +338,13 @@ class DiffusionPolicy(nn.Module):
         batch: Mapping[str, Any],
         net: nn.Module | None = None,
         generator: torch.Generator | None = None,
+        reduction: str = "mean",
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """Epsilon-prediction MSE on one batch {"obs": window, "action": (B, H, A)}.
 
         ``net`` overrides the module called (e.g. its DDP wrapper); ``generator`` fixes the noise and
-        diffusion steps (validation at fixed seeds). Returns (scalar loss, {"loss": float}).
+        diffusion steps (validation at fixed seeds). Returns (loss, {"loss": float}): the scalar mean,
+        or with ``reduction="none"`` one loss per window (B,), for paired per-window comparisons.
         """
         net = self.net if net is None else net
         obs = self._prepare_obs(batch["obs"])
@@ -356,6 +358,11 @@ class DiffusionPolicy(nn.Module):
         )
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
         pred = net(obs, noisy, steps)
+        if reduction == "none":
+            per_window = (pred - noise).square().flatten(1).mean(1)
+            return per_window, {"loss": float(per_window.detach().mean())}
+        if reduction != "mean":
+            raise ValueError(f"reduction={reduction!r}: use 'mean' or 'none'")
         loss = torch.nn.functional.mse_loss(pred, noise)
         return loss, {"loss": float(loss.detach())}
 

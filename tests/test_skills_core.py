@@ -270,3 +270,29 @@ def test_forward_jump_is_limited() -> None:
 def test_mixed_forward_predictions_do_not_confirm() -> None:
     rule = SwitchRule(confirm_steps=3, monotone=True, max_jump=1)
     assert apply_switching([0, 2, 5, 3, 1, 4, 2, 5], rule) == [0] * 8
+
+
+def test_paired_difference_interval_treats_demos_as_units() -> None:
+    """Windows of one demo share a demo-level offset. An interval that counted windows as independent
+    would cover the true difference far less than 95 % of the time; the cluster-robust one covers it
+    about 95 % of the time."""
+    from cmaskill.skills.compare import paired_difference
+
+    rng = np.random.default_rng(0)
+    demos, per_demo, true_diff = 6, 40, 0.01
+    demo = np.repeat(np.arange(demos), per_demo)
+    covered = naive_covered = 0
+    trials = 400
+    for _ in range(trials):
+        offset = rng.normal(0, 0.02, demos)[demo]  # correlated within a demo
+        base = rng.gamma(2.0, 0.01, demo.shape)
+        skill = base + true_diff + offset + rng.normal(0, 0.005, demo.shape)
+        ci = paired_difference(skill, base, demo)
+        covered += ci["diff_low"] <= true_diff <= ci["diff_high"]
+        d = skill - base
+        half = 1.96 * d.std(ddof=1) / np.sqrt(len(d))
+        naive_covered += d.mean() - half <= true_diff <= d.mean() + half
+    assert 0.90 <= covered / trials <= 0.99
+    assert naive_covered / trials < 0.6
+    one = paired_difference(np.ones(5), np.zeros(5), np.zeros(5, int))  # one demo: no interval
+    assert one["diff"] == 1.0 and np.isnan(one["diff_low"]) and one["demos"] == 1

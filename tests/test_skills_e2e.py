@@ -61,7 +61,7 @@ class FakeOneLegEnv:
 @pytest.fixture(scope="module")
 def skills_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("skills")
-    data = make_demo_file(root / "demos.h5", n=10)
+    data = make_demo_file(root / "demos.h5", n=20)  # two validation demos, so the comparison has an interval
     base = train(
         TrainConfig(
             data=data, modalities="proprio,tactile", steps=12, out=str(root / "flat"), device="cpu", **TINY
@@ -122,8 +122,52 @@ def test_comparison_uses_identical_noise(skills_run) -> None:
     flat = DiffusionPolicy.load(root / "flat")
     with open_demo_file(data) as f:
         lab = expert_labels(f)
-    res = score_policies(data, lab, flat, [flat] * 6, per_group=8)
+    res = score_policies(data, lab, flat, [flat] * 6, per_group=8, draws=3)
     assert all(r["ratio"] == 1.0 for r in res["primitives"])
+    assert all(r["ratio_low"] == 1.0 == r["ratio_high"] for r in res["primitives"])  # no difference at all
+    assert res["draws"] == 3
+
+
+def test_comparison_draws_are_deterministic_and_average(skills_run) -> None:
+    """The same seed gives the same figures; one draw reproduces the batch-mean loss of compute_loss;
+    more draws average more noise (a different, nearby estimate)."""
+    import torch
+
+    from cmaskill.policy import DiffusionPolicy
+    from cmaskill.skills.compare import score_policies
+    from cmaskill.skills.labels import expert_labels, open_demo_file
+
+    root, data, manifest, _ = skills_run
+    flat = DiffusionPolicy.load(root / "flat")
+    skills = [DiffusionPolicy.load(root / "skills" / s["dir"]) for s in manifest["skills"]]
+    with open_demo_file(data) as f:
+        lab = expert_labels(f)
+    one = score_policies(data, lab, flat, skills, per_group=8, draws=1)
+    again = score_policies(data, lab, flat, skills, per_group=8, draws=1)
+    four = score_policies(data, lab, flat, skills, per_group=8, draws=4)
+    assert one == again
+    assert [r["baseline_loss"] for r in four["primitives"]] != [r["baseline_loss"] for r in one["primitives"]]
+    for r in four["primitives"]:
+        assert r["ratio_low"] <= r["ratio"] <= r["ratio_high"] and r["demos"] >= 2
+    # per-window losses average to the scalar loss on the same noise
+    batch = next(iter(torch.utils.data.DataLoader(_valid_windows(data, flat), batch_size=8)))
+    mean, _ = flat.compute_loss(batch, net=flat.ema_net, generator=torch.Generator().manual_seed(5))
+    per, _ = flat.compute_loss(
+        batch, net=flat.ema_net, generator=torch.Generator().manual_seed(5), reduction="none"
+    )
+    assert per.shape == (len(batch["action"]),)
+    assert float(per.mean()) == pytest.approx(float(mean), rel=1e-6)
+    with pytest.raises(ValueError, match="reduction"):
+        flat.compute_loss(batch, reduction="sum")
+
+
+def _valid_windows(data, policy):
+    from cmaskill.data.dataset import WindowDataset
+
+    c = policy.config
+    return WindowDataset(
+        path=data, modalities=list(c.modalities), mask="valid", obs_steps=c.obs_steps, horizon=c.horizon
+    )
 
 
 def test_hierarchy_loads_and_honours_subsets(skills_run) -> None:

@@ -252,3 +252,39 @@ def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
     argv = ["train-skills", "--data", demo_file, "--init-from", init, "--total-steps", "60", "--plan"]
     assert run(argv + ["--out", str(tmp_path / "o")]) == 0
     assert "starting from the --init-from run's 3 steps" in capsys.readouterr().out
+
+
+def test_cli_passes_selector_options(demo_file, tmp_path, monkeypatch) -> None:
+    """--selector-features, --selector-progress, --max-jump and --compare-draws reach the config
+    (they were once accepted and silently ignored)."""
+    import cmaskill.skills.train_skills as ts
+
+    seen = {}
+
+    def fake_train(cfg, progress=True):
+        seen["cfg"] = cfg
+        return {"skills": []}
+
+    monkeypatch.setattr(ts, "train_skills", fake_train)
+    monkeypatch.setattr(ts, "format_report", lambda manifest: "")
+    args = ["train-skills", "--data", demo_file, "--out", str(tmp_path / "o"), "--no-progress"]
+    more = [
+        "--selector-features",
+        "proprio",
+        "--selector-progress",
+        "--max-jump",
+        "0",
+        "--compare-draws",
+        "3",
+    ]
+    assert run([*args, *more]) == 0
+    cfg = seen["cfg"]
+    assert cfg.selector.features == (names.PROPRIO,) and cfg.selector.progress
+    assert cfg.selector.switch.max_jump is None and cfg.compare_draws == 3
+    assert run([*args, "--max-jump", "2"]) == 0
+    assert seen["cfg"].selector.switch.max_jump == 2 and seen["cfg"].selector.features == (
+        names.PROPRIO,
+        names.TACTILE,
+    )
+    assert run([*args, "--selector-features", "sonar"]) == 2
+    assert run([*args, "--compare-draws", "0"]) == 2

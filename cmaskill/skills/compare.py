@@ -7,7 +7,11 @@ skill label l (equal to p with expert labels). The skill side of the comparison 
 grouped by (p, l) and batched identically for both; batch b draws its noise and diffusion steps from a
 generator seeded with ``seed + b``, so both policies are scored on identical noisy inputs. The EMA
 weights (the ones used at inference) are scored. At most ``compare_windows`` windows are
-used per (primitive, skill) group, evenly spaced.
+used per (primitive, skill) group, evenly spaced, each scored with ``compare_draws`` noise draws
+(the diffusion loss of one window varies a lot with its noise and step; several draws make the
+per-primitive figures precise enough to tell differences of a few per cent). Each ratio comes with a
+95 % interval from the paired per-window differences, the validation demos taken as the independent
+units.
 
 Outputs: ``comparison.csv`` / ``comparison.md`` (per primitive, and per skill label when the labels are
 not the expert's) and ``comparison.png`` (validation-loss curves over the share of each policy's
@@ -52,13 +56,36 @@ def _groups(data: str, lab: SkillLabels) -> tuple[list[tuple[int, int]], list[st
 
 
 @torch.no_grad()
-def _group_loss(policy, batches: Sequence[dict], seed: int) -> list[float]:
-    out = []
-    for b, batch in enumerate(batches):
-        gen = torch.Generator(device=policy.device).manual_seed(seed + b)
-        loss, _ = policy.compute_loss(batch, net=policy.ema_net, generator=gen)
-        out.append(float(loss))
-    return out
+def _window_losses(policy, batches: Sequence[dict], seed: int, draws: int) -> np.ndarray:
+    """Loss of every window, averaged over ``draws`` noise draws; draw r of batch b is seeded
+    ``seed + r * len(batches) + b`` so two policies given the same seed see identical noise."""
+    out = np.zeros(sum(len(b["action"]) for b in batches))
+    for r in range(draws):
+        at = 0
+        for b, batch in enumerate(batches):
+            gen = torch.Generator(device=policy.device).manual_seed(seed + r * len(batches) + b)
+            loss, _ = policy.compute_loss(batch, net=policy.ema_net, generator=gen, reduction="none")
+            out[at : at + len(loss)] += loss.double().cpu().numpy()
+            at += len(loss)
+    return out / draws
+
+
+def paired_difference(skill: np.ndarray, base: np.ndarray, demo: np.ndarray) -> dict[str, float]:
+    """Mean of skill - baseline over windows, with a 95 % interval that treats the validation demos
+    as the independent units (windows of one demo overlap and are correlated): cluster-robust
+    standard error, Student t with (demos - 1) degrees of freedom. NaN bounds with fewer than 2 demos."""
+    from scipy.stats import t as student_t
+
+    d = np.asarray(skill, float) - np.asarray(base, float)
+    n, mean = len(d), float(d.mean())
+    ids = np.unique(demo)
+    g = len(ids)
+    if g < 2:
+        return {"diff": mean, "diff_low": math.nan, "diff_high": math.nan, "demos": g}
+    resid = np.array([(d[demo == i] - mean).sum() for i in ids])
+    se = math.sqrt(g / (g - 1) * float((resid**2).sum())) / n
+    half = float(student_t.ppf(0.975, g - 1)) * se
+    return {"diff": mean, "diff_low": mean - half, "diff_high": mean + half, "demos": g}
 
 
 def score_policies(
@@ -69,12 +96,15 @@ def score_policies(
     per_group: int = 256,
     seed: int = 0,
     dataset_factory=None,
+    draws: int = 1,
 ) -> dict[str, Any]:
     """Losses of the baseline and the routed skill policies on identical windows and noise.
 
     Windows of each (expert primitive p, skill label l) group of mask/valid, at most ``per_group``
-    evenly spaced ones. Returns {"primitives": [row per expert primitive], "skills": [row per skill
-    label]}, a row being {name, windows, baseline_loss, skills_loss, ratio}.
+    evenly spaced ones, each scored with ``draws`` noise draws. Returns {"primitives": [row per
+    expert primitive], "skills": [row per skill label]}, a row being {name, windows, demos,
+    baseline_loss, skills_loss, ratio, ratio_low, ratio_high} (the ratio's 95 % interval from the
+    paired per-window differences, see ``paired_difference``).
     """
     from torch.utils.data import DataLoader, Subset
 
@@ -86,8 +116,7 @@ def score_policies(
         raise UserError("the baseline and skill policies use different obs_steps/horizon; cannot compare")
     mods = [m for m in names.MODALITIES if any(m in c.modalities for c in cfgs)]
     pairs, prim_names = _groups(data, lab)
-    acc_base: dict[str, list] = defaultdict(list)  # name -> [(loss, n)]
-    acc_skill: dict[str, list] = defaultdict(list)
+    acc: dict[str, list] = defaultdict(list)  # name -> [(baseline losses, skill losses, demo ids)]
     batch_seed = seed
     for p, lbl in pairs:
         ds = dataset_factory(
@@ -104,29 +133,31 @@ def score_policies(
             continue
         idx = sorted(set(np.linspace(0, len(ds) - 1, min(per_group, len(ds))).round().astype(int).tolist()))
         batches = list(DataLoader(Subset(ds, idx), batch_size=BATCH, shuffle=False, num_workers=0))
-        sizes = [len(b["action"]) for b in batches]
-        base = _group_loss(baseline, batches, batch_seed)
-        skill = _group_loss(skill_policies[lbl], batches, batch_seed)
-        batch_seed += len(batches)
+        demo = np.concatenate([np.asarray(b["demo_index"]) for b in batches])
+        base = _window_losses(baseline, batches, batch_seed, draws)
+        skill = _window_losses(skill_policies[lbl], batches, batch_seed, draws)
+        batch_seed += len(batches) * draws
         for key in (f"p:{prim_names[p]}", f"s:{lab.skill_names[lbl]}"):
-            acc_base[key] += list(zip(base, sizes, strict=True))
-            acc_skill[key] += list(zip(skill, sizes, strict=True))
+            acc[key].append((base, skill, demo))
 
     def row(key: str, name: str) -> dict[str, Any]:
-        n = sum(s for _, s in acc_base[key])
-        b = sum(v * s for v, s in acc_base[key]) / n
-        k = sum(v * s for v, s in acc_skill[key]) / n
+        base, skill, demo = (np.concatenate(parts) for parts in zip(*acc[key], strict=True))
+        b, k = float(base.mean()), float(skill.mean())
+        ci = paired_difference(skill, base, demo)
         return {
             "name": name,
-            "windows": n,
+            "windows": len(base),
+            "demos": ci["demos"],
             "baseline_loss": b,
             "skills_loss": k,
             "ratio": k / b if b > 0 else math.nan,
+            "ratio_low": 1 + ci["diff_low"] / b if b > 0 else math.nan,
+            "ratio_high": 1 + ci["diff_high"] / b if b > 0 else math.nan,
         }
 
-    prims = [row(f"p:{n}", n) for n in prim_names if f"p:{n}" in acc_base]
-    skills = [row(f"s:{n}", n) for n in lab.skill_names if f"s:{n}" in acc_base]
-    return {"primitives": prims, "skills": skills}
+    prims = [row(f"p:{n}", n) for n in prim_names if f"p:{n}" in acc]
+    skills = [row(f"s:{n}", n) for n in lab.skill_names if f"s:{n}" in acc]
+    return {"primitives": prims, "skills": skills, "draws": draws}
 
 
 def write_tables(result: dict[str, Any], out: Path, expert: bool) -> None:
@@ -136,30 +167,58 @@ def write_tables(result: dict[str, Any], out: Path, expert: bool) -> None:
         rows += [("skill", r) for r in result["skills"]]
     with open(out / "comparison.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["group", "name", "windows", "baseline_loss", "skills_loss", "ratio", "skills_better"])
+        w.writerow(
+            [
+                "group",
+                "name",
+                "windows",
+                "demos",
+                "baseline_loss",
+                "skills_loss",
+                "ratio",
+                "ratio_low",
+                "ratio_high",
+                "skills_better",
+            ]
+        )
         for g, r in rows:
             w.writerow(
                 [
                     g,
                     r["name"],
                     r["windows"],
+                    r["demos"],
                     f"{r['baseline_loss']:.6f}",
                     f"{r['skills_loss']:.6f}",
                     f"{r['ratio']:.4f}",
+                    f"{r['ratio_low']:.4f}",
+                    f"{r['ratio_high']:.4f}",
                     int(r["skills_loss"] < r["baseline_loss"]),
                 ]
             )
-    wins = sum(r["skills_loss"] < r["baseline_loss"] for r in result["primitives"])
+    prims = result["primitives"]
+    wins = sum(r["skills_loss"] < r["baseline_loss"] for r in prims)
+    sure_lower = sum(r["ratio_high"] < 1 for r in prims)
+    sure_higher = sum(r["ratio_low"] > 1 for r in prims)
     lines = [
-        "| group | name | windows | baseline loss | skill loss | skill/baseline |",
-        "|---|---|---:|---:|---:|---:|",
+        "| group | name | windows | demos | baseline loss | skill loss | skill/baseline | 95 % interval |",
+        "|---|---|---:|---:|---:|---:|---:|---|",
     ]
     for g, r in rows:
         lines.append(
-            f"| {g} | {r['name']} | {r['windows']} | {r['baseline_loss']:.4f} | {r['skills_loss']:.4f} | {r['ratio']:.3f} |"
+            f"| {g} | {r['name']} | {r['windows']} | {r['demos']} | {r['baseline_loss']:.4f} | "
+            f"{r['skills_loss']:.4f} | {r['ratio']:.3f} | {r['ratio_low']:.3f}–{r['ratio_high']:.3f} |"
         )
     lines.append("")
-    lines.append(f"Skill policies lower on {wins} of {len(result['primitives'])} primitives.")
+    lines.append(
+        f"Skill policies lower on {wins} of {len(prims)} primitives; the 95 % interval of the ratio lies "
+        f"below 1 on {sure_lower} and above 1 on {sure_higher}."
+    )
+    lines.append(
+        f"Every window is scored with {result.get('draws', 1)} noise draw(s), the same for both sides; the "
+        "interval comes from the paired per-window differences with the validation demos as the "
+        "independent units (cluster-robust standard error, t with demos - 1 degrees of freedom)."
+    )
     (out / "comparison.md").write_text("\n".join(lines) + "\n")
 
 
@@ -241,7 +300,9 @@ def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: boo
 
     baseline = DiffusionPolicy.load(cfg.baseline, "cpu")
     skills = [DiffusionPolicy.load(out / p.dir, "cpu") for p in plans]
-    result = score_policies(cfg.data, lab, baseline, skills, per_group=cfg.compare_windows, seed=cfg.seed)
+    result = score_policies(
+        cfg.data, lab, baseline, skills, per_group=cfg.compare_windows, seed=cfg.seed, draws=cfg.compare_draws
+    )
     write_tables(result, out, lab.is_expert)
     meta = read_policy_config(cfg.baseline).get("metadata", {})
     base_dir = (

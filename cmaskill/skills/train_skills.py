@@ -70,6 +70,7 @@ class TrainSkillsConfig:
         skill's ``cmaskill train``. train_options: further TrainConfig fields (JSON-able).
     selector: selector architecture/training and its switching rule.
     compare_windows: at most this many validation windows per primitive for the comparison.
+    compare_draws: noise draws per window in the comparison (both sides get the same ones).
     resume: keep skill runs that already finished (and resume unfinished ones).
     """
 
@@ -92,6 +93,7 @@ class TrainSkillsConfig:
     train_options: dict[str, Any] = field(default_factory=dict)
     selector: SelectorConfig = field(default_factory=SelectorConfig)
     compare_windows: int = 256
+    compare_draws: int = 8
     resume: bool = False
 
     def __post_init__(self) -> None:
@@ -116,6 +118,8 @@ class TrainSkillsConfig:
         SelectionRule(self.threshold)  # validates the threshold
         if int(self.compare_windows) < 1:
             raise UserError(f"compare_windows={self.compare_windows} must be >= 1")
+        if int(self.compare_draws) != self.compare_draws or self.compare_draws < 1:
+            raise UserError(f"compare_draws={self.compare_draws} must be a positive integer")
         try:
             json.dumps(self.train_options)
         except TypeError:
@@ -366,7 +370,12 @@ def format_report(manifest: Mapping[str, Any]) -> str:
         wins = sum(r["skills_loss"] < r["baseline_loss"] for r in rows)
         lines.append(f"validation loss, skills vs whole trajectory: lower on {wins}/{len(rows)} primitives")
         for r in rows:
-            lines.append(f"  {r['name']:<16} {r['skills_loss']:.4f} vs {r['baseline_loss']:.4f}")
+            ci = (
+                f"  ratio {r['ratio']:.3f} (95 % {r['ratio_low']:.3f}–{r['ratio_high']:.3f})"
+                if "ratio_low" in r
+                else ""
+            )
+            lines.append(f"  {r['name']:<16} {r['skills_loss']:.4f} vs {r['baseline_loss']:.4f}{ci}")
     return "\n".join(lines)
 
 
