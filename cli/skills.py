@@ -17,7 +17,11 @@ def train_skills_cmd(
     total_steps: int = typer.Option(
         None, help="Steps over all skills (default: the baseline's, else the preset's)."
     ),
-    budget: str = typer.Option("equal", help="Split of the steps: equal (paper) or proportional to frames."),
+    budget: str = typer.Option(
+        "equal",
+        help="Split of the steps: equal (paper), proportional to frames, or matched to the updates the "
+        "whole-trajectory run spends on each skill's frames.",
+    ),
     modalities: str = typer.Option(
         "all", help="all | attention | a comma list (e.g. proprio,tactile) for every skill."
     ),

@@ -37,6 +37,27 @@ def test_budget_proportional_follows_frames() -> None:
     assert abs(out[2] - 600) <= 2
 
 
+def test_budget_matched_follows_the_flat_runs_sampling() -> None:
+    """Expert labels: a skill's share is its primitive's share of a balanced run's draws, f^(1-B)/sum;
+    any labelling: the weights summed over the skill's frames; balance 0 = frame shares."""
+    from cmaskill.skills.budget import matched_exposure
+
+    prim = [np.array([0] * 10 + [1] * 90), np.array([0] * 10 + [1] * 90)]  # shares 0.1 / 0.9
+    share = matched_exposure(prim, prim, 2, 0.5)
+    assert share == pytest.approx([0.1**0.5 / (0.1**0.5 + 0.9**0.5), 0.9**0.5 / (0.1**0.5 + 0.9**0.5)])
+    assert matched_exposure(prim, prim, 2, 0.0) == pytest.approx([0.1, 0.9])
+    assert matched_exposure(prim, prim, 2, 1.0) == pytest.approx([0.5, 0.5])
+    # a skill holding all of primitive 0 and half of primitive 1's frames
+    other = [np.array([0] * 10 + [0] * 45 + [1] * 45)] * 2
+    half_of_1 = 0.5 * 0.9**0.5 / (0.1**0.5 + 0.9**0.5)
+    assert matched_exposure(prim, other, 2, 0.5) == pytest.approx([1 - half_of_1, half_of_1])
+    assert split_budget(100, matched_exposure(prim, prim, 2, 1.0), "matched") == [50, 50]
+    unknown = [np.full(100, -1)] * 2  # no expert primitives: that run was not balanced
+    assert matched_exposure(unknown, prim, 2, 0.5) == pytest.approx([0.1, 0.9])
+    with pytest.raises(UserError, match="must match"):
+        matched_exposure(prim, [np.zeros(3, int)] * 2, 2, 0.5)
+
+
 def test_budget_bad_inputs() -> None:
     with pytest.raises(UserError, match="total_steps"):
         split_budget(3, [1] * 6)

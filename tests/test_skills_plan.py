@@ -10,6 +10,7 @@ from cmaskill.data.episode import Episode
 from cmaskill.data.writer import DemoWriter
 from cmaskill.errors import UserError
 from cmaskill.segment.io import AttentionWriter, dataset_fingerprint, save_labels
+from cmaskill.skills.budget import split_budget
 from cmaskill.skills.train_skills import TrainSkillsConfig, plan_skills
 from cmaskill_sim import names
 
@@ -249,6 +250,21 @@ def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
     plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60, modalities="proprio"))
     with pytest.raises(UserError, match="modalities it lacks"):
         plan_skills(TrainSkillsConfig(data=demo_file, init_from=init, total_steps=60, modalities="wrist_rgb"))
+    # matched budget: the init run's primitive balance (recorded in its config.json) decides the split
+    from cmaskill.skills.budget import matched_exposure
+    from cmaskill.skills.labels import expert_labels, mask, open_demo_file
+    from cmaskill.skills.train_skills import flat_primitive_balance
+
+    cfg = TrainSkillsConfig(data=demo_file, init_from=init, total_steps=600, budget="matched")
+    assert flat_primitive_balance(cfg) == 0.5  # the cpu preset's, resolved and saved by the run
+    plans, _, _ = plan_skills(cfg)
+    with open_demo_file(demo_file) as f:
+        lab = expert_labels(f)
+        demos = mask(f, "train")
+    share = matched_exposure([lab.labels[d] for d in demos], [lab.labels[d] for d in demos], 6, 0.5)
+    assert sum(p.steps for p in plans) == 600
+    assert [p.steps for p in plans] == split_budget(600, share, "matched")
+    assert flat_primitive_balance(TrainSkillsConfig(data=demo_file, budget="matched", preset="paper")) == 0.0
     argv = ["train-skills", "--data", demo_file, "--init-from", init, "--total-steps", "60", "--plan"]
     assert run(argv + ["--out", str(tmp_path / "o")]) == 0
     assert "starting from the --init-from run's 3 steps" in capsys.readouterr().out

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from cmaskill.errors import UserError
-from cmaskill.skills.budget import BUDGET_MODES, split_budget
+from cmaskill.skills.budget import BUDGET_MODES, matched_exposure, split_budget
 from cmaskill.skills.hierarchical import MANIFEST_FILE, MANIFEST_VERSION
 from cmaskill.skills.labels import (
     EXPERT,
@@ -57,7 +57,9 @@ class TrainSkillsConfig:
     data: demo file (HDF5). labels: ``expert`` or a segment-label file from ``cmaskill segment``.
     total_steps: steps summed over all skill policies; None = the baseline run's steps (equal budget,
         as the paper: 6 x 200 k = 1.2 M), or the preset's default when no baseline is given.
-    budget: ``equal`` (paper) or ``proportional`` to each skill's training frames.
+    budget: ``equal`` (paper), ``proportional`` to each skill's training frames, or ``matched`` to
+        the share of updates the whole-trajectory run spends on each skill's frames (its primitive
+        balance read from --baseline, else --init-from, else the preset; cmaskill.skills.budget).
     modalities: ``all`` (every policy modality in the file), a comma list used for every skill, or
         ``attention`` (per-skill selection from ``attention``, rule in cmaskill.skills.selection).
     attention: attention file from ``cmaskill attend`` (needed for ``modalities=attention``).
@@ -205,6 +207,27 @@ def _baseline_steps(baseline: str) -> int:
     raise UserError(f"cannot read the training steps of baseline {baseline}; pass --total-steps")
 
 
+def flat_primitive_balance(cfg: TrainSkillsConfig) -> float:
+    """The whole-trajectory run's primitive balance (``--budget matched``): the --baseline run's, else
+    the --init-from run's, else the preset's."""
+    from cmaskill.policy import resolve_policy_dir
+    from cmaskill.train import PRESETS
+
+    for run in (cfg.baseline, cfg.init_from):
+        if not run:
+            continue
+        doc_path = resolve_policy_dir(run).parent / "config.json"
+        try:
+            value = json.loads(doc_path.read_text())["resolved"]["primitive_balance"]
+        except (OSError, ValueError, KeyError, TypeError):
+            raise UserError(
+                f"{doc_path} does not record the run's primitive balance (a `cmaskill train` run dir "
+                "has it); --budget matched needs it, or use --budget equal"
+            ) from None
+        return float(value)
+    return float(PRESETS[cfg.preset]["primitive_balance"])
+
+
 def init_run_steps(cfg: TrainSkillsConfig) -> int:
     """Steps the --init-from run was trained for (0 without one)."""
     if not cfg.init_from:
@@ -248,7 +271,22 @@ def _plan(
         from cmaskill.train import preset_steps
 
         total = preset_steps(cfg.preset)
-    steps = split_budget(total, train_frames, cfg.budget)
+    if cfg.budget == "matched":
+        exposure = matched_exposure(
+            # a file without the expert's primitives was trained unbalanced (-1 = unknown)
+            [
+                f["data"][d]["primitive"][()]
+                if "primitive" in f["data"][d]
+                else np.full(len(lab.labels[d]), -1)
+                for d in train_demos
+            ],
+            [lab.labels[d] for d in train_demos],
+            lab.k,
+            flat_primitive_balance(cfg),
+        )
+        steps = split_budget(total, exposure, "matched")
+    else:
+        steps = split_budget(total, train_frames, cfg.budget)
     have = _file_modalities(f)
     selections = None
     if cfg.modalities == "all":
@@ -471,6 +509,7 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         "init_from": cfg.init_from,
         "init_steps": init_run_steps(cfg),
         "budget": cfg.budget,
+        "budget_primitive_balance": flat_primitive_balance(cfg) if cfg.budget == "matched" else None,
         "modalities_mode": cfg.modalities,
         "selection_rule": SELECTION_RULE,
         "skills": [asdict(p) for p in plans],
