@@ -281,7 +281,24 @@ def plot_curves(
         rows = result["primitives"]
         x = np.arange(len(rows))
         ax.bar(x - 0.2, [r["baseline_loss"] for r in rows], 0.4, color="0.5", label="whole trajectory")
-        ax.bar(x + 0.2, [r["skills_loss"] for r in rows], 0.4, color="tab:blue", label="skill policies")
+        # the ratio's 95 % interval drawn on the skill bar (baseline x [low, high])
+        err = None
+        if all(np.isfinite(r.get("ratio_low", math.nan)) for r in rows):
+            err = np.array(
+                [
+                    [r["skills_loss"] - r["baseline_loss"] * r["ratio_low"] for r in rows],
+                    [r["baseline_loss"] * r["ratio_high"] - r["skills_loss"] for r in rows],
+                ]
+            )
+        ax.bar(
+            x + 0.2,
+            [r["skills_loss"] for r in rows],
+            0.4,
+            yerr=err,
+            capsize=3,
+            color="tab:blue",
+            label="skill policies" + (" (95 % interval of the paired difference)" if err is not None else ""),
+        )
         ax.set_xticks(x, [r["name"] for r in rows], rotation=30, ha="right", fontsize=8)
         ax.set_ylabel("validation loss (same windows and noise)")
         ax.set_title("final validation loss per primitive", fontsize=10)
