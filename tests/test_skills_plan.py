@@ -265,6 +265,13 @@ def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
     assert sum(p.steps for p in plans) == 600
     assert [p.steps for p in plans] == split_budget(600, share, "matched")
     assert flat_primitive_balance(TrainSkillsConfig(data=demo_file, budget="matched", preset="paper")) == 0.0
+    # a bare policy folder (no run config beside it) cannot say how its run sampled: one clear error
+    import shutil
+
+    bare = tmp_path / "elsewhere" / "policy"
+    shutil.copytree(f"{init}/policy", bare)
+    with pytest.raises(UserError, match="primitive balance"):
+        plan_skills(TrainSkillsConfig(data=demo_file, init_from=str(bare), total_steps=60, budget="matched"))
     argv = ["train-skills", "--data", demo_file, "--init-from", init, "--total-steps", "60", "--plan"]
     assert run(argv + ["--out", str(tmp_path / "o")]) == 0
     assert "starting from the --init-from run's 3 steps" in capsys.readouterr().out
