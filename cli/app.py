@@ -13,6 +13,11 @@ app = typer.Typer(
 )
 
 
+def split_list(value: str) -> tuple[str, ...]:
+    """A comma-list option ("a, b,") as its non-empty items."""
+    return tuple(v.strip() for v in value.split(",") if v.strip())
+
+
 @app.callback()
 def _root() -> None:
     """cmaskill: collect -> train -> attend -> segment -> train-skills -> rollout (see README)."""

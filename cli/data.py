@@ -6,12 +6,8 @@ import json
 
 import typer
 
-from cli.app import app
+from cli.app import app, split_list
 from cmaskill_sim import names
-
-
-def _split(value: str) -> tuple[str, ...]:
-    return tuple(v.strip() for v in value.split(",") if v.strip())
 
 
 @app.command()
@@ -57,7 +53,7 @@ def collect(
         randomness=randomness,
         workers=workers,
         image_size=image_size,
-        cameras=_split(cameras),
+        cameras=split_list(cameras),
         noise=noise,
         insert_offset=insert_offset,
         keep_failures=keep_failures,

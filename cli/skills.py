@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import typer
 
-from cli.app import app
+from cli.app import app, split_list
 
 
 @app.command("train-skills")
@@ -105,7 +105,7 @@ def train_skills_cmd(
         device=device,
         seed=seed,
         selector=SelectorConfig(
-            features=tuple(f.strip() for f in selector_features.split(",") if f.strip()),
+            features=split_list(selector_features),
             progress=selector_progress,
             seed=seed,
             switch=SwitchRule(

@@ -4,8 +4,9 @@
 ``config.json`` (training + policy config, preset, data facts; written first), ``checkpoint/``
 (policy + optimiser state, replaced atomically every ``checkpoint_every`` steps; ``--resume`` reads it),
 ``metrics.csv`` (step, train loss, lr, the training steps/s since the previous row; on eval rows also
-validation loss on ``mask/valid`` at fixed noise seeds and the action MSE of sampled chunks), ``loss.png``, and at the very end ``policy/`` (the
-final policy, ``DiffusionPolicy.load(out)``) and the ``done.json`` marker. A run dir without
+validation loss on ``mask/valid`` at fixed noise seeds and the action MSE of sampled chunks),
+``loss.png``, and at the very end ``policy/`` (the final policy, ``DiffusionPolicy.load(out)``) and
+the ``done.json`` marker. A run dir without
 ``done.json`` is incomplete.
 """
 

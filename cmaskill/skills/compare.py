@@ -4,8 +4,8 @@ whole-trajectory (baseline) policy on the SAME validation windows with the SAME 
 For every validation window (one per demo step, mask/valid) we know its expert primitive p and its
 skill label l (equal to p with expert labels). The skill side of the comparison is the policy of skill l
 (the policy a perfect selector would run there), the baseline side is the one flat policy. Windows are
-grouped by (p, l) and batched identically for both; batch b draws its noise and diffusion steps from a
-generator seeded with ``seed + b``, so both policies are scored on identical noisy inputs. The EMA
+grouped by (p, l) and batched identically for both; each batch and noise draw has its own seeded
+generator (``_window_losses``), so both policies are scored on identical noisy inputs. The EMA
 weights (the ones used at inference) are scored. At most ``compare_windows`` windows are
 used per (primitive, skill) group, evenly spaced, each scored with ``compare_draws`` noise draws
 (the diffusion loss of one window varies a lot with its noise and step; several draws make the
