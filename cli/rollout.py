@@ -33,6 +33,11 @@ def rollout(
     action_steps: int = typer.Option(
         None, help="Actions executed per plan before re-planning (default: the checkpoint's)."
     ),
+    plan_samples: int = typer.Option(
+        None,
+        help="Chunks sampled per plan for learned policies; the medoid of the executed actions is "
+        "run (default: the checkpoint's, 1).",
+    ),
     env_options: str = typer.Option(
         None, help='Extra env settings as a JSON object, e.g. \'{"physics": "fast"}\' (EnvConfig fields).'
     ),
@@ -51,7 +56,11 @@ def rollout(
         options = json.loads(env_options) if env_options else {}
     except json.JSONDecodeError as exc:
         raise UserError(f"--env-options is not valid JSON ({exc}): {env_options!r}") from exc
-    sampler = {"num_inference_steps": inference_steps, "n_action_steps": action_steps}
+    sampler = {
+        "num_inference_steps": inference_steps,
+        "n_action_steps": action_steps,
+        "plan_samples": plan_samples,
+    }
     spec = policy_spec_from_arg(policy, hierarchical=hierarchical, device=device, sampler=sampler)
     if seed is None:
         seed = 0 if spec.kind == "expert" else UNSEEN_SEED_BASE

@@ -33,7 +33,7 @@ def make_checkpoint_policy(spec: Any) -> Any:
 
 
 def load_with_sampler(path: Any, device: str, options: Mapping[str, Any] | None) -> Any:
-    """``DiffusionPolicy.load`` with the spec's sampler options (``--inference-steps``/``--action-steps``)."""
+    """``DiffusionPolicy.load`` with the spec's sampler options (``--inference-steps``/``--action-steps``/``--plan-samples``)."""
     from cmaskill.policy import DiffusionPolicy
 
     policy = DiffusionPolicy.load(path, device=device)

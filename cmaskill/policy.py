@@ -40,7 +40,7 @@ IMAGE_ENCODERS: tuple[str, ...] = ("conv", "r3m")
 
 
 # PolicyConfig fields that only change how a trained policy samples (settable at rollout time).
-SAMPLER_FIELDS: tuple[str, ...] = ("num_inference_steps", "n_action_steps")
+SAMPLER_FIELDS: tuple[str, ...] = ("num_inference_steps", "n_action_steps", "plan_samples")
 
 
 @dataclass
@@ -69,6 +69,9 @@ class PolicyConfig:
     r3m_input_size: int | None = None  # resize images to this square before R3M; None = native size
     num_train_timesteps: int = 100  # DDPM schedule length
     num_inference_steps: int = 10  # DDIM sampling steps
+    # chunks sampled per plan (one encoder pass, a batch of initial noises); the plan is their medoid
+    # over the actions it executes, a consensus that stays on one mode (a mean could blend two)
+    plan_samples: int = 1
 
     def __post_init__(self) -> None:
         self.modalities = tuple(self.modalities)
@@ -93,6 +96,7 @@ class PolicyConfig:
             "cma_heads",
             "num_train_timesteps",
             "num_inference_steps",
+            "plan_samples",
         ):
             if getattr(self, name) < 1:
                 raise UserError(f"PolicyConfig.{name}={getattr(self, name)} must be >= 1")
@@ -142,7 +146,7 @@ class PolicyConfig:
 
 def with_sampler(config: PolicyConfig, **settings: int) -> PolicyConfig:
     """A checked copy of ``config`` with other ``SAMPLER_FIELDS`` (DDIM steps per plan, actions
-    executed per plan): UserError for unknown names, non-integers and values the config forbids."""
+    executed per plan, chunks sampled per plan): UserError for unknown names, non-integers and values the config forbids."""
     unknown = sorted(set(settings) - set(SAMPLER_FIELDS))
     if unknown:
         raise UserError(f"sampler settings {unknown} unknown; choose from {list(SAMPLER_FIELDS)}")
@@ -394,15 +398,29 @@ class DiffusionPolicy(nn.Module):
         sched = self.sample_scheduler
         sched.set_timesteps(num_inference_steps or self.config.num_inference_steps)
         shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
+        k = self.config.plan_samples
+        if k > 1:  # k noise draws per window, denoised as one batch: (B*k, ...) window-major
+            cond = cond.repeat_interleave(k, dim=0)
+            shape = (shape[0] * k, *shape[1:])
         traj = torch.randn(shape, generator=generator, device=self.device)
         films = net.unet.precompute_global(cond)  # the condition is fixed over the denoising loop
         for t in sched.timesteps:
             eps = net.unet(traj, t.to(self.device), None, global_films=films)
             traj = sched.step(eps, t, traj).prev_sample
+        if k > 1:
+            traj = self._medoid(traj.view(-1, k, *traj.shape[1:]))
         att = AttentionOutput(
             weights[-1].mean(dim=1), tokens, net.cma.token_modalities, net.cma.token_steps, weights
         )
         return self.normalizer.unnormalize("action", traj), att
+
+    def _medoid(self, samples: torch.Tensor) -> torch.Tensor:
+        """(B, k, H, A) normalised chunks -> (B, H, A): per window, the sample with the least summed
+        distance to the others over the executed actions [To-1, To-1+n_action_steps)."""
+        start = self.config.obs_steps - 1
+        executed = samples[:, :, start : start + self.config.n_action_steps].flatten(2)
+        pick = torch.cdist(executed, executed).sum(dim=2).argmin(dim=1)
+        return samples[torch.arange(samples.shape[0], device=samples.device), pick]
 
     @torch.no_grad()
     def attention(self, obs_window: Mapping[str, Any], use_ema: bool = True) -> AttentionOutput:

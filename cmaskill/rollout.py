@@ -157,7 +157,7 @@ def policy_spec_from_arg(
         if hierarchical:
             raise UserError("--hierarchical needs --policy PATH (a trained skills run), not 'expert'")
         if sampler:
-            raise UserError("--inference-steps/--action-steps apply to learned policies, not 'expert'")
+            raise UserError("--inference-steps/--action-steps/--plan-samples apply to learned policies, not 'expert'")
         return PolicySpec(kind="expert", device=device)
     if not Path(policy).exists():
         raise UserError(f"--policy {policy!r}: neither 'expert' nor an existing checkpoint path")
