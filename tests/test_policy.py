@@ -80,6 +80,46 @@ def test_predict_chunk_shape_and_units() -> None:
     assert float(chunk.min()) >= -0.5 - 1e-5 and float(chunk.max()) <= 0.5 + 1e-5
 
 
+def test_plan_samples_runs_the_medoid_of_the_draws() -> None:
+    policy = small_policy()
+    w = window(1)
+    # k = 1 is the plain sampler: a batch of one noise draw
+    one = policy.predict_action_chunk(w, generator=torch.Generator().manual_seed(3))
+    policy.set_sampler(plan_samples=5)
+    picked = policy.predict_action_chunk(w, generator=torch.Generator().manual_seed(3))
+    assert picked.shape == one.shape == (1, 16, 10)
+    # the same 5 draws, sampled as 5 copies of the window with one draw each
+    policy.set_sampler(plan_samples=1)
+    draws = policy.predict_action_chunk(
+        {m: v.repeat(5, *[1] * (v.dim() - 1)) for m, v in w.items()},
+        generator=torch.Generator().manual_seed(3),
+    )
+    executed = policy.normalizer.normalize("action", draws)[:, 1:9].flatten(1)
+    medoid = int(torch.cdist(executed, executed).sum(1).argmin())
+    assert torch.allclose(picked[0], draws[medoid], atol=1e-5)
+    assert not torch.allclose(draws[0], draws[1], atol=1e-3)  # the draws differ, so the pick matters
+
+
+def test_medoid_ignores_an_outlier_and_the_unexecuted_actions() -> None:
+    policy = small_policy()
+    samples = torch.zeros(1, 4, 16, 10)
+    samples[0, 1, 1:9, 0] = 0.1  # central among 0, 0.1, 0.3 on one axis and an outlier on another
+    samples[0, 2, 1:9, 0] = 0.3
+    samples[0, 3, 1:9, 1] = 5.0
+    samples[0, :, 9:] = 100.0
+    samples[0, 1, 9:] = 0.0  # an outlier in the actions never executed: must not count
+    assert torch.equal(policy._medoid(samples), samples[:, 1])
+
+
+def test_plan_samples_is_a_checked_sampler_setting() -> None:
+    policy = small_policy()
+    with pytest.raises(UserError, match="plan_samples=0 must be >= 1"):
+        policy.set_sampler(plan_samples=0)
+    assert policy.config.plan_samples == 1
+    old = {k: v for k, v in policy.config.to_dict().items() if k != "plan_samples"}
+    assert PolicyConfig.from_dict(old).plan_samples == 1  # checkpoints saved before the setting load
+
+
 def test_attention_contract() -> None:
     mods = (names.WRIST_RGB, names.PROPRIO)
     policy = small_policy(mods)

@@ -75,6 +75,7 @@ def test_sampler_options_are_honoured_at_load(tiny_run: Path) -> None:
     [
         (["--action-steps", "40"], "exceeds horizon"),
         (["--inference-steps", "0"], "must be >= 1"),
+        (["--plan-samples", "0"], "plan_samples=0 must be >= 1"),
     ],
 )
 def test_rollout_with_bad_sampler_settings(
