@@ -31,7 +31,13 @@ from torch.utils.data import DataLoader, Dataset
 
 from cmaskill.data import schema
 from cmaskill.errors import UserError
-from cmaskill.policy import DiffusionPolicy, PolicyConfig, read_policy_config, state_dict_for_modalities
+from cmaskill.policy import (
+    SAMPLER_FIELDS,
+    DiffusionPolicy,
+    PolicyConfig,
+    read_policy_config,
+    state_dict_for_modalities,
+)
 from cmaskill_sim import names
 
 DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
@@ -504,15 +510,19 @@ def _infinite(loader: DataLoader, sampler: Any, start_epoch: int):  # noqa: ANN2
 
 def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | None:
     """How a saved policy's config.json (``doc``) differs from ``policy``: None (the weights fit),
-    "config" (another network or sampler), "subset" (``policy`` is the same network on a strict subset
-    of the saved modalities, with their input shapes: the weights fit after
-    ``state_dict_for_modalities``) or "modalities" (other modalities or input shapes)."""
+    "config" (another network), "subset" (``policy`` is the same network on a strict subset of the
+    saved modalities, with their input shapes: the weights fit after ``state_dict_for_modalities``) or
+    "modalities" (other modalities or input shapes). Sampler settings do not count: they change no
+    weight, and configs saved before a sampler setting existed lack it."""
+
+    def network(config: Mapping[str, Any]) -> dict[str, Any]:
+        full = PolicyConfig.from_dict(config).to_dict()  # fills fields an older config lacks
+        return {k: v for k, v in full.items() if k not in SAMPLER_FIELDS and k != "modalities"}
+
     saved, ours = doc["policy"].get("modalities") or [], list(policy.config.modalities)
+    same_rest = network(doc["policy"]) == network(policy.config.to_dict())
     if saved == ours and doc["shape_meta"] == policy.shape_meta:
-        return "config" if doc["policy"] != policy.config.to_dict() else None
-    same_rest = {k: v for k, v in doc["policy"].items() if k != "modalities"} == {
-        k: v for k, v in policy.config.to_dict().items() if k != "modalities"
-    }
+        return None if same_rest else "config"
     if (
         same_rest
         and set(ours) < set(saved)

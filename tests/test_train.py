@@ -155,6 +155,23 @@ def test_resume_continues_and_checks_the_checkpoint(demo_file: Path, tmp_path: P
         train(tiny_cfg(demo_file, out, steps=8), progress=False)
 
 
+def test_resume_ignores_sampler_settings_and_their_absence(demo_file: Path, tmp_path: Path) -> None:
+    out = tmp_path / "old"
+    train(tiny_cfg(demo_file, out, steps=2, checkpoint_every=2), progress=False)
+    for cfg_file in out.rglob("config.json"):  # as saved before plan_samples existed
+        doc = json.loads(cfg_file.read_text())
+        if "policy" in doc and isinstance(doc["policy"], dict):
+            doc["policy"].pop("plan_samples", None)
+            cfg_file.write_text(json.dumps(doc))
+    sampler = {**TINY, "plan_samples": 3, "n_action_steps": 4}  # sampling only: the weights fit
+    result = train(tiny_cfg(demo_file, out, steps=4, resume=True, policy=sampler), progress=False)
+    assert result.steps == 4
+    assert DiffusionPolicy.load(out).config.plan_samples == 3
+    with pytest.raises(UserError, match="another policy config"):
+        other = {**TINY, "down_dims": [8, 16, 32]}
+        train(tiny_cfg(demo_file, out, steps=6, resume=True, policy=other), progress=False)
+
+
 def test_bad_input_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     data = write_demo_file(
         tmp_path / "no_tactile.h5", n_demos=2, steps=20, modalities=(names.FRONT_RGB, names.PROPRIO)
