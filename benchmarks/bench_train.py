@@ -10,7 +10,8 @@ Figures (batch 32, horizon 16, obs steps 2, fused AdamW step, torch's default th
 - Whole policy training step (encoders + CMA + U-Net + EMA update) on in-memory batches:
   ``cpu`` preset (conv encoder on 96x96 images, U-Net [64,128,256]) and ``paper`` preset (cached
   frozen R3M features + U-Net [256,512,1024]). Data loading is not included (see bench_data.py).
-- Inference: action-chunk latency at batch 1 with the default DDIM steps (target <= 60 ms at cpu).
+- Inference: action-chunk latency at batch 1 with the default DDIM steps (target <= 60 ms at cpu),
+  one noise draw per plan and 8 (``rollout --plan-samples 8``, the medoid plan).
 - R3M ResNet-18 feature extraction, frames/s at 96x96 (the one-off cost the feature cache saves).
 """
 
@@ -29,6 +30,7 @@ from cmaskill.policy import DiffusionPolicy, PolicyConfig
 from cmaskill.train import PRESETS
 from cmaskill_sim import names
 
+CONSENSUS_DRAWS = 8  # rollout --plan-samples 8: the medoid of 8 chunks per plan
 REFERENCE_S_PER_STEP = {(256, 512, 1024): 1.0, (64, 128, 256): 0.094}
 IMAGE = 96
 BATCH = 32
@@ -109,8 +111,8 @@ def policy_step(preset: str, reps: int) -> float:
     return timed(step, reps)
 
 
-def inference_latency(preset: str, reps: int) -> float:
-    policy = make_policy(preset).eval()
+def inference_latency(preset: str, reps: int, plan_samples: int = 1) -> float:
+    policy = make_policy(preset).eval().set_sampler(plan_samples=plan_samples)
     window = batch_for(policy, 1, features=False)["obs"]  # raw pixels: the frozen trunk runs too
     return timed(lambda: policy.predict_action_chunk(window), reps)
 
@@ -179,12 +181,13 @@ def main() -> None:
         s = policy_step(preset, max(2, reps // (3 if preset == "paper" else 1)))
         results[f"train_{preset}_steps_per_s"] = 1 / s
         print(f"policy train step [{preset}]: {s * 1000:8.1f} ms/step = {1 / s:.2f} steps/s")
-    for preset in ("cpu", "paper"):
-        s = inference_latency(preset, reps)
-        results[f"inference_{preset}_ms"] = s * 1000
-        target = " (target <= 60 ms)" if preset == "cpu" else ""
+    for preset, draws in (("cpu", 1), ("cpu", CONSENSUS_DRAWS), ("paper", 1)):
+        s = inference_latency(preset, reps, draws)
+        results[f"inference_{preset}_ms" + (f"_{draws}_draws" if draws > 1 else "")] = s * 1000
+        target = " (target <= 60 ms)" if (preset, draws) == ("cpu", 1) else ""
         print(
-            f"inference [{preset}], batch 1, {PolicyConfig().num_inference_steps} DDIM steps: {s * 1000:6.1f} ms{target}"
+            f"inference [{preset}], batch 1, {PolicyConfig().num_inference_steps} DDIM steps, "
+            f"{draws} draw{'s' if draws > 1 else ''} per plan: {s * 1000:6.1f} ms{target}"
         )
     fps = r3m_frames_per_s(max(2, reps // 3))
     results["r3m_frames_per_s_96px"] = fps
