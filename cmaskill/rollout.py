@@ -163,17 +163,33 @@ def policy_spec_from_arg(
         raise UserError(f"--policy {policy!r}: neither 'expert' nor an existing checkpoint path")
     kind = "hierarchical" if hierarchical else "checkpoint"
     if sampler:  # check now against every policy it applies to, not inside every worker
-        from cmaskill.policy import PolicyConfig, read_policy_config, with_sampler
-
-        if hierarchical:
-            from cmaskill.skills.hierarchical import read_manifest
-
-            dirs = [Path(policy) / skill["dir"] for skill in read_manifest(policy)["skills"]]
-        else:
-            dirs = [Path(policy)]
-        for d in dirs:
-            with_sampler(PolicyConfig.from_dict(read_policy_config(d)["policy"]), **sampler)
+        effective_sampler(policy, hierarchical, sampler)
     return PolicySpec(kind=kind, path=policy, device=device, options=dict(sampler))
+
+
+def effective_sampler(
+    path: str | Path, hierarchical: bool = False, sampler: Mapping[str, int] | None = None
+) -> dict[str, Any]:
+    """The sampler settings a learned policy runs with: its checkpoint's, then ``sampler`` on top
+    (checked: UserError when a value does not fit a checkpoint). For a skills run, one value per
+    setting when all skills agree, else the list of the skills' values."""
+    from cmaskill.policy import SAMPLER_FIELDS, PolicyConfig, read_policy_config, with_sampler
+
+    if hierarchical:
+        from cmaskill.skills.hierarchical import read_manifest
+
+        dirs = [Path(path) / skill["dir"] for skill in read_manifest(path)["skills"]]
+    else:
+        dirs = [Path(path)]
+    configs = [
+        with_sampler(PolicyConfig.from_dict(read_policy_config(d)["policy"]), **(sampler or {}))
+        for d in dirs
+    ]
+    out: dict[str, Any] = {}
+    for name in SAMPLER_FIELDS:
+        values = [getattr(c, name) for c in configs]
+        out[name] = values[0] if len(set(values)) == 1 else values
+    return out
 
 
 # Default first seed for learned policies: far above any collect seed (collect uses seed + attempt).
@@ -703,6 +719,10 @@ def run_rollout(config: RolloutConfig) -> dict[str, Any]:
         progress=config.progress,
     )
     result["seed_overlap"] = overlap
+    if config.policy.kind in ("checkpoint", "hierarchical"):
+        result["sampler"] = effective_sampler(
+            config.policy.path, config.policy.kind == "hierarchical", config.policy.options
+        )
     if config.json_path is not None:
         path = Path(config.json_path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -731,6 +751,15 @@ def _training_seed_overlap(config: RolloutConfig) -> list[int]:
     return sorted(set(range(config.seed, config.seed + config.episodes)) & seeds)
 
 
+def _sampler_text(sampler: Mapping[str, Any] | None) -> str:
+    if not sampler:
+        return ""
+    return (
+        f"  ({sampler['num_inference_steps']} DDIM steps, {sampler['n_action_steps']} actions and "
+        f"{sampler['plan_samples']} draws per plan)"
+    )
+
+
 def format_summary(result: Mapping[str, Any]) -> str:
     """A short human-readable table of a result from ``evaluate``."""
     lo, hi = result["success_ci95"]
@@ -745,7 +774,7 @@ def format_summary(result: Mapping[str, Any]) -> str:
             else ""
         ),
         "furthest stage " + "  ".join(f"{k}:{v}" for k, v in result["stage_reached"].items()),
-        f"policy         {result['policy_ms_per_step']:.2f} ms/step",
+        f"policy         {result['policy_ms_per_step']:.2f} ms/step" + _sampler_text(result.get("sampler")),
     ]
     if any(r.get("primitives_visited") for r in result.get("per_episode", [])):
         lines.append(

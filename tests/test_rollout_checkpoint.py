@@ -70,6 +70,19 @@ def test_sampler_options_are_honoured_at_load(tiny_run: Path) -> None:
     assert len(policy._action_queue) == 2  # planned 3, executed 1: re-plans every 3 steps
 
 
+def test_rollout_reports_the_sampler_it_ran(
+    tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "r.json"
+    args = ["rollout", "--policy", str(tiny_run), "--episodes", "1", "--no-progress", "--json", str(out)]
+    assert run([*args, "--env-options", '{"max_steps": 3}', "--plan-samples", "2"]) == 0
+    assert "10 DDIM steps, 8 actions and 2 draws per plan" in capsys.readouterr().out
+    sampler = json.loads(out.read_text())["sampler"]
+    assert sampler == {"num_inference_steps": 10, "n_action_steps": 8, "plan_samples": 2}
+    assert run([*args, "--env-options", '{"max_steps": 3}']) == 0  # the cpu preset's own setting
+    assert json.loads(out.read_text())["sampler"]["plan_samples"] == 8
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
