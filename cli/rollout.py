@@ -36,7 +36,7 @@ def rollout(
     plan_samples: int = typer.Option(
         None,
         help="Chunks sampled per plan for learned policies; the medoid of the executed actions is "
-        "run (default: the checkpoint's, 1).",
+        "run (default: the checkpoint's: 8 for `cpu`-preset runs since session 12, else 1).",
     ),
     env_options: str = typer.Option(
         None, help='Extra env settings as a JSON object, e.g. \'{"physics": "fast"}\' (EnvConfig fields).'

@@ -157,7 +157,9 @@ def policy_spec_from_arg(
         if hierarchical:
             raise UserError("--hierarchical needs --policy PATH (a trained skills run), not 'expert'")
         if sampler:
-            raise UserError("--inference-steps/--action-steps/--plan-samples apply to learned policies, not 'expert'")
+            raise UserError(
+                "--inference-steps/--action-steps/--plan-samples apply to learned policies, not 'expert'"
+            )
         return PolicySpec(kind="expert", device=device)
     if not Path(policy).exists():
         raise UserError(f"--policy {policy!r}: neither 'expert' nor an existing checkpoint path")
@@ -182,8 +184,7 @@ def effective_sampler(
     else:
         dirs = [Path(path)]
     configs = [
-        with_sampler(PolicyConfig.from_dict(read_policy_config(d)["policy"]), **(sampler or {}))
-        for d in dirs
+        with_sampler(PolicyConfig.from_dict(read_policy_config(d)["policy"]), **(sampler or {})) for d in dirs
     ]
     out: dict[str, Any] = {}
     for name in SAMPLER_FIELDS:

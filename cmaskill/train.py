@@ -58,8 +58,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "primitive_balance": 0.0,  # windows shuffled uniformly, as Diffusion Policy
     },
     "cpu": {
-        # plan_samples 8: each plan is the medoid of 8 draws; on the 13 750-step half-scale run it
-        # assembled 51/100 against 34/100 with one draw on the same seeds (session 12, p = 0.016)
+        # plan_samples 8: each plan is the medoid of 8 draws; the 13 750-step half-scale run assembled
+        # 93/200 against 69/200 with one draw on the same seeds (session 12, paired p = 0.014)
         "policy": {"down_dims": (64, 128, 256), "conv_width": 16, "crop_ratio": 0.9, "plan_samples": 8},
         # 5e-4: on 2 demos, 240 steps reached validation loss 0.39 against 0.74 at 1e-4 (short budget)
         "lr": 5e-4,
