@@ -383,7 +383,8 @@ class DiffusionPolicy(nn.Module):
         use_ema: bool = True,
         num_inference_steps: int | None = None,
     ) -> torch.Tensor:
-        """Sample action chunks with DDIM: window (B, To, ...) -> actions (B, horizon, A) in env units."""
+        """Sample action chunks with DDIM: window (B, To, ...) -> actions (B, horizon, A) in env units;
+        with ``plan_samples`` > 1 each chunk is the medoid of that many draws."""
         return self._sample(obs_window, generator, use_ema, num_inference_steps)[0]
 
     def _sample(
