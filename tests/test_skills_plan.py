@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 
@@ -266,8 +268,6 @@ def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
     assert [p.steps for p in plans] == split_budget(600, share, "matched")
     assert flat_primitive_balance(TrainSkillsConfig(data=demo_file, budget="matched", preset="paper")) == 0.0
     # a bare policy folder (no run config beside it) cannot say how its run sampled: one clear error
-    import shutil
-
     bare = tmp_path / "elsewhere" / "policy"
     shutil.copytree(f"{init}/policy", bare)
     with pytest.raises(UserError, match="primitive balance"):
