@@ -60,6 +60,17 @@ def test_gemm_conv_path_matches_conv1d() -> None:
     with torch.no_grad():
         fast = conv(x)  # GEMM path: no grad, small
     assert torch.allclose(fast, torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2), atol=1e-5)
+    # training over <= 4 steps also takes the GEMM path: same output and the same gradients
+    x = torch.randn(6, 128, 4, requires_grad=True)
+    assert conv.uses_gemm(x) and not conv.uses_gemm(torch.randn(6, 128, 8))
+    g = torch.randn(6, 64, 4)
+    conv(x).backward(g)
+    grads = [t.grad.clone() for t in (x, conv.weight, conv.bias)]
+    for t in (x, conv.weight, conv.bias):
+        t.grad = None
+    torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2).backward(g)
+    for got, t in zip(grads, (x, conv.weight, conv.bias), strict=True):
+        assert torch.allclose(got, t.grad, atol=1e-4)
 
 
 def test_self_attention_returns_softmax_weights() -> None:
