@@ -63,8 +63,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"down_dims": (64, 128, 256), "conv_width": 16, "crop_ratio": 0.9, "plan_samples": 8},
         # 5e-4: on 2 demos, 240 steps reached validation loss 0.39 against 0.74 at 1e-4 (short budget)
         "lr": 5e-4,
-        # 22k steps (~85 passes over 50 demos' windows) fit the 60 min the README promises on a 2-core
-        # laptop (6.6 steps/s idle); 6k steps (6 % success) left validation loss still falling.
+        # 22k steps (~85 passes over 50 demos' windows): 51 min on a 2-core Xeon, 74-89 min on 2-core
+        # AMD EPYCs; 55 % success over 200 seeds with plan_samples 8 (session 13). 6k steps (6 %
+        # success) left validation loss still falling.
         "steps": 22_000,
         "batch_size": 32,
         "eval_every": 1_000,
