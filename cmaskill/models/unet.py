@@ -85,9 +85,8 @@ class ConvUnit(nn.Sequential):
 class FiLMResidualBlock(nn.Module):
     """Two conv units with FiLM from the condition after the first, plus a (1x1 if needed) residual path.
 
-    forward(x (B, C_in, T), cond_act (B, cond_dim)) -> (B, C_out, T), where cond_act = Mish(condition):
-    the U-Net computes that once for all its blocks (``cond_proj`` = Mish, Linear is applied here as
-    its Linear on the shared activation; the same function).
+    forward(x (B, C_in, T), cond_act (B, cond_dim)) -> (B, C_out, T), where cond_act = Mish(condition),
+    which the U-Net computes once for all its blocks; each block applies only its Linear.
     """
 
     def __init__(
@@ -99,20 +98,20 @@ class FiLMResidualBlock(nn.Module):
         )
         self.c_out = c_out
         self.film_scale = film_scale
-        # Mish before the projection: the condition vector is a raw concatenation of embeddings
+        # Mish then Linear (the condition is a raw concatenation of embeddings). The U-Net applies the
+        # Mish once for all blocks; the Sequential stays so parameter names (cond_proj.1.*) are kept.
         self.cond_proj = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out if film_scale else c_out))
         self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
 
-    def global_film(self, global_cond: torch.Tensor) -> torch.Tensor:
-        """The global-condition part of the FiLM projection (B, C or 2C), bias included.
+    def global_film(self, global_act: torch.Tensor) -> torch.Tensor:
+        """The global-condition part of the FiLM projection (B, C or 2C), bias included, from
+        ``global_act`` = Mish(global condition).
 
         Mish is element-wise, so Linear(Mish([s | g])) = W_s Mish(s) + (W_g Mish(g) + b): sampling
         computes this once per plan and only the step part at each denoising step.
         """
         lin = self.cond_proj[1]
-        return F.linear(
-            F.mish(global_cond), lin.weight[:, lin.in_features - global_cond.shape[-1] :], lin.bias
-        )
+        return F.linear(global_act, lin.weight[:, lin.in_features - global_act.shape[-1] :], lin.bias)
 
     def forward(
         self, x: torch.Tensor, cond_act: torch.Tensor, global_film: torch.Tensor | None = None
@@ -188,7 +187,8 @@ class ConditionalUnet1D(nn.Module):
 
     def precompute_global(self, global_cond: torch.Tensor) -> list[torch.Tensor]:
         """Per-block global FiLM terms for ``forward(..., global_films=...)`` (reused across steps)."""
-        return [block.global_film(global_cond) for block in self.blocks()]
+        global_act = F.mish(global_cond)  # shared by every block, as in forward
+        return [block.global_film(global_act) for block in self.blocks()]
 
     def forward(
         self,
