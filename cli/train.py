@@ -50,6 +50,11 @@ def train_cmd(
     threads: int = typer.Option(
         None, help="Torch intra-op threads (1 is far faster on a busy shared machine)."
     ),
+    end_windows: str = typer.Option(
+        "pad",
+        help="Last steps of each demo: pad (train on every step; actions past the end repeat the last) "
+        "or drop (no window whose executed actions run past the end, as Diffusion Policy).",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the multi-modal CMA diffusion policy (works under `torchrun --nproc_per_node N` too)."""
@@ -73,6 +78,7 @@ def train_cmd(
         num_workers=num_workers,
         threads=threads,
         primitive_balance=primitive_balance,
+        end_windows=end_windows,
     )
     result = train(cfg, progress=progress)
     if result.world_size == 1 or os.environ.get("RANK", "0") == "0":

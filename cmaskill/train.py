@@ -77,6 +77,9 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+END_WINDOWS: tuple[str, ...] = ("pad", "drop")
+
+
 @dataclass
 class TrainConfig:
     """Everything that determines a training run (JSON-able; saved to ``<out>/config.json``)."""
@@ -121,6 +124,11 @@ class TrainConfig:
     primitives: tuple[int, ...] | None = None  # passthrough to WindowDataset
     policy: dict[str, Any] = field(default_factory=dict)  # PolicyConfig overrides (e.g. horizon)
     name: str | None = None  # free label saved in the config (e.g. the skill trained)
+    # the last steps of each demo: "pad" = every step is a training window, actions past the demo's end
+    # repeat its last one (so the final windows teach "hold still" as the executed actions); "drop" =
+    # steps whose n_action_steps executed actions would reach past the end are not training windows
+    # (Diffusion Policy's pad_after = n_action_steps - 1). Validation windows are the same either way.
+    end_windows: str = "pad"
 
     def __post_init__(self) -> None:
         if isinstance(self.modalities, (list, tuple)):
@@ -159,6 +167,10 @@ class TrainConfig:
             )
         if self.threads is not None and self.threads < 1:
             raise UserError(f"TrainConfig.threads={self.threads} must be >= 1")
+        if self.end_windows not in END_WINDOWS:
+            raise UserError(
+                f"TrainConfig.end_windows={self.end_windows!r} invalid; choose one of {list(END_WINDOWS)}"
+            )
         for name in ("eval_every", "checkpoint_every", "num_workers"):
             value = getattr(self, name)
             if value is not None and value < 0:
@@ -646,7 +658,8 @@ def train(
         labels=labels,
         label_subset=cfg.label_subset,
     )
-    train_ds = make_dataset(mask=cfg.train_mask, **common)
+    end = {"end_margin": policy_cfg.n_action_steps - 1} if cfg.end_windows == "drop" else {}
+    train_ds = make_dataset(mask=cfg.train_mask, **common, **end)
     if len(train_ds) == 0:
         raise UserError(
             f"no training windows in {cfg.data} (mask {cfg.train_mask!r}, label_subset {cfg.label_subset})"

@@ -79,6 +79,25 @@ def test_windows_pad_by_repetition_at_both_ends(coded_file: Path) -> None:
     assert mid["obs"][names.TACTILE].shape == (2, names.TACTILE_DIM)
 
 
+def test_end_margin_drops_the_windows_whose_executed_actions_are_padding(coded_file: Path) -> None:
+    full = WindowDataset(coded_file, [names.PROPRIO], mask=None, obs_steps=2, horizon=16)
+    cut = WindowDataset(coded_file, [names.PROPRIO], mask=None, obs_steps=2, horizon=16, end_margin=7)
+    assert len(cut) == sum(max(0, n - 7) for n in LENGTHS)
+    # every window kept is the same item as in the full dataset; its 8 executed actions
+    # (t .. t+7, from index obs_steps-1) are recorded ones, never the repeated last action
+    full_items = {(int(d), int(t)): k for k, (d, t) in enumerate(full.steps)}
+    for k in range(len(cut)):
+        item = cut[k]
+        d, t = int(item["demo_index"]), int(item["t"])
+        assert t + 7 <= LENGTHS[d] - 1
+        assert torch.equal(item["action"], full[full_items[(d, t)]]["action"])
+        assert item["action"][1:9, 0].tolist() == list(range(t, t + 8))
+    # only the final steps go: earlier labels (all but the last primitive here) keep all their windows
+    assert cut.steps[:, 1].max() < max(LENGTHS) - 7
+    with pytest.raises(UserError, match="end_margin"):
+        WindowDataset(coded_file, [names.PROPRIO], mask=None, end_margin=-1)
+
+
 def test_item_types_and_shapes(coded_file: Path) -> None:
     ds = WindowDataset(coded_file, [names.FRONT_RGB, names.PROPRIO], mask=None, obs_steps=3, horizon=8)
     item = ds[LENGTHS[0] + 7]  # demo 1, t 7

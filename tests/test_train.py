@@ -252,6 +252,8 @@ def test_config_validation() -> None:
         TrainConfig(data="x.h5", policy={"depth": 3})
     with pytest.raises(UserError, match="primitive_balance"):
         TrainConfig(data="x.h5", primitive_balance=1.5)
+    with pytest.raises(UserError, match="end_windows"):
+        TrainConfig(data="x.h5", end_windows="trim")
     cfg = TrainConfig(data="x.h5", modalities="tactile,proprio")
     assert cfg.policy_config().modalities == (names.PROPRIO, names.TACTILE)
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
@@ -328,3 +330,20 @@ def test_the_resolved_balance_is_saved_with_the_run(demo_file: Path, tmp_path: P
     train(tiny_cfg(demo_file, tmp_path / "bal", steps=2, primitive_balance=1.0), progress=False)
     doc = json.loads((tmp_path / "bal" / "config.json").read_text())
     assert doc["resolved"]["primitive_balance"] == 1.0
+
+
+def test_end_windows_drop_trains_only_on_windows_with_recorded_executed_actions(
+    demo_file: Path, tmp_path: Path
+) -> None:
+    pad = train(tiny_cfg(demo_file, tmp_path / "pad", steps=1), progress=False)
+    drop = train(tiny_cfg(demo_file, tmp_path / "drop", steps=1, end_windows="drop"), progress=False)
+    assert pad.steps == drop.steps == 1
+    docs = [json.loads((tmp_path / name / "config.json").read_text()) for name in ("pad", "drop")]
+    n_exec = docs[1]["policy"]["n_action_steps"]
+    from cmaskill.data.dataset import WindowDataset
+
+    demos = WindowDataset(demo_file, [names.PROPRIO], mask="train")
+    dropped = int(np.minimum(demos.lengths, n_exec - 1).sum())
+    assert docs[0]["train_windows"] - docs[1]["train_windows"] == dropped > 0
+    assert docs[0]["valid_windows"] == docs[1]["valid_windows"]  # validation is the same either way
+    assert docs[1]["train"]["end_windows"] == "drop"

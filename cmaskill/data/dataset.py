@@ -78,6 +78,9 @@ class WindowDataset(Dataset):
     ``primitive`` / ``label`` int64 at step t, ``demo_index`` (into :attr:`demo_keys`) and ``t`` int64.
     ``primitives`` keeps only steps whose expert label is in the set; ``labels`` (demo name -> (N,)
     int array) replaces ``label``; ``label_subset`` keeps only steps whose label is in the subset.
+    ``end_margin`` drops the last ``end_margin`` steps of every demo as windows (their frames still serve
+    as observations and actions of earlier windows): with ``n_action_steps - 1`` the actions a policy
+    executes from a window are always recorded ones, never the repeated last action that pads the end.
     Low-dim arrays are read once into memory. Images too when ``images_in_memory`` is True, or None and
     their decoded size is at most ``IMAGE_MEMORY_BUDGET`` (50 demos at 96x96: ~0.6 GB); otherwise they
     are read (and un-gzipped) per item from the lazily opened file, which costs about a fifth of a
@@ -95,6 +98,7 @@ class WindowDataset(Dataset):
         labels: Mapping[str, np.ndarray] | None = None,
         label_subset: Sequence[int] | None = None,
         images_in_memory: bool | None = None,
+        end_margin: int = 0,
     ) -> None:
         if isinstance(modalities, str):
             modalities = [modalities]
@@ -104,6 +108,8 @@ class WindowDataset(Dataset):
             raise UserError(f"obs_steps must be >= 1, got {obs_steps}")
         if horizon < obs_steps:
             raise UserError(f"horizon must be >= obs_steps ({obs_steps}), got {horizon}")
+        if int(end_margin) < 0:
+            raise UserError(f"end_margin must be >= 0, got {end_margin}")
         self.path = os.fspath(path)
         self.modalities = list(dict.fromkeys(modalities))
         self.obs_steps, self.horizon = int(obs_steps), int(horizon)
@@ -173,6 +179,8 @@ class WindowDataset(Dataset):
         keep_demo, keep_t = [], []
         for i, n in enumerate(self.lengths):
             ok = np.ones(int(n), dtype=bool)
+            if end_margin:
+                ok[max(0, int(n) - int(end_margin)) :] = False
             if primitives is not None:
                 ok &= np.isin(self._primitive[i], np.asarray(list(primitives), dtype=np.int64))
             if label_subset is not None:
