@@ -658,6 +658,7 @@ def train(
         labels=labels,
         label_subset=cfg.label_subset,
     )
+    # passed only when used, so a dataset_factory that predates end_margin (the tests' fakes) still works
     end = {"end_margin": policy_cfg.n_action_steps - 1} if cfg.end_windows == "drop" else {}
     train_ds = make_dataset(mask=cfg.train_mask, **common, **end)
     if len(train_ds) == 0:

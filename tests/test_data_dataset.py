@@ -92,7 +92,7 @@ def test_end_margin_drops_the_windows_whose_executed_actions_are_padding(coded_f
         assert t + 7 <= LENGTHS[d] - 1
         assert torch.equal(item["action"], full[full_items[(d, t)]]["action"])
         assert item["action"][1:9, 0].tolist() == list(range(t, t + 8))
-    # only the final steps go: earlier labels (all but the last primitive here) keep all their windows
+    # and no window past the margin survives in the longest demo either
     assert cut.steps[:, 1].max() < max(LENGTHS) - 7
     with pytest.raises(UserError, match="end_margin"):
         WindowDataset(coded_file, [names.PROPRIO], mask=None, end_margin=-1)

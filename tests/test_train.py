@@ -14,6 +14,7 @@ from test_models import official_r3m_file
 from test_train_fakes import FakeWindowDataset, write_demo_file
 
 from cli.main import run
+from cmaskill.data.dataset import WindowDataset
 from cmaskill.errors import UserError
 from cmaskill.policy import DiffusionPolicy
 from cmaskill.train import TrainConfig, WeightedWindowSampler, balanced_window_weights, train
@@ -124,8 +125,6 @@ def test_metrics_rate_is_per_interval_and_leaves_out_evaluation(
 
 
 def test_fake_and_real_dataset_agree(demo_file: Path) -> None:
-    from cmaskill.data.dataset import WindowDataset
-
     real = WindowDataset(demo_file, [names.PROPRIO, names.FRONT_RGB], mask="train")
     fake = FakeWindowDataset(demo_file, [names.PROPRIO, names.FRONT_RGB], mask="train")
     assert len(real) == len(fake) and real.demo_keys == fake.demo_keys
@@ -232,8 +231,6 @@ def test_r3m_end_to_end_with_feature_cache(demo_file: Path, tmp_path: Path) -> N
     # the saved policy runs the frozen trunk itself on raw pixels at inference
     policy = DiffusionPolicy.load(tmp_path / "r2")
     assert policy.config.image_encoder == "r3m"
-    from cmaskill.data.dataset import WindowDataset
-
     item = WindowDataset(demo_file, [names.FRONT_RGB, names.PROPRIO], mask="valid")[0]
     chunk = policy.predict_action_chunk({m: v[None] for m, v in item["obs"].items()})
     assert chunk.shape == (1, 16, 10) and torch.isfinite(chunk).all()
@@ -262,7 +259,6 @@ def test_config_validation() -> None:
 def test_validation_metrics_are_reproducible(demo_file: Path) -> None:
     from test_policy import small_policy
 
-    from cmaskill.data.dataset import WindowDataset
     from cmaskill.train import validation_metrics
 
     policy = small_policy((names.PROPRIO,))
@@ -340,8 +336,6 @@ def test_end_windows_drop_trains_only_on_windows_with_recorded_executed_actions(
     assert pad.steps == drop.steps == 1
     docs = [json.loads((tmp_path / name / "config.json").read_text()) for name in ("pad", "drop")]
     n_exec = docs[1]["policy"]["n_action_steps"]
-    from cmaskill.data.dataset import WindowDataset
-
     demos = WindowDataset(demo_file, [names.PROPRIO], mask="train")
     dropped = int(np.minimum(demos.lengths, n_exec - 1).sum())
     assert docs[0]["train_windows"] - docs[1]["train_windows"] == dropped > 0
