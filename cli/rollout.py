@@ -41,6 +41,11 @@ def rollout(
     env_options: str = typer.Option(
         None, help='Extra env settings as a JSON object, e.g. \'{"physics": "fast"}\' (EnvConfig fields).'
     ),
+    switch_rule: str = typer.Option(
+        None,
+        help="--hierarchical: switching-rule fields replacing the run's own, as a JSON object, e.g. "
+        '\'{"regress_window": 10, "regress_after": 6}\' (SwitchRule fields).',
+    ),
 ) -> None:
     """Run episodes, print a summary table, optionally write JSON and videos."""
     from cmaskill.rollout import (
@@ -56,12 +61,20 @@ def rollout(
         options = json.loads(env_options) if env_options else {}
     except json.JSONDecodeError as exc:
         raise UserError(f"--env-options is not valid JSON ({exc}): {env_options!r}") from exc
+    try:
+        switch = json.loads(switch_rule) if switch_rule else None
+    except json.JSONDecodeError as exc:
+        raise UserError(f"--switch-rule is not valid JSON ({exc}): {switch_rule!r}") from None
+    if switch is not None and not isinstance(switch, dict):
+        raise UserError(f"--switch-rule must be a JSON object, got {switch_rule!r}")
     sampler = {
         "num_inference_steps": inference_steps,
         "n_action_steps": action_steps,
         "plan_samples": plan_samples,
     }
-    spec = policy_spec_from_arg(policy, hierarchical=hierarchical, device=device, sampler=sampler)
+    spec = policy_spec_from_arg(
+        policy, hierarchical=hierarchical, device=device, sampler=sampler, switch=switch
+    )
     if seed is None:
         seed = 0 if spec.kind == "expert" else UNSEEN_SEED_BASE
     config = RolloutConfig(

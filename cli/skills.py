@@ -47,6 +47,9 @@ def train_skills_cmd(
     seed: int = typer.Option(0, help="Seed of every skill run and the selector."),
     confirm_steps: int = typer.Option(3, help="Selector hysteresis: agreeing predictions needed to switch."),
     regress_after: int = typer.Option(30, help="Agreeing predictions needed to move back a skill."),
+    regress_window: int = typer.Option(
+        0, help="Move back by a vote: REGRESS_AFTER of the last REGRESS_WINDOW predictions (0 = consecutive)."
+    ),
     max_jump: int = typer.Option(1, help="Most skills the selector may move ahead at once (0 = no limit)."),
     selector_features: str = typer.Option(
         "proprio,tactile", help="Selector inputs (comma list of modalities)."
@@ -111,6 +114,7 @@ def train_skills_cmd(
             switch=SwitchRule(
                 confirm_steps=confirm_steps,
                 regress_after=regress_after,
+                regress_window=regress_window or None,
                 max_jump=None if max_jump == 0 else max_jump,
             ),
         ),

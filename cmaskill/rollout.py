@@ -147,12 +147,21 @@ def make_policy(spec: PolicySpec) -> Policy:
 
 
 def policy_spec_from_arg(
-    policy: str, hierarchical: bool = False, device: str = "cpu", sampler: Mapping[str, int] | None = None
+    policy: str,
+    hierarchical: bool = False,
+    device: str = "cpu",
+    sampler: Mapping[str, int] | None = None,
+    switch: Mapping[str, Any] | None = None,
 ) -> PolicySpec:
     """The CLI's ``--policy`` value as a spec: "expert", or a path to a run/checkpoint (learned kinds).
 
-    ``sampler``: inference settings for learned policies (``cmaskill.policy.SAMPLER_FIELDS``)."""
+    ``sampler``: inference settings for learned policies (``cmaskill.policy.SAMPLER_FIELDS``).
+    ``switch``: switching-rule fields replacing a skills run's own (``--hierarchical`` only)."""
     sampler = {k: v for k, v in (sampler or {}).items() if v is not None}
+    if switch and not hierarchical:
+        raise UserError(
+            "--switch-rule applies to a skills run with --hierarchical; add --hierarchical or drop it"
+        )
     if policy == "expert":
         if hierarchical:
             raise UserError("--hierarchical needs --policy PATH (a trained skills run), not 'expert'")
@@ -166,7 +175,13 @@ def policy_spec_from_arg(
     kind = "hierarchical" if hierarchical else "checkpoint"
     if sampler:  # check now against every policy it applies to, not inside every worker
         effective_sampler(policy, hierarchical, sampler)
-    return PolicySpec(kind=kind, path=policy, device=device, options=dict(sampler))
+    options: dict[str, Any] = dict(sampler)
+    if switch:
+        from cmaskill.skills.hierarchical import read_manifest, switch_rule
+
+        switch_rule(read_manifest(policy), None, switch)  # a bad field or value: one line, now
+        options["switch"] = dict(switch)
+    return PolicySpec(kind=kind, path=policy, device=device, options=options)
 
 
 def effective_sampler(
@@ -721,9 +736,20 @@ def run_rollout(config: RolloutConfig) -> dict[str, Any]:
     )
     result["seed_overlap"] = overlap
     if config.policy.kind in ("checkpoint", "hierarchical"):
+        options = dict(config.policy.options)
+        switch = options.pop("switch", None)
         result["sampler"] = effective_sampler(
-            config.policy.path, config.policy.kind == "hierarchical", config.policy.options
+            config.policy.path, config.policy.kind == "hierarchical", options
         )
+    if config.policy.kind == "hierarchical":  # the switching rule the episodes ran with
+        from cmaskill.skills.hierarchical import read_manifest, switch_rule
+        from cmaskill.skills.selector import SkillSelector
+
+        root = Path(config.policy.path)
+        manifest = read_manifest(root)
+        result["switch"] = switch_rule(
+            manifest, SkillSelector.load(root / manifest["selector"]), switch
+        ).to_dict()
     if config.json_path is not None:
         path = Path(config.json_path)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -231,6 +231,13 @@ def test_cli_rejects_bad_input(capsys) -> None:
     assert run(["rollout", "--randomness", "high", "--episodes", "1"]) == 2
     assert "randomness" in capsys.readouterr().err
     assert run(["rollout", "--no-cameras", "--video", "v", "--episodes", "1"]) == 2
+    capsys.readouterr()
+    for bad, what in (('{"regress_window": ', "not valid JSON"), ("[3]", "JSON object")):
+        assert run(["rollout", "--policy", "expert", "--switch-rule", bad, "--episodes", "1"]) == 2
+        err = capsys.readouterr().err
+        assert what in err and len(err.strip().splitlines()) == 1
+    assert run(["rollout", "--policy", "expert", "--switch-rule", '{"regress_window": 9}']) == 2
+    assert "--hierarchical" in capsys.readouterr().err
 
 
 def test_stud_near_sleeve_measures_offset_height_and_tilt() -> None:

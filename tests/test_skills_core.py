@@ -281,6 +281,30 @@ def test_selector_with_image_thumbnails() -> None:
         sel.predict({names.PROPRIO: np.zeros(16, np.float32)})
 
 
+def test_regress_by_vote_moves_back_through_flicker() -> None:
+    """A missed grasp: the selector names the earlier skill most of the time, not every time. No run of
+    five agreeing predictions comes, so the consecutive rule stays; five of the last eight move back."""
+    preds = [0, 1, 1, 0, 1, 0, 0, 1, 0, 0, 1, 0, 1]
+    consecutive = SwitchRule(confirm_steps=2, monotone=True, regress_after=5)
+    assert apply_switching(preds, consecutive)[-1] == 1
+    vote = SwitchRule(confirm_steps=2, monotone=True, regress_after=5, regress_window=8)
+    out = apply_switching(preds, vote)
+    # active 1 from step 2; the window (steps 2..) reaches five earlier-skill votes at step 9
+    assert out[:9] == [0, 0] + [1] * 7 and out[9] == 0
+    assert out[-1] == 0  # and forward again needs the usual run of two agreeing predictions
+    # the target is the earlier skill named most often; a tie goes to the later one
+    tie = SwitchRule(confirm_steps=1, monotone=True, regress_after=4, regress_window=4, max_jump=None)
+    assert apply_switching([3, 1, 2, 1, 2], tie)[-1] == 2
+    most = SwitchRule(confirm_steps=1, monotone=True, regress_after=4, regress_window=4, max_jump=None)
+    assert apply_switching([3, 1, 2, 1, 1], most)[-1] == 1
+    # a window equal to the vote count is the consecutive rule
+    same = SwitchRule(confirm_steps=2, monotone=True, regress_after=5, regress_window=5)
+    for seq in (preds, [0, 1, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 0], [0, 2, 2, 1, 1, 1, 1, 1, 0, 1]):
+        assert apply_switching(seq, same) == apply_switching(seq, consecutive)
+    with pytest.raises(UserError, match="regress_window"):
+        SwitchRule(regress_after=5, regress_window=4)
+
+
 def test_forward_jump_is_limited() -> None:
     rule = SwitchRule(confirm_steps=2, monotone=True, max_jump=1)
     assert apply_switching([0, 3, 3, 3, 3, 3, 3], rule) == [0, 0, 1, 1, 2, 2, 3]

@@ -220,6 +220,29 @@ def test_sampler_settings_reach_every_skill_policy(skills_run) -> None:
         policy_spec_from_arg(str(root / "skills"), hierarchical=True, sampler={"n_action_steps": 8})
 
 
+def test_switch_rule_override_reaches_the_switcher(skills_run) -> None:
+    from cmaskill.errors import UserError
+    from cmaskill.rollout import make_policy, policy_spec_from_arg
+
+    root, _, manifest, _ = skills_run
+    run = str(root / "skills")
+    spec = policy_spec_from_arg(run, hierarchical=True, switch={"regress_window": 12, "regress_after": 7})
+    rule = make_policy(spec).switcher.rule
+    assert (rule.regress_window, rule.regress_after) == (12, 7)
+    assert rule.confirm_steps == manifest["switch"]["confirm_steps"]  # the other fields: the run's own
+    assert make_policy(policy_spec_from_arg(run, hierarchical=True)).switcher.rule.regress_window is None
+    res = evaluate(spec, episodes=1, seed=100, progress=False, env_factory="test_skills_e2e:FakeOneLegEnv")
+    assert res["per_episode"][0]["steps"] == 20
+    for bad, match in (
+        ({"regress_windw": 3}, "unknown switching-rule field"),
+        ({"regress_window": 3, "regress_after": 7}, "regress_window"),
+    ):
+        with pytest.raises(UserError, match=match):
+            policy_spec_from_arg(run, hierarchical=True, switch=bad)
+    with pytest.raises(UserError, match="--hierarchical"):
+        policy_spec_from_arg(run, switch={"regress_window": 12})
+
+
 def test_skills_started_from_the_flat_run(skills_run) -> None:
     root, data, _, _ = skills_run
     cfg = tiny_skills_config(

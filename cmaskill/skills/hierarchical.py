@@ -116,11 +116,13 @@ class HierarchicalPolicy:
         directory: str | Path,
         device: str = "cpu",
         policy_loader: Callable[[Path, str], Any] | None = None,
+        switch: Mapping[str, Any] | None = None,
     ) -> HierarchicalPolicy:
         """Load a ``train-skills`` run dir (``skills.json`` + skill policy dirs + ``selector/``).
 
         ``policy_loader(path, device)`` defaults to ``DiffusionPolicy.load``. Each skill policy must
-        use exactly the modalities the manifest records for it (the attention selection).
+        use exactly the modalities the manifest records for it (the attention selection). ``switch``:
+        SwitchRule fields that replace the run's own (see ``switch_rule``).
         """
         root = Path(directory)
         manifest = read_manifest(root)
@@ -142,8 +144,33 @@ class HierarchicalPolicy:
                     f"selected {skill['modalities']}; the run dir is inconsistent"
                 )
             policies.append(pol)
-        rule = SwitchRule(**manifest["switch"]) if "switch" in manifest else None
+        rule = switch_rule(manifest, selector, switch)
         return cls(selector, policies, [s["name"] for s in manifest["skills"]], rule)
+
+
+def switch_rule(
+    manifest: Mapping[str, Any],
+    selector: SkillSelector | None = None,
+    override: Mapping[str, Any] | None = None,
+) -> SwitchRule:
+    """The switching rule a skills run runs with: the one it was trained with (``skills.json``, else
+    its selector's), with the fields of ``override`` (e.g. ``rollout --switch-rule``) replaced."""
+    base = manifest.get("switch")
+    if base is None:
+        base = selector.config.switch.to_dict() if selector is not None else {}
+    return make_switch_rule({**base, **(override or {})})
+
+
+def make_switch_rule(fields: Mapping[str, Any]) -> SwitchRule:
+    """SwitchRule from a dict; an unknown field is a UserError that lists the known ones."""
+    known = set(SwitchRule.__dataclass_fields__)
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise UserError(f"unknown switching-rule field(s) {unknown}; known: {sorted(known)}")
+    try:
+        return SwitchRule(**fields)
+    except (TypeError, ValueError) as exc:
+        raise UserError(f"switching rule {dict(fields)}: {exc}") from None
 
 
 def read_manifest(root: str | Path) -> dict:
@@ -168,9 +195,10 @@ def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
     """Runner factory (kind "hierarchical"): ``spec.path`` is a train-skills run dir."""
     from cmaskill.checkpoint_policy import load_with_sampler, spec_device
 
-    options = getattr(spec, "options", None)  # sampler settings, the same for every skill policy
+    options = dict(getattr(spec, "options", None) or {})
+    switch = options.pop("switch", None)  # the rest: sampler settings, the same for every skill policy
     return HierarchicalPolicy.load(
-        spec.path, spec_device(spec), lambda p, d: load_with_sampler(p, d, options)
+        spec.path, spec_device(spec), lambda p, d: load_with_sampler(p, d, options), switch=switch
     )
 
 
