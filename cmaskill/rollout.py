@@ -778,6 +778,23 @@ def _training_seed_overlap(config: RolloutConfig) -> list[int]:
     return sorted(set(range(config.seed, config.seed + config.episodes)) & seeds)
 
 
+def _switching_text(result: Mapping[str, Any]) -> str:
+    """The summary line of a hierarchical rollout: the switching rule and what it did."""
+    rule = result["switch"]
+    back = f"{rule['regress_after']} consecutive"
+    if not rule.get("monotone", True):
+        back = "the same (not monotone)"
+    elif rule.get("regress_window"):
+        back = f"{rule['regress_after']} of the last {rule['regress_window']}"
+    stats = [r.get("policy_stats") or {} for r in result.get("per_episode", [])]
+    line = f"switching      on after {rule['confirm_steps']} agreeing predictions, back after {back}"
+    if stats:
+        per_ep = sum(s.get("switches", 0) for s in stats) / len(stats)
+        moved = sum(1 for s in stats if s.get("moves_back", 0) > 0)
+        line += f"; {per_ep:.1f} switches per episode, {moved} episodes moved back a skill"
+    return line
+
+
 def _sampler_text(sampler: Mapping[str, Any] | None) -> str:
     if not sampler:
         return ""
@@ -808,6 +825,8 @@ def format_summary(result: Mapping[str, Any]) -> str:
             f"in order       {result['primitives_in_order_success']}/{result['successes']} successes "
             "visit the primitives (or the policy's skills) in order"
         )
+    if result.get("switch"):
+        lines.append(_switching_text(result))
     ins = result.get("insertion")
     if ins and (ins["median_offset_mm_success"] is not None or ins["median_offset_mm_failure"] is not None):
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from test_skills_plan import _attention_file, make_demo_file
 
-from cmaskill.rollout import PolicySpec, evaluate, primitives_in_order
+from cmaskill.rollout import PolicySpec, evaluate, format_summary, primitives_in_order
 from cmaskill.skills.hierarchical import HierarchicalPolicy
 from cmaskill.skills.selector import SelectorConfig
 from cmaskill.skills.train_skills import TrainSkillsConfig, train_skills
@@ -198,12 +198,17 @@ def test_tiny_hierarchical_rollout(skills_run) -> None:
         stats = ep["policy_stats"]
         assert ep["steps"] == 20
         assert stats["switches"] == len(stats["skill_sequence"]) - 1
+        order = [[s["name"] for s in manifest["skills"]].index(n) for n in stats["skill_sequence"]]
+        assert stats["moves_back"] == sum(b < a for a, b in zip(order, order[1:], strict=False))
         assert sum(s["steps"] for s in stats["skill_segments"]) == 20
         assert ep["primitives_visited"] == stats["skill_sequence"]
         # "in order" is judged against the policy's own skills (unsupervised ones have other names)
         assert ep["primitives_in_order"] == (
             ep["primitives_visited"] == [s["name"] for s in manifest["skills"]]
         )
+    res["switch"] = {**manifest["switch"], "regress_window": 12, "regress_after": 7}
+    line = next(x for x in format_summary(res).splitlines() if x.startswith("switching"))
+    assert "7 of the last 12" in line and "switches per episode" in line
     assert primitives_in_order(["skill0", "skill1"], ["skill0", "skill1"])
     assert not primitives_in_order(["skill0", "skill1"])
 

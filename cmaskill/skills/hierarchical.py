@@ -70,6 +70,7 @@ class HierarchicalPolicy:
         self.last_attention = None
         self.last_probs: np.ndarray | None = None
         self._sequence: list[list] = []  # [skill name, first step, steps]
+        self._moves_back = 0
         self._t = 0
         self._recent: deque[Mapping[str, np.ndarray]] = deque(maxlen=HANDOVER_STEPS)
 
@@ -87,6 +88,7 @@ class HierarchicalPolicy:
                 prime(list(self._recent) or [obs])
             else:
                 incoming.reset()
+            self._moves_back += int(self.active is not None and active < self.active)
             self.active = active
             self._sequence.append([self.skill_names[active], self._t, 0])
         policy = self.policies[active]
@@ -103,11 +105,13 @@ class HierarchicalPolicy:
         return max(0, len(self._sequence) - 1)
 
     def episode_stats(self) -> dict:
-        """Per-episode extras for the runner JSON: skill sequence (run-length), switch count."""
+        """Per-episode extras for the runner JSON: skill sequence (run-length), switch count, and how
+        many of the switches went back to an earlier skill."""
         return {
             "skill_sequence": [name for name, _, _ in self._sequence],
             "skill_segments": [{"skill": n, "start": s, "steps": k} for n, s, k in self._sequence],
             "switches": self.switches,
+            "moves_back": self._moves_back,
         }
 
     @classmethod
