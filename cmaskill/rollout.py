@@ -177,9 +177,9 @@ def policy_spec_from_arg(
         effective_sampler(policy, hierarchical, sampler)
     options: dict[str, Any] = dict(sampler)
     if switch:
-        from cmaskill.skills.hierarchical import read_manifest, switch_rule
+        from cmaskill.skills.hierarchical import switch_rule
 
-        switch_rule(read_manifest(policy), None, switch)  # a bad field or value: one line, now
+        switch_rule(policy, override=switch)  # a bad field or value: one line, now
         options["switch"] = dict(switch)
     return PolicySpec(kind=kind, path=policy, device=device, options=options)
 
@@ -735,21 +735,14 @@ def run_rollout(config: RolloutConfig) -> dict[str, Any]:
         progress=config.progress,
     )
     result["seed_overlap"] = overlap
-    if config.policy.kind in ("checkpoint", "hierarchical"):
-        options = dict(config.policy.options)
-        switch = options.pop("switch", None)
-        result["sampler"] = effective_sampler(
-            config.policy.path, config.policy.kind == "hierarchical", options
-        )
-    if config.policy.kind == "hierarchical":  # the switching rule the episodes ran with
-        from cmaskill.skills.hierarchical import read_manifest, switch_rule
-        from cmaskill.skills.selector import SkillSelector
+    if config.policy.kind == "checkpoint":
+        result["sampler"] = effective_sampler(config.policy.path, False, config.policy.options)
+    if config.policy.kind == "hierarchical":
+        from cmaskill.skills.hierarchical import split_options, switch_rule
 
-        root = Path(config.policy.path)
-        manifest = read_manifest(root)
-        result["switch"] = switch_rule(
-            manifest, SkillSelector.load(root / manifest["selector"]), switch
-        ).to_dict()
+        sampler, switch = split_options(config.policy.options)
+        result["sampler"] = effective_sampler(config.policy.path, True, sampler)
+        result["switch"] = switch_rule(config.policy.path, override=switch).to_dict()  # the rule that ran
     if config.json_path is not None:
         path = Path(config.json_path)
         path.parent.mkdir(parents=True, exist_ok=True)

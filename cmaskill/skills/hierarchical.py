@@ -148,21 +148,28 @@ class HierarchicalPolicy:
                     f"selected {skill['modalities']}; the run dir is inconsistent"
                 )
             policies.append(pol)
-        rule = switch_rule(manifest, selector, switch)
+        rule = switch_rule(root, manifest, switch)
         return cls(selector, policies, [s["name"] for s in manifest["skills"]], rule)
 
 
 def switch_rule(
-    manifest: Mapping[str, Any],
-    selector: SkillSelector | None = None,
-    override: Mapping[str, Any] | None = None,
+    root: str | Path, manifest: Mapping[str, Any] | None = None, override: Mapping[str, Any] | None = None
 ) -> SwitchRule:
-    """The switching rule a skills run runs with: the one it was trained with (``skills.json``, else
-    its selector's), with the fields of ``override`` (e.g. ``rollout --switch-rule``) replaced."""
+    """The switching rule skills run ``root`` runs with: the one it was trained with (``skills.json``;
+    runs whose manifest predates it: the selector's saved config), with the fields of ``override``
+    (e.g. ``rollout --switch-rule``) replaced. Reads JSON only, no weights."""
+    manifest = read_manifest(root) if manifest is None else manifest
     base = manifest.get("switch")
     if base is None:
-        base = selector.config.switch.to_dict() if selector is not None else {}
+        base = (_selector_config(manifest, root) or {}).get("switch", {})
     return make_switch_rule({**base, **(override or {})})
+
+
+def split_options(options: Mapping[str, Any] | None) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """A hierarchical spec's options as (sampler settings, the same for every skill policy;
+    switching-rule override or None)."""
+    rest = dict(options or {})
+    return rest, rest.pop("switch", None)
 
 
 def make_switch_rule(fields: Mapping[str, Any]) -> SwitchRule:
@@ -199,8 +206,7 @@ def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
     """Runner factory (kind "hierarchical"): ``spec.path`` is a train-skills run dir."""
     from cmaskill.checkpoint_policy import load_with_sampler, spec_device
 
-    options = dict(getattr(spec, "options", None) or {})
-    switch = options.pop("switch", None)  # the rest: sampler settings, the same for every skill policy
+    options, switch = split_options(getattr(spec, "options", None))
     return HierarchicalPolicy.load(
         spec.path, spec_device(spec), lambda p, d: load_with_sampler(p, d, options), switch=switch
     )
@@ -211,10 +217,14 @@ def needed_modalities(manifest: Mapping[str, Any], root: str | Path) -> list[str
     from cmaskill_sim import names
 
     used = {m for s in manifest["skills"] for m in s["modalities"]}
-    sel_cfg = Path(root) / manifest["selector"] / "selector.json"
-    if sel_cfg.is_file():
-        used |= set(json.loads(sel_cfg.read_text())["config"]["features"])
+    used |= set((_selector_config(manifest, root) or {}).get("features", []))
     return [m for m in names.MODALITIES if m in used]
+
+
+def _selector_config(manifest: Mapping[str, Any], root: str | Path) -> dict[str, Any] | None:
+    """The selector's saved config (``selector.json``) of run ``root``, None when the file is missing."""
+    path = Path(root) / manifest["selector"] / "selector.json"
+    return json.loads(path.read_text())["config"] if path.is_file() else None
 
 
 def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
