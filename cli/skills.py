@@ -19,8 +19,9 @@ def train_skills_cmd(
     ),
     budget: str = typer.Option(
         "equal",
-        help="Split of the steps: equal (paper), proportional to frames, or matched to the updates the "
-        "whole-trajectory run spends on each skill's frames.",
+        help="Split of the steps: equal (paper), proportional to frames, matched to the updates the "
+        "whole-trajectory run spends on each skill's frames, or loss: to the --init-from policy's loss "
+        "on each skill's windows.",
     ),
     modalities: str = typer.Option(
         "all", help="all | attention | a comma list (e.g. proprio,tactile) for every skill."

@@ -65,6 +65,9 @@ def test_budget_bad_inputs() -> None:
         split_budget(10, [1, 1], "random")
     with pytest.raises(UserError, match="no"):
         split_budget(10, [1, 0], "proportional")
+    with pytest.raises(UserError, match="loss"):
+        split_budget(10, [0.01, float("nan")], "loss")
+    assert split_budget(10, [0.01, 0.03], "loss") == [3, 7]
 
 
 # ---- modality selection -------------------------------------------------------------------------

@@ -9,7 +9,11 @@ balancing (``train --primitive-balance B``: a primitive of frame share f gets dr
 skill's share is the sum of those sampling weights over its frames. Then each skill policy sees its
 frames as often as the whole-trajectory policy did, and a difference in loss comes from specialising,
 not from more or fewer updates; with ``equal`` the skill of screwing (60 % of frames) gets a sixth of
-the steps while the whole-trajectory run spends about a third on it.
+the steps while the whole-trajectory run spends about a third on it. ``loss`` gives each skill steps in
+proportion to the --init-from policy's mean diffusion loss on that skill's training windows
+(``cmaskill.skills.compare.label_losses``): a pretrained policy's steps go where it still fits worst,
+not where the demos spend most time (with ``equal`` and ``matched`` a skill the start already does well
+gets as many steps as one it does badly).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import numpy as np
 
 from cmaskill.errors import UserError
 
-BUDGET_MODES: tuple[str, ...] = ("equal", "proportional", "matched")
+BUDGET_MODES: tuple[str, ...] = ("equal", "proportional", "matched", "loss")
 
 
 def split_budget(total: int, frames: Sequence[int], mode: str = "equal") -> list[int]:
@@ -28,10 +32,11 @@ def split_budget(total: int, frames: Sequence[int], mode: str = "equal") -> list
 
     Args:
         total: total optimisation steps across all skills (e.g. the baseline's budget).
-        frames: number of training frames of each skill (its length is the number of skills; only
-            ``proportional`` and ``matched`` use the values): for ``matched``, the whole-trajectory
-            run's sampling weight summed over each skill's frames (``matched_exposure``).
-        mode: ``equal``, ``proportional`` or ``matched`` (both of the latter split by ``frames``).
+        frames: a weight per skill (its length is the number of skills; ``equal`` ignores the values):
+            for ``proportional`` its number of training frames, for ``matched`` the whole-trajectory
+            run's sampling weight summed over its frames (``matched_exposure``), for ``loss`` the
+            starting policy's mean loss on its windows (``label_losses``).
+        mode: ``equal``, ``proportional``, ``matched`` or ``loss`` (the latter three split by ``frames``).
     Rounding uses the largest-remainder method, ties broken toward earlier skills, so the result is
     deterministic and the sum exact.
     """
@@ -47,9 +52,10 @@ def split_budget(total: int, frames: Sequence[int], mode: str = "equal") -> list
         weights = np.ones(n, dtype=np.float64)
     else:
         weights = np.asarray(frames, dtype=np.float64)
-        if np.any(weights <= 0):
-            bad = [i for i, f in enumerate(frames) if f <= 0]
-            raise UserError(f"{mode} budget needs > 0 frames per skill; skills {bad} have none")
+        if not np.all(np.isfinite(weights) & (weights > 0)):
+            bad = [i for i, w in enumerate(weights) if not (np.isfinite(w) and w > 0)]
+            what = "a loss" if mode == "loss" else "frames"
+            raise UserError(f"{mode} budget needs > 0 {what} per skill; skills {bad} have none")
     # Reserve the guaranteed 1 step per skill, then share the rest by weight.
     rest = total - n
     exact = rest * weights / weights.sum()

@@ -57,9 +57,10 @@ class TrainSkillsConfig:
     data: demo file (HDF5). labels: ``expert`` or a segment-label file from ``cmaskill segment``.
     total_steps: steps summed over all skill policies; None = the baseline run's steps (equal budget,
         as the paper: 6 x 200 k = 1.2 M), or the preset's default when no baseline is given.
-    budget: ``equal`` (paper), ``proportional`` to each skill's training frames, or ``matched`` to
+    budget: ``equal`` (paper), ``proportional`` to each skill's training frames, ``matched`` to
         the share of updates the whole-trajectory run spends on each skill's frames (its primitive
-        balance read from --baseline, else --init-from, else the preset; cmaskill.skills.budget).
+        balance read from --baseline, else --init-from, else the preset), or ``loss``: to the
+        --init-from policy's mean loss on each skill's training windows (cmaskill.skills.budget).
     modalities: ``all`` (every policy modality in the file), a comma list used for every skill, or
         ``attention`` (per-skill selection from ``attention``, rule in cmaskill.skills.selection).
     attention: attention file from ``cmaskill attend`` (needed for ``modalities=attention``).
@@ -107,6 +108,11 @@ class TrainSkillsConfig:
             raise UserError(f"total_steps={self.total_steps} must be a positive integer")
         if self.budget not in BUDGET_MODES:
             raise UserError(f"budget={self.budget!r} must be one of {', '.join(BUDGET_MODES)}")
+        if self.budget == "loss" and not self.init_from:
+            raise UserError(
+                "--budget loss splits the steps by the --init-from policy's loss on each skill; "
+                "pass --init-from RUN or choose another --budget"
+            )
         if self.modalities not in MODALITY_MODES:
             mods = [m.strip() for m in self.modalities.split(",") if m.strip()]
             bad = [m for m in mods if m not in names.MODALITIES]
@@ -167,6 +173,7 @@ class SkillPlan:
     train_frames: int
     valid_frames: int
     selection: dict | None = None
+    budget_weight: float | None = None  # --budget loss: the --init-from policy's loss on its windows
 
 
 def _safe_name(name: str) -> str:
@@ -242,6 +249,18 @@ def init_run_steps(cfg: TrainSkillsConfig) -> int:
     return steps
 
 
+def init_policy_losses(cfg: TrainSkillsConfig, lab: SkillLabels) -> list[float]:
+    """``--budget loss``: the --init-from policy's mean loss on each skill's training windows (the
+    windows its skill policy will train on: ``end_windows`` from --train-options is honoured)."""
+    from cmaskill.policy import DiffusionPolicy
+    from cmaskill.skills.compare import label_losses
+
+    policy = DiffusionPolicy.load(cfg.init_from, "cpu")
+    drop = cfg.train_options.get("end_windows", "pad") == "drop"
+    end_margin = policy.config.n_action_steps - 1 if drop else 0
+    return label_losses(cfg.data, lab, policy, "train", cfg.compare_windows, cfg.seed, 2, end_margin)
+
+
 def _plan(
     cfg: TrainSkillsConfig, f, lab: SkillLabels
 ) -> tuple[list[SkillPlan], int, list[SkillSelection] | None]:
@@ -285,6 +304,9 @@ def _plan(
             flat_primitive_balance(cfg),
         )
         steps = split_budget(total, exposure, "matched")
+    elif cfg.budget == "loss":
+        weights = init_policy_losses(cfg, lab)
+        steps = split_budget(total, weights, "loss")
     else:
         steps = split_budget(total, train_frames, cfg.budget)
     have = _file_modalities(f)
@@ -323,6 +345,7 @@ def _plan(
             train_frames=train_frames[i],
             valid_frames=valid_frames[i],
             selection=None if selections is None else selections[i].to_dict(),
+            budget_weight=weights[i] if cfg.budget == "loss" else None,
         )
         for i in range(lab.k)
     ]
@@ -381,6 +404,11 @@ def format_plan(plans: Sequence[SkillPlan], total: int, init_steps: int = 0) -> 
         lines.append(
             f"  {p.index} {p.name:<16} {p.steps:>7} {p.train_frames:>6} {p.valid_frames:>6}  {cells}  "
             + ",".join(p.modalities)
+        )
+    if any(p.budget_weight is not None for p in plans):
+        lines.append(
+            "steps split by the --init-from policy's loss on each skill's windows: "
+            + ", ".join(f"{p.name} {p.budget_weight:.4f}" for p in plans)
         )
     threshold = next((p.selection["threshold"] for p in plans if p.selection), None)
     if threshold is not None:
