@@ -290,6 +290,7 @@ def _plan(
         from cmaskill.train import preset_steps
 
         total = preset_steps(cfg.preset)
+    weights: list[float] | None = None  # --budget loss only
     if cfg.budget == "matched":
         exposure = matched_exposure(
             # a file without the expert's primitives was trained unbalanced (-1 = unknown)
@@ -345,7 +346,7 @@ def _plan(
             train_frames=train_frames[i],
             valid_frames=valid_frames[i],
             selection=None if selections is None else selections[i].to_dict(),
-            budget_weight=weights[i] if cfg.budget == "loss" else None,
+            budget_weight=None if weights is None else weights[i],
         )
         for i in range(lab.k)
     ]
