@@ -54,8 +54,12 @@ def split_budget(total: int, frames: Sequence[int], mode: str = "equal") -> list
         weights = np.asarray(frames, dtype=np.float64)
         if not np.all(np.isfinite(weights) & (weights > 0)):
             bad = [i for i, w in enumerate(weights) if not (np.isfinite(w) and w > 0)]
-            what = "a loss" if mode == "loss" else "frames"
-            raise UserError(f"{mode} budget needs > 0 {what} per skill; skills {bad} have none")
+            if mode == "loss":
+                raise UserError(
+                    f"loss budget needs a finite loss > 0 per skill; skills {bad} have none "
+                    "(no training windows?); use another --budget or other labels"
+                )
+            raise UserError(f"{mode} budget needs > 0 frames per skill; skills {bad} have none")
     # Reserve the guaranteed 1 step per skill, then share the rest by weight.
     rest = total - n
     exact = rest * weights / weights.sum()
