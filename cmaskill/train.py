@@ -344,6 +344,12 @@ class WeightedWindowSampler(torch.utils.data.Sampler):
         return self.num_samples
 
 
+def end_window_margin(end_windows: str, n_action_steps: int) -> int:
+    """Steps at the end of each demo that are no training windows: ``drop`` leaves out the
+    ``n_action_steps - 1`` whose executed actions would reach past the demo's end, ``pad`` none."""
+    return n_action_steps - 1 if end_windows == "drop" else 0
+
+
 def _default_dataset_factory(**kwargs: Any) -> Dataset:
     from cmaskill.data.dataset import WindowDataset
 
@@ -659,7 +665,8 @@ def train(
         label_subset=cfg.label_subset,
     )
     # passed only when used, so a dataset_factory that predates end_margin (the tests' fakes) still works
-    end = {"end_margin": policy_cfg.n_action_steps - 1} if cfg.end_windows == "drop" else {}
+    margin = end_window_margin(cfg.end_windows, policy_cfg.n_action_steps)
+    end = {"end_margin": margin} if margin else {}
     train_ds = make_dataset(mask=cfg.train_mask, **common, **end)
     if len(train_ds) == 0:
         raise UserError(

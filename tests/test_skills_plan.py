@@ -226,23 +226,26 @@ def test_bad_baseline_and_train_options(demo_file, tmp_path, capsys) -> None:
     assert "train-options" in capsys.readouterr().err
 
 
-def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
+def tiny_init_run(demo_file: str, out) -> str:
+    """A finished 3-step whole-trajectory run on proprio + touch, to start skill policies from."""
     from cmaskill.train import TrainConfig, train
 
     tiny = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
-    init = str(tmp_path / "init")
-    train(
-        TrainConfig(
-            data=demo_file,
-            out=init,
-            modalities="proprio,tactile",
-            steps=3,
-            batch_size=8,
-            eval_every=0,
-            policy=tiny,
-        ),
-        progress=False,
+    cfg = TrainConfig(
+        data=demo_file,
+        out=str(out),
+        modalities="proprio,tactile",
+        steps=3,
+        batch_size=8,
+        eval_every=0,
+        policy=tiny,
     )
+    train(cfg, progress=False)
+    return str(out)
+
+
+def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
+    init = tiny_init_run(demo_file, tmp_path / "init")
     # the init run's steps are part of the equal budget: baseline 3 steps - init 3 steps leaves none
     with pytest.raises(UserError, match="nothing is left"):
         plan_skills(TrainSkillsConfig(data=demo_file, baseline=init, init_from=init))
@@ -281,22 +284,8 @@ def test_plan_loss_budget_follows_the_init_policys_loss(demo_file, tmp_path, cap
     from cmaskill.policy import DiffusionPolicy
     from cmaskill.skills.compare import label_losses
     from cmaskill.skills.labels import expert_labels, open_demo_file
-    from cmaskill.train import TrainConfig, train
 
-    tiny = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
-    init = str(tmp_path / "init")
-    train(
-        TrainConfig(
-            data=demo_file,
-            out=init,
-            modalities="proprio,tactile",
-            steps=3,
-            batch_size=8,
-            eval_every=0,
-            policy=tiny,
-        ),
-        progress=False,
-    )
+    init = tiny_init_run(demo_file, tmp_path / "init")
     plans, total, _ = plan_skills(
         TrainSkillsConfig(data=demo_file, init_from=init, total_steps=600, budget="loss")
     )

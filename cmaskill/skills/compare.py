@@ -55,6 +55,14 @@ def _groups(data: str, lab: SkillLabels) -> tuple[list[tuple[int, int]], list[st
     return sorted(pairs), prim_names
 
 
+def _spaced_batches(ds, at_most: int) -> list[dict]:
+    """At most ``at_most`` evenly spaced windows of ``ds``, in order, as batches of ``BATCH``."""
+    from torch.utils.data import DataLoader, Subset
+
+    idx = sorted(set(np.linspace(0, len(ds) - 1, min(at_most, len(ds))).round().astype(int).tolist()))
+    return list(DataLoader(Subset(ds, idx), batch_size=BATCH, shuffle=False, num_workers=0))
+
+
 @torch.no_grad()
 def _window_losses(policy, batches: Sequence[dict], seed: int, draws: int) -> np.ndarray:
     """Loss of every window, averaged over ``draws`` noise draws; draw r of batch b is seeded
@@ -79,22 +87,17 @@ def label_losses(
     seed: int = 0,
     draws: int = 2,
     end_margin: int = 0,
-    dataset_factory=None,
 ) -> list[float]:
     """Mean diffusion loss (EMA weights) of one ``policy`` on each skill label's windows of
     ``mask_name``: at most ``per_label`` evenly spaced windows per label, ``draws`` seeded noise draws
     each (the ``loss`` budget of ``train-skills``). ``end_margin`` leaves out the last windows of every
     demo as ``train --end-windows drop`` does. NaN for a label with no windows."""
-    from torch.utils.data import DataLoader, Subset
-
-    if dataset_factory is None:
-        from cmaskill.data.dataset import WindowDataset as dataset_factory
+    from cmaskill.data.dataset import WindowDataset
 
     cfg = policy.config
-    end = {"end_margin": int(end_margin)} if end_margin else {}
     out = []
     for lbl in range(lab.k):
-        ds = dataset_factory(
+        ds = WindowDataset(
             path=data,
             modalities=list(cfg.modalities),
             mask=mask_name,
@@ -102,13 +105,12 @@ def label_losses(
             horizon=cfg.horizon,
             labels=None if lab.is_expert else lab.labels,
             label_subset=[lbl],
-            **end,
+            end_margin=end_margin,
         )
         if len(ds) == 0:
             out.append(math.nan)
             continue
-        idx = sorted(set(np.linspace(0, len(ds) - 1, min(per_label, len(ds))).round().astype(int).tolist()))
-        batches = list(DataLoader(Subset(ds, idx), batch_size=BATCH, shuffle=False, num_workers=0))
+        batches = _spaced_batches(ds, per_label)
         out.append(float(_window_losses(policy, batches, seed + 1_000 * lbl, draws).mean()))
     return out
 
@@ -149,8 +151,6 @@ def score_policies(
     baseline_loss, skills_loss, ratio, ratio_low, ratio_high} (the ratio's 95 % interval from the
     paired per-window differences, see ``paired_difference``).
     """
-    from torch.utils.data import DataLoader, Subset
-
     if dataset_factory is None:
         from cmaskill.data.dataset import WindowDataset as dataset_factory
 
@@ -174,8 +174,7 @@ def score_policies(
         )
         if len(ds) == 0:
             continue
-        idx = sorted(set(np.linspace(0, len(ds) - 1, min(per_group, len(ds))).round().astype(int).tolist()))
-        batches = list(DataLoader(Subset(ds, idx), batch_size=BATCH, shuffle=False, num_workers=0))
+        batches = _spaced_batches(ds, per_group)
         demo = np.concatenate([np.asarray(b["demo_index"]) for b in batches])
         base = _window_losses(baseline, batches, batch_seed, draws)
         skill = _window_losses(skill_policies[lbl], batches, batch_seed, draws)

@@ -254,10 +254,11 @@ def init_policy_losses(cfg: TrainSkillsConfig, lab: SkillLabels) -> list[float]:
     windows its skill policy will train on: ``end_windows`` from --train-options is honoured)."""
     from cmaskill.policy import DiffusionPolicy
     from cmaskill.skills.compare import label_losses
+    from cmaskill.train import TrainConfig, end_window_margin
 
     policy = DiffusionPolicy.load(cfg.init_from, "cpu")
-    drop = cfg.train_options.get("end_windows", "pad") == "drop"
-    end_margin = policy.config.n_action_steps - 1 if drop else 0
+    end_windows = cfg.train_options.get("end_windows", TrainConfig.end_windows)
+    end_margin = end_window_margin(end_windows, policy.config.n_action_steps)
     return label_losses(cfg.data, lab, policy, "train", cfg.compare_windows, cfg.seed, 2, end_margin)
 
 
