@@ -31,6 +31,12 @@ def collect(
         help="The expert ends its carry up to this far (m, 0..0.01) off the sleeve axis and corrects it "
         "while inserting, so the demos show the correction (default: the expert's own).",
     ),
+    recovery: float | None = typer.Option(
+        None,
+        help="Share of episodes (0..1) whose first insertion the expert misses on purpose (stud 4-8 mm off "
+        "the axis, down onto the sleeve wall), then lifts, re-aligns and inserts: demos that show a "
+        "recovery (default: the expert's own, none).",
+    ),
     keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
     live_images: bool = typer.Option(
         False, help="Render cameras during the run (default: re-render successes from states)."
@@ -56,6 +62,7 @@ def collect(
         cameras=split_list(cameras),
         noise=noise,
         insert_offset=insert_offset,
+        recovery=recovery,
         keep_failures=keep_failures,
         live_images=live_images,
         max_attempts=max_attempts,

@@ -23,6 +23,10 @@ episode varies approach offsets, heights, speeds and the twist angle from the ex
 ``insert_offset`` (m) ends the carry up to that far (random direction and radius) from the sleeve axis, so
 the demos show the insert servo's lateral corrections: without it the carry lands within a millimetre and
 the insert phase of every demo is a straight descent, which teaches a learned policy no correction.
+``recovery`` (probability per episode) makes the episode's first insertion a deliberate miss: the stud
+comes down 4-8 mm off the sleeve axis until it stands on the rim or the top, then the expert lifts it
+about a centimetre, re-aligns over the axis and inserts, so the demos show a recovery from a missed
+insertion (learned policies miss by 3-10 mm and, trained on clean demos only, never retry).
 
 The script is a Python generator: each ``yield`` is one action, and ``self.obs`` always holds the
 latest observation when it resumes, so every phase re-measures the world: grasps are re-aimed just
@@ -164,12 +168,16 @@ class ScriptedExpert:
         noise: float = 0.0,
         config: ExpertConfig | None = None,
         insert_offset: float = 0.0,
+        recovery: float = 0.0,
     ) -> None:
         if not (isinstance(noise, (int, float)) and 0.0 <= noise <= 0.01):
             raise ValueError(f"noise must be a float in [0, 0.01] m, got {noise!r}")
         if not (isinstance(insert_offset, (int, float)) and 0.0 <= insert_offset <= 0.01):
             raise ValueError(f"insert_offset must be a float in [0, 0.01] m, got {insert_offset!r}")
+        if not (isinstance(recovery, (int, float)) and 0.0 <= recovery <= 1.0):
+            raise ValueError(f"recovery must be a probability in [0, 1], got {recovery!r}")
         self.seed = int(seed)
+        self.recovery = float(recovery)
         self.noise = float(noise)
         self.insert_offset = float(insert_offset)
         self.base_config = config or ExpertConfig()
@@ -188,13 +196,29 @@ class ScriptedExpert:
         self.obs = obs
         self._com_poses = self._detect_com()
         self.primitive = names.PRIMITIVES[0]
-        self.stats = {"screw_cycles": 0, "base_attempts": 0, "leg_attempts": 0, "insert_attempts": 0}
+        self.stats = {
+            "screw_cycles": 0,
+            "base_attempts": 0,
+            "leg_attempts": 0,
+            "insert_attempts": 0,
+            "insert_misses": 0,
+        }
         self.cfg = self._vary(self.base_config)
         self.hold_yaw = self.rng.uniform(-math.radians(8), math.radians(8))
         # its own stream, so an expert without the offset makes exactly the demos it made before
         off_rng = np.random.default_rng([self.seed, 1])
         angle, radius = off_rng.uniform(0.0, 2 * math.pi), self.insert_offset * math.sqrt(off_rng.uniform())
         self.carry_offset = radius * np.array([math.cos(angle), math.sin(angle), 0.0])
+        # the deliberate miss has a stream of its own too (drawn even when off, so it never shifts)
+        miss_rng = np.random.default_rng([self.seed, 2])
+        miss_on, angle, radius = (
+            miss_rng.uniform(),
+            miss_rng.uniform(0.0, 2 * math.pi),
+            miss_rng.uniform(0.004, 0.008),
+        )
+        self.miss_offset = None
+        if miss_on < self.recovery:
+            self.miss_offset = radius * np.array([math.cos(angle), math.sin(angle)])
         pos, rot = self._ee()
         self.cmd_pos, self.cmd_rot, self.cmd_width = pos.copy(), rot.copy(), GRIPPER_OPEN
         self._script = self._run()
@@ -484,6 +508,8 @@ class ScriptedExpert:
         start_h = ASSEMBLED_Z + H_MAX + 0.02
         end_h = ASSEMBLED_Z + H_MAX - 0.004
         h = start_h
+        if self.miss_offset is not None:
+            h = yield from self._insert_miss(start_h, end_h)
         for _ in range(40):
             if not self._leg_held():
                 break  # the leg slipped out: nothing to insert (the episode will fail)
@@ -509,6 +535,44 @@ class ScriptedExpert:
         yield from self._goto(
             self.cmd_pos + 0.06 * back + [0, 0, 0.02], speed=cfg.slow_speed * 1.5, settle=0, noisy=True
         )
+
+    def _insert_miss(self, start_h: float, end_h: float) -> Generator[Action, None, float]:
+        """A deliberate miss (``recovery``): come down ``miss_offset`` off the sleeve axis until the
+        stud stands on the sleeve's wall, press briefly, lift straight up ~1 cm. Returns the leg height
+        the aligned insertion resumes from (low enough that it lowers only once back over the axis)."""
+        self.stats["insert_misses"] += 1
+        self.stats["insert_attempts"] += 1
+        h, prev_h, stalled = start_h, None, 0
+        for _ in range(25):
+            if not self._leg_held():
+                break
+            hole, tr = self._hole_world()
+            lp, lr = self._part(LEG_INDEX)
+            tip = lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z])
+            cur_h = float(tr[:, 2] @ (lp - hole))
+            # the leg stops following the commanded descent: the stud is standing on the wall
+            stalled = stalled + 1 if prev_h is not None and prev_h - cur_h < 0.0008 else 0
+            if stalled >= 2 or cur_h <= end_h:
+                break
+            prev_h = cur_h
+            h = max(end_h, h - 0.004)
+            err_xy = hole[:2] + self.miss_offset - tip[:2]
+            tilt = np.cross(lr[:, 2], tr[:, 2])
+            if np.linalg.norm(tilt) > 1e-6:
+                self.cmd_rot = _axis_rot(tilt, 0.8 * float(np.linalg.norm(tilt))) @ self.cmd_rot
+            # lower by at most the step: a stud standing on the wall is not pushed down ever harder
+            dz = max(-0.006, min(0.0, h - cur_h))
+            self.cmd_pos = self.cmd_pos + np.array([0.8 * err_xy[0], 0.8 * err_xy[1], dz])
+            yield self._action()
+        # stay down a moment (the touch shows in the tactile and the proprio), then lift straight up
+        yield from self._hold(2)
+        hole, tr = self._hole_world()
+        lp, _ = self._part(LEG_INDEX)
+        cur_h = float(tr[:, 2] @ (lp - hole))
+        resume_h = ASSEMBLED_Z + H_MAX + 0.008  # stud tip ~9 mm above the rim
+        lift = max(0.0, resume_h - cur_h)
+        yield from self._goto(self.cmd_pos + np.array([0.0, 0.0, lift]), speed=0.005, settle=2)
+        return resume_h
 
     def _screw(self) -> Script:
         """screw: grasp from above, twist clockwise, release, turn back; repeat until seated."""

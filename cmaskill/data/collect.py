@@ -211,6 +211,9 @@ class CollectConfig:
     max_steps: int = names.MAX_EPISODE_STEPS
     noise: float | None = None  # expert action noise; None = the expert's default
     insert_offset: float | None = None  # expert's carry-end error radius (m); None = the expert's default
+    recovery: float | None = (
+        None  # share of episodes whose first insertion is a miss and retry; None = default
+    )
     keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
     live_images: bool = False  # render cameras during the run (default: afterwards from the states)
     max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
@@ -250,6 +253,10 @@ class CollectConfig:
             raise UserError(
                 f"insert_offset must be in [0, 0.01] m, got {self.insert_offset!r} (e.g. --insert-offset 0.006)"
             )
+        if self.recovery is not None and not 0 <= self.recovery <= 1:
+            raise UserError(
+                f"recovery must be a share in [0, 1], got {self.recovery!r} (e.g. --recovery 0.5)"
+            )
         if self.max_attempts is not None and self.max_attempts < 1:
             raise UserError(f"max_attempts must be >= 1, got {self.max_attempts!r}")
         if self.resume and self.overwrite:
@@ -282,6 +289,8 @@ class CollectConfig:
             kw["noise"] = float(self.noise)
         if self.insert_offset is not None:
             kw["insert_offset"] = float(self.insert_offset)
+        if self.recovery is not None:
+            kw["recovery"] = float(self.recovery)
         return kw
 
     def settings(self) -> dict[str, Any]:
