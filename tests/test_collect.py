@@ -116,6 +116,7 @@ def test_overwrite_replaces_only_after_a_demo_is_committed(tmp_path: Path) -> No
         ("cameras", ("top_rgb",), "cameras"),
         ("source", "nope", "source"),
         ("insert_offset", 0.05, "insert_offset"),
+        ("recovery", 1.5, "recovery"),
     ],
 )
 def test_bad_settings_are_user_errors(tmp_path: Path, field: str, value: object, match: str) -> None:
@@ -124,8 +125,8 @@ def test_bad_settings_are_user_errors(tmp_path: Path, field: str, value: object,
 
 
 def test_expert_settings_are_passed_and_recorded(tmp_path: Path) -> None:
-    cfg = _cfg(tmp_path / "x.h5", noise=0.002, insert_offset=0.006)
-    assert cfg.expert_kwargs() == {"noise": 0.002, "insert_offset": 0.006}
+    cfg = _cfg(tmp_path / "x.h5", noise=0.002, insert_offset=0.006, recovery=0.5)
+    assert cfg.expert_kwargs() == {"noise": 0.002, "insert_offset": 0.006, "recovery": 0.5}
     assert cfg.settings()["expert_kwargs"] == cfg.expert_kwargs()  # so --resume cannot mix them
 
 

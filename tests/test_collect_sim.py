@@ -3,7 +3,10 @@ states equal images rendered live, and a short real collect writes a contract-sh
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
+
+import h5py
 
 import numpy as np
 import pytest
@@ -50,6 +53,8 @@ def test_short_real_collect_keeps_failures_with_images(tmp_path: Path) -> None:
     assert desc["keys"]["obs/front_rgb"]["shape"] == [32, 32, 3]
     assert desc["keys"]["states"]["dtype"] == "float64" and desc["masks"][schema.FAILED] == 1
     assert desc["env_args"]["env_kwargs"]["substeps"] >= 1  # the env's full config is recorded
+    with h5py.File(out, "r") as f:  # the expert's counts go into each demo's info
+        assert json.loads(f["data/demo_0"].attrs["info"])["expert"]["insert_misses"] == 0
 
 
 @pytest.mark.slow

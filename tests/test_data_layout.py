@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import h5py
@@ -135,6 +136,17 @@ def test_describe_reports_keys_primitives_masks(demo_file: Path) -> None:
     text = format_description(desc)
     assert "obs/wrist_rgb" in text and "grip_move_leg" in text and "masks: train 4, valid 1, failed 2" in text
     json.dumps(desc)  # JSON-able
+
+
+def test_describe_counts_recovery_demos(demo_file: Path, tmp_path: Path) -> None:
+    assert describe(demo_file)["recovery_demos"] == 0
+    path = tmp_path / "rec.h5"
+    shutil.copy(demo_file, path)
+    with h5py.File(path, "a") as f:  # as collect --recovery records a demo whose expert missed once
+        f["data/demo_1"].attrs["info"] = json.dumps({"expert": {"insert_misses": 1, "insert_attempts": 2}})
+    desc = describe(path)
+    assert desc["recovery_demos"] == 1
+    assert "recovery demos (a missed insertion, lifted and retried): 1" in format_description(desc)
 
 
 def test_describe_a_file_with_only_some_keys(tmp_path: Path) -> None:

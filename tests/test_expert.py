@@ -12,11 +12,13 @@ from cmaskill_sim.env import OneLegEnv
 from cmaskill_sim.expert import ScriptedExpert
 
 
-def _episode(seed: int, randomness: str = "low", noise: float = 0.0, insert_offset: float = 0.0) -> dict:
+def _episode(
+    seed: int, randomness: str = "low", noise: float = 0.0, insert_offset: float = 0.0, recovery: float = 0.0
+) -> dict:
     env = OneLegEnv(randomness=randomness, cameras=(), tactile=False)
     try:
         obs, info = env.reset(seed=seed)
-        expert = ScriptedExpert(seed=seed, noise=noise, insert_offset=insert_offset)
+        expert = ScriptedExpert(seed=seed, noise=noise, insert_offset=insert_offset, recovery=recovery)
         expert.reset(obs)
         labels, actions, insert_errors = [], [], []
         for _ in range(env.config.max_steps):
@@ -97,6 +99,8 @@ def test_expert_rejects_bad_noise() -> None:
         ScriptedExpert(seed=0, noise=-1.0)
     with pytest.raises(ValueError, match="insert_offset"):
         ScriptedExpert(seed=0, insert_offset=0.05)
+    with pytest.raises(ValueError, match="recovery"):
+        ScriptedExpert(seed=0, recovery=1.5)
 
 
 def test_insert_offset_demos_show_the_correction() -> None:
@@ -110,6 +114,22 @@ def test_insert_offset_demos_show_the_correction() -> None:
     # the offset comes from its own random stream: everything before the carry's last move is the same
     n = plain["labels"].index("grip_move_leg") + 5
     np.testing.assert_array_equal(plain["actions"][:n], offset["actions"][:n])
+
+
+def test_recovery_demo_misses_lifts_and_retries() -> None:
+    plain, rec = _episode(4), _episode(4, recovery=1.0)
+    _check_success(rec)
+    assert plain["stats"]["insert_misses"] == 0 and plain["stats"]["insert_attempts"] == 1
+    assert rec["stats"]["insert_misses"] == 1 and rec["stats"]["insert_attempts"] == 2
+    # the first descent stays 4-8 mm off the axis (the stud lands on the sleeve wall), the retry
+    # brings the stud back over the axis, and all of it is labelled insert
+    errors = np.array(rec["insert_errors"])
+    assert 0.0035 < np.median(errors[2:8]) < 0.0085
+    assert errors[-1] < 0.001
+    assert rec["labels"].count("insert") > plain["labels"].count("insert") + 6
+    # the miss comes from its own stream: everything before the insertion is the same
+    n = plain["labels"].index("insert")
+    np.testing.assert_array_equal(plain["actions"][:n], rec["actions"][:n])
 
 
 def test_runner_with_real_env_same_for_1_and_2_workers() -> None:

@@ -54,6 +54,10 @@ def record_episode(env: Any, policy: Any, seed: int) -> Episode:
         actions.append(action)
         rewards.append(float(reward))
         dones.append(int(terminated))
+    kept = {k: info[k] for k in ("stage", "stage_index", "screw_turns") if k in info}
+    stats = getattr(policy, "episode_stats", None)
+    if callable(stats):  # the expert's counts (attempts, screw cycles, deliberate insertion misses)
+        kept["expert"] = stats()
     return Episode(
         obs={k: np.stack(v) for k, v in frames.items()},
         actions=np.stack(actions).astype(np.float32),
@@ -63,7 +67,7 @@ def record_episode(env: Any, policy: Any, seed: int) -> Episode:
         primitive=np.asarray(labels, dtype=np.int64),
         success=bool(info.get("success", False)),
         seed=seed,
-        info={k: info[k] for k in ("stage", "stage_index", "screw_turns") if k in info},
+        info=kept,
     )
 
 

@@ -59,6 +59,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
         prim_steps: dict[int, int] = defaultdict(int)
         prim_runs: dict[int, list[int]] = defaultdict(list)
         success = 0
+        recovery = 0  # demos whose expert missed an insertion on purpose and retried (collect --recovery)
         for d in demos:
             grp = data[d]
             if not isinstance(grp, h5py.Group):
@@ -75,6 +76,11 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
                 n = 0
             lengths.append(int(n))
             success += bool(grp.attrs.get(schema.DEMO_SUCCESS, True))
+            try:
+                expert = json.loads(grp.attrs.get("info", "{}")).get("expert") or {}
+            except (TypeError, ValueError, AttributeError):
+                expert = {}
+            recovery += int(expert.get("insert_misses", 0) > 0)
 
             def visit(name: str, obj: Any, grp: h5py.Group = grp, d: str = d, n: int = int(n)) -> None:
                 if not isinstance(obj, h5py.Dataset):
@@ -137,6 +143,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
             "format_version": attrs.get(schema.FORMAT_VERSION_ATTR),
             "demos": len(demos),
             "successful_demos": success,
+            "recovery_demos": recovery,
             "attempts": attrs.get(schema.ATTEMPTS),
             "samples": {
                 "total": int(arr.sum()),
@@ -161,6 +168,11 @@ def format_description(desc: dict[str, Any]) -> str:
         f"{desc['path']}  ({mb:.1f} MB, format {desc['format_version'] if desc['format_version'] is not None else 'unknown'})",
         f"demos: {desc['demos']} ({desc['successful_demos']} successful"
         + (f", {desc['attempts']} attempts)" if desc["attempts"] is not None else ")"),
+        *(
+            [f"recovery demos (a missed insertion, lifted and retried): {desc['recovery_demos']}"]
+            if desc.get("recovery_demos")
+            else []
+        ),
         f"samples: {s['total']} total, per demo min {s['min']} / mean {s['mean']} / max {s['max']}"
         + (f"  ({mb / desc['demos']:.2f} MB per demo)" if desc["demos"] else ""),
         "keys (per-step shape, dtype):",
