@@ -336,26 +336,31 @@ def _attention_weights(policy: Policy) -> dict[str, float] | None:
 class _InsertionApproach:
     """How close an episode's insertion came: the stud tip's offset from the sleeve axis (mm), its height
     over the rim and the leg's tilt at the last step before the tip first came within 3 mm of the rim
-    height near a sleeve (that step: before the thread snaps an engaged leg onto the axis).
-    ``result`` stays None for an episode whose leg never got there (or an env without ``info["stud"]``)."""
+    height near a sleeve (that step: before the thread snaps an engaged leg onto the axis), and
+    ``approaches``: how often the tip came down to the rim, i.e. 1 + the retries after lifting the stud
+    back above ``LIFTED_MM``. ``result`` stays None for an episode whose leg never got there (or an env
+    without ``info["stud"]``)."""
 
     NEAR_RIM_MM = 3.0
     NEAR_AXIS_MM = 30.0
+    LIFTED_MM = 6.0
 
     def __init__(self) -> None:
         self.result: dict[str, float] | None = None
         self._prev: dict[str, float] | None = None
+        self._down = False
 
     def update(self, stud: Mapping[str, float] | None, step: int) -> None:
-        if self.result is not None:
-            return
-        if (
-            stud is not None
-            and stud["above_rim_mm"] < self.NEAR_RIM_MM
-            and stud["offset_mm"] < self.NEAR_AXIS_MM
-        ):
-            before = self._prev if self._prev is not None else stud
-            self.result = {"step": step, **{k: round(float(v), 2) for k, v in before.items()}}
+        near = stud is not None and stud["offset_mm"] < self.NEAR_AXIS_MM
+        if near and stud["above_rim_mm"] < self.NEAR_RIM_MM and not self._down:
+            self._down = True
+            if self.result is None:
+                before = self._prev if self._prev is not None else stud
+                self.result = {"step": step, **{k: round(float(v), 2) for k, v in before.items()}}
+                self.result["approaches"] = 0
+            self.result["approaches"] += 1
+        elif self._down and (not near or stud["above_rim_mm"] > self.LIFTED_MM):
+            self._down = False  # lifted off: a later descent is a retry
         self._prev = dict(stud) if stud is not None else None
 
 
@@ -539,7 +544,10 @@ def _summarize_insertion(records: list[dict[str, Any]]) -> dict[str, Any]:
             bins[near] += 1
         else:
             bins["over_10mm"] += 1
+    retried = [r for r in records if (r.get("insertion") or {}).get("approaches", 0) > 1]
     return {
+        "retried": len(retried),  # episodes whose stud came down to the rim more than once
+        "retried_success": sum(bool(r["success"]) for r in retried),
         "median_offset_mm_success": median([r for r in records if r["success"]]),
         "median_offset_mm_failure": median(failed),
         "failures_by_offset": bins,
@@ -831,6 +839,11 @@ def format_summary(result: Mapping[str, Any]) -> str:
             f"{fmt(ins['median_offset_mm_success'])}, failures {fmt(ins['median_offset_mm_failure'])}; "
             "failures by offset " + "  ".join(f"{k}:{v}" for k, v in ins["failures_by_offset"].items())
         )
+        if ins.get("retried"):
+            lines.append(
+                f"retries        {ins['retried']} episodes lifted the stud off the rim and came down again; "
+                f"{ins['retried_success']} of them assembled"
+            )
     if result.get("errors"):
         lines.append(f"errors         {result['errors']} episodes crashed the simulator (see per_episode)")
     if result.get("episodes_per_min") is not None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cmaskill.rollout import PolicySpec, evaluate, primitives_in_order
+from cmaskill.rollout import PolicySpec, _InsertionApproach, evaluate, primitives_in_order
 from cmaskill_sim import names
 from cmaskill_sim.env import OneLegEnv
 from cmaskill_sim.expert import ScriptedExpert
@@ -21,6 +21,7 @@ def _episode(
         expert = ScriptedExpert(seed=seed, noise=noise, insert_offset=insert_offset, recovery=recovery)
         expert.reset(obs)
         labels, actions, insert_errors = [], [], []
+        approach = _InsertionApproach()
         for _ in range(env.config.max_steps):
             action = expert.act(obs)
             assert action.shape == (names.ACTION_DIM,) and action.dtype == np.float32
@@ -29,9 +30,11 @@ def _episode(
             if expert.primitive == "insert":  # stud tip to sleeve axis (m) in the state acted on
                 insert_errors.append(info["stud"]["offset_mm"] / 1000.0)
             obs, _, terminated, truncated, info = env.step(action)
+            approach.update(info.get("stud"), len(actions))
             if terminated or truncated:
                 break
         return {
+            "approaches": (approach.result or {}).get("approaches", 0),
             "info": info,
             "labels": labels,
             "actions": np.array(actions),
@@ -127,6 +130,8 @@ def test_recovery_demo_misses_lifts_and_retries() -> None:
     assert 0.0035 < np.median(errors[2:8]) < 0.0085
     assert errors[-1] < 0.001
     assert rec["labels"].count("insert") > plain["labels"].count("insert") + 6
+    # the runner's insertion record sees the miss and the retry
+    assert rec["approaches"] == 2 and plain["approaches"] == 1
     # the miss comes from its own stream: everything before the insertion is the same
     n = plain["labels"].index("insert")
     np.testing.assert_array_equal(plain["actions"][:n], rec["actions"][:n])

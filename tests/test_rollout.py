@@ -268,11 +268,33 @@ def test_insertion_approach_is_the_step_before_the_rim() -> None:
     ]
     for step, stud in enumerate(trace, start=1):
         approach.update(stud, step)
-    assert approach.result == {"step": 4, "offset_mm": 6.0, "above_rim_mm": 9.0, "tilt_deg": 2.0}
+    assert approach.result == {
+        "step": 4,
+        "offset_mm": 6.0,
+        "above_rim_mm": 9.0,
+        "tilt_deg": 2.0,
+        "approaches": 1,
+    }
     never = rollout._InsertionApproach()
     for step, stud in enumerate(trace[:3], start=1):
         never.update(stud, step)
     assert never.result is None
+
+
+def test_insertion_approaches_count_the_retries() -> None:
+    approach = rollout._InsertionApproach()
+    heights = [20.0, 2.0, 1.0, 4.0, 2.0, 8.0, 12.0, 2.5, -3.0, -6.0]  # down, a wobble, lifted, down again
+    for step, h in enumerate(heights, start=1):
+        approach.update({"offset_mm": 5.0, "above_rim_mm": h, "tilt_deg": 0.0}, step)
+    assert approach.result["approaches"] == 2 and approach.result["step"] == 2
+    records = [
+        {"success": True, "insertion": approach.result},
+        {"success": False, "insertion": {"offset_mm": 5.0, "approaches": 3}},
+        {"success": True, "insertion": {"offset_mm": 1.0, "approaches": 1}},
+        {"success": False, "insertion": None},
+    ]
+    summary = rollout._summarize_insertion(records)
+    assert summary["retried"] == 2 and summary["retried_success"] == 1
 
 
 def test_insertion_summary_bins_the_failures() -> None:
