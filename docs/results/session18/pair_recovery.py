@@ -26,7 +26,11 @@ for name, r in runs.items():
     ins = [e["insertion"] for e in r.values() if e.get("insertion")]
     within3 = sum(i["offset_mm"] < 3 for i in ins)
     retried = [e for e in r.values() if (e.get("insertion") or {}).get("approaches", 0) > 1]
-    retry = f"; retried {len(retried)}, of which assembled {sum(e['success'] for e in retried)}" if "rec" in name else ""
+    retry = (
+        f"; retried {len(retried)}, of which assembled {sum(e['success'] for e in retried)}"
+        if "rec" in name
+        else ""
+    )
     print(
         f"{name}: {sum(e['success'] for e in r.values())}/{len(r)}, stages {dict(stages)}; "
         f"first insertion within 3 mm {within3}{retry}"
