@@ -24,8 +24,8 @@ episode varies approach offsets, heights, speeds and the twist angle from the ex
 the demos show the insert servo's lateral corrections: without it the carry lands within a millimetre and
 the insert phase of every demo is a straight descent, which teaches a learned policy no correction.
 ``recovery`` (probability per episode) makes the episode's first insertion a deliberate miss: the stud
-comes down 4-8 mm off the sleeve axis until it stands on the rim or the top, then the expert lifts it
-about a centimetre, re-aligns over the axis and inserts, so the demos show a recovery from a missed
+comes down 4-8 mm off the sleeve axis until it stands on the sleeve's wall, then the expert lifts it
+about a centimetre, re-aligns over the axis and inserts (all labelled ``insert``), so the demos show a recovery from a missed
 insertion (learned policies miss by 3-10 mm and, trained on clean demos only, never retry).
 
 The script is a Python generator: each ``yield`` is one action, and ``self.obs`` always holds the
@@ -513,19 +513,12 @@ class ScriptedExpert:
         for _ in range(40):
             if not self._leg_held():
                 break  # the leg slipped out: nothing to insert (the episode will fail)
-            hole, tr = self._hole_world()
-            lp, lr = self._part(LEG_INDEX)
-            tip = lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z])
-            err_xy = hole[:2] - tip[:2]
-            # small-angle rotation that tips the leg's axis onto the sleeve axis
-            tilt = np.cross(lr[:, 2], tr[:, 2])
+            err_xy, tilt, cur_h = self._stud_error()
             aligned = np.linalg.norm(err_xy) < 0.0015 and np.linalg.norm(tilt) < math.radians(2.0)
             # lower only while aligned, except for the first centimetre (still well above the rim)
             if aligned or h > start_h - 0.01:
                 h = max(end_h, h - 0.004)
-            cur_h = float(tr[:, 2] @ (lp - hole))
-            if np.linalg.norm(tilt) > 1e-6:
-                self.cmd_rot = _axis_rot(tilt, 0.8 * float(np.linalg.norm(tilt))) @ self.cmd_rot
+            self._tilt_onto_axis(tilt)
             self.cmd_pos = self.cmd_pos + np.array([0.8 * err_xy[0], 0.8 * err_xy[1], h - cur_h])
             yield self._action()
             if h <= end_h and cur_h <= end_h + 0.002:
@@ -535,6 +528,18 @@ class ScriptedExpert:
         yield from self._goto(
             self.cmd_pos + 0.06 * back + [0, 0, 0.02], speed=cfg.slow_speed * 1.5, settle=0, noisy=True
         )
+
+    def _stud_error(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The stud tip's offset to the sleeve axis (2,), the small-angle rotation (3,) that tips the
+        leg's axis onto the sleeve's, and the leg centre's height over the top's centre along its axis."""
+        hole, tr = self._hole_world()
+        lp, lr = self._part(LEG_INDEX)
+        tip = lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z])
+        return hole[:2] - tip[:2], np.cross(lr[:, 2], tr[:, 2]), float(tr[:, 2] @ (lp - hole))
+
+    def _tilt_onto_axis(self, tilt: np.ndarray) -> None:
+        if np.linalg.norm(tilt) > 1e-6:
+            self.cmd_rot = _axis_rot(tilt, 0.8 * float(np.linalg.norm(tilt))) @ self.cmd_rot
 
     def _insert_miss(self, start_h: float, end_h: float) -> Generator[Action, None, float]:
         """A deliberate miss (``recovery``): come down ``miss_offset`` off the sleeve axis until the
@@ -546,29 +551,22 @@ class ScriptedExpert:
         for _ in range(25):
             if not self._leg_held():
                 break
-            hole, tr = self._hole_world()
-            lp, lr = self._part(LEG_INDEX)
-            tip = lp + lr @ np.array([0.0, 0.0, STUD_TIP_Z])
-            cur_h = float(tr[:, 2] @ (lp - hole))
+            err_xy, tilt, cur_h = self._stud_error()
             # the leg stops following the commanded descent: the stud is standing on the wall
             stalled = stalled + 1 if prev_h is not None and prev_h - cur_h < 0.0008 else 0
             if stalled >= 2 or cur_h <= end_h:
                 break
             prev_h = cur_h
             h = max(end_h, h - 0.004)
-            err_xy = hole[:2] + self.miss_offset - tip[:2]
-            tilt = np.cross(lr[:, 2], tr[:, 2])
-            if np.linalg.norm(tilt) > 1e-6:
-                self.cmd_rot = _axis_rot(tilt, 0.8 * float(np.linalg.norm(tilt))) @ self.cmd_rot
+            err_xy = err_xy + self.miss_offset
+            self._tilt_onto_axis(tilt)
             # lower by at most the step: a stud standing on the wall is not pushed down ever harder
             dz = max(-0.006, min(0.0, h - cur_h))
             self.cmd_pos = self.cmd_pos + np.array([0.8 * err_xy[0], 0.8 * err_xy[1], dz])
             yield self._action()
         # stay down a moment (the touch shows in the tactile and the proprio), then lift straight up
         yield from self._hold(2)
-        hole, tr = self._hole_world()
-        lp, _ = self._part(LEG_INDEX)
-        cur_h = float(tr[:, 2] @ (lp - hole))
+        _, _, cur_h = self._stud_error()
         resume_h = ASSEMBLED_Z + H_MAX + 0.008  # stud tip ~9 mm above the rim
         lift = max(0.0, resume_h - cur_h)
         yield from self._goto(self.cmd_pos + np.array([0.0, 0.0, lift]), speed=0.005, settle=2)

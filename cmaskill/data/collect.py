@@ -215,9 +215,7 @@ class CollectConfig:
     max_steps: int = names.MAX_EPISODE_STEPS
     noise: float | None = None  # expert action noise; None = the expert's default
     insert_offset: float | None = None  # expert's carry-end error radius (m); None = the expert's default
-    recovery: float | None = (
-        None  # share of episodes whose first insertion is a miss and retry; None = default
-    )
+    recovery: float | None = None  # share of episodes with a missed first insertion and a retry
     keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
     live_images: bool = False  # render cameras during the run (default: afterwards from the states)
     max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
