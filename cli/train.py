@@ -55,6 +55,11 @@ def train_cmd(
         help="Last steps of each demo: pad (train on every step; actions past the end repeat the last) "
         "or drop (no window whose executed actions run past the end, as Diffusion Policy).",
     ),
+    deliberate: str = typer.Option(
+        "keep",
+        help="Steps of a deliberate mistake (collect --recovery): keep (imitate them like any step) or "
+        "skip (no training window whose executed actions include one: learn the recovery, not the miss).",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the multi-modal CMA diffusion policy (works under `torchrun --nproc_per_node N` too)."""
@@ -79,6 +84,7 @@ def train_cmd(
         threads=threads,
         primitive_balance=primitive_balance,
         end_windows=end_windows,
+        deliberate=deliberate,
     )
     result = train(cfg, progress=progress)
     if result.world_size == 1 or os.environ.get("RANK", "0") == "0":

@@ -78,6 +78,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 END_WINDOWS: tuple[str, ...] = ("pad", "drop")
+DELIBERATE: tuple[str, ...] = ("keep", "skip")
 
 
 @dataclass
@@ -129,6 +130,10 @@ class TrainConfig:
     # steps whose n_action_steps executed actions would reach past the end are not training windows
     # (Diffusion Policy's pad_after = n_action_steps - 1). Validation windows are the same either way.
     end_windows: str = "pad"
+    # steps of a deliberate mistake (collect --recovery): "keep" = imitated like any step; "skip" = no
+    # training window whose executed actions include one (the policy learns the recovery, not the miss).
+    # Validation windows are the same either way.
+    deliberate: str = "keep"
 
     def __post_init__(self) -> None:
         if isinstance(self.modalities, (list, tuple)):
@@ -170,6 +175,10 @@ class TrainConfig:
         if self.end_windows not in END_WINDOWS:
             raise UserError(
                 f"TrainConfig.end_windows={self.end_windows!r} invalid; choose one of {list(END_WINDOWS)}"
+            )
+        if self.deliberate not in DELIBERATE:
+            raise UserError(
+                f"TrainConfig.deliberate={self.deliberate!r} invalid; choose one of {list(DELIBERATE)}"
             )
         for name in ("eval_every", "checkpoint_every", "num_workers"):
             value = getattr(self, name)
@@ -667,6 +676,8 @@ def train(
     # passed only when used, so a dataset_factory that predates end_margin (the tests' fakes) still works
     margin = end_window_margin(cfg.end_windows, policy_cfg.n_action_steps)
     end = {"end_margin": margin} if margin else {}
+    if cfg.deliberate == "skip":
+        end["skip_deliberate"] = policy_cfg.n_action_steps
     train_ds = make_dataset(mask=cfg.train_mask, **common, **end)
     if len(train_ds) == 0:
         raise UserError(

@@ -183,6 +183,7 @@ class ScriptedExpert:
         self.base_config = config or ExpertConfig()
         self.rng = np.random.default_rng(self.seed)
         self.primitive: str | None = None
+        self.deliberate = False  # True on the steps of a deliberate miss (``recovery``): not to imitate
         self.obs: Mapping[str, np.ndarray] = {}
         self._script: Script | None = None
         self._last: Action | None = None
@@ -196,6 +197,7 @@ class ScriptedExpert:
         self.obs = obs
         self._com_poses = self._detect_com()
         self.primitive = names.PRIMITIVES[0]
+        self.deliberate = False
         self.stats = {
             "screw_cycles": 0,
             "base_attempts": 0,
@@ -548,6 +550,7 @@ class ScriptedExpert:
         self.stats["insert_misses"] += 1
         self.stats["insert_attempts"] += 1
         h, prev_h, stalled = start_h, None, 0
+        self.deliberate = True
         for _ in range(25):
             if not self._leg_held():
                 break
@@ -566,6 +569,7 @@ class ScriptedExpert:
             yield self._action()
         # stay down a moment (the touch shows in the tactile and the proprio), then lift straight up
         yield from self._hold(2)
+        self.deliberate = False  # from here on the demo shows the recovery
         _, _, cur_h = self._stud_error()
         resume_h = ASSEMBLED_Z + H_MAX + 0.008  # stud tip ~9 mm above the rim
         lift = max(0.0, resume_h - cur_h)

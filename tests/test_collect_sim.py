@@ -12,6 +12,7 @@ import pytest
 
 from cmaskill.data import schema
 from cmaskill.data.collect import CollectConfig, collect, run_expert_episode
+from cmaskill.data.dataset import WindowDataset
 from cmaskill.data.info import describe
 from cmaskill_sim import names
 
@@ -59,3 +60,17 @@ def test_short_real_collect_keeps_failures_with_images(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_full_expert_episode_images_after_equal_live() -> None:
     _same_episode(dict(SHORT, image_size=96, max_steps=700), seed=0)
+
+
+def test_recovery_collect_marks_the_deliberate_steps(tmp_path: Path) -> None:
+    out = tmp_path / "rec.h5"
+    cfg = CollectConfig(n=1, out=str(out), seed=4, recovery=1.0, cameras=(), workers=1, max_attempts=1)
+    assert collect(cfg, progress=False)["successful_demos"] == 1
+    assert describe(out)["recovery_demos"] == 1
+    with h5py.File(out, "r") as f:
+        marked = f["data/demo_0"][schema.DELIBERATE][()]
+        labels = f["data/demo_0"][schema.PRIMITIVE][()]
+    assert marked.any() and set(labels[marked == 1].tolist()) == {names.PRIMITIVES.index("insert")}
+    keep = WindowDataset(out, [names.PROPRIO], mask=None)
+    skip = WindowDataset(out, [names.PROPRIO], mask=None, skip_deliberate=8)
+    assert len(keep) - len(skip) == int(marked.sum()) + 7  # each marked step and the 7 windows before it

@@ -79,6 +79,25 @@ def test_windows_pad_by_repetition_at_both_ends(coded_file: Path) -> None:
     assert mid["obs"][names.TACTILE].shape == (2, names.TACTILE_DIM)
 
 
+def test_skip_deliberate_drops_the_windows_that_execute_a_deliberate_step(tmp_path: Path) -> None:
+    path = tmp_path / "deliberate.h5"
+    n, marked = 30, np.zeros(30, np.uint8)
+    marked[10:14] = 1  # steps 10-13: a mistake made on purpose
+    with DemoWriter.create(path, {"env_name": names.ENV_ID}, {"seed": 0}) as w:
+        w.append(_coded_episode(0, n), attempt=0)  # a demo without the dataset keeps every window
+        ep = _coded_episode(1, n)
+        ep.deliberate = marked
+        w.append(ep, attempt=1)
+    full = WindowDataset(path, [names.PROPRIO], mask=None)
+    cut = WindowDataset(path, [names.PROPRIO], mask=None, skip_deliberate=8)
+    steps = {(int(d), int(t)) for d, t in cut.steps}
+    # in demo 1 the windows t = 3 .. 13 execute (t .. t+7) one of the marked steps; nothing else goes
+    assert steps == {(d, t) for d, t in map(tuple, full.steps.tolist())} - {(1, t) for t in range(3, 14)}
+    assert len(cut) == len(full) - 11
+    with pytest.raises(UserError, match="skip_deliberate"):
+        WindowDataset(path, [names.PROPRIO], mask=None, skip_deliberate=-1)
+
+
 def test_end_margin_drops_the_windows_whose_executed_actions_are_padding(coded_file: Path) -> None:
     full = WindowDataset(coded_file, [names.PROPRIO], mask=None, obs_steps=2, horizon=16)
     cut = WindowDataset(coded_file, [names.PROPRIO], mask=None, obs_steps=2, horizon=16, end_margin=7)

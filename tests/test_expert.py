@@ -20,12 +20,13 @@ def _episode(
         obs, info = env.reset(seed=seed)
         expert = ScriptedExpert(seed=seed, noise=noise, insert_offset=insert_offset, recovery=recovery)
         expert.reset(obs)
-        labels, actions, insert_errors = [], [], []
+        labels, actions, insert_errors, deliberate = [], [], [], []
         approach = _InsertionApproach()
         for _ in range(env.config.max_steps):
             action = expert.act(obs)
             assert action.shape == (names.ACTION_DIM,) and action.dtype == np.float32
             labels.append(expert.primitive)
+            deliberate.append(expert.deliberate)
             actions.append(action)
             if expert.primitive == "insert":  # stud tip to sleeve axis (m) in the state acted on
                 insert_errors.append(info["stud"]["offset_mm"] / 1000.0)
@@ -35,6 +36,7 @@ def _episode(
                 break
         return {
             "approaches": (approach.result or {}).get("approaches", 0),
+            "deliberate": np.array(deliberate),
             "info": info,
             "labels": labels,
             "actions": np.array(actions),
@@ -130,6 +132,11 @@ def test_recovery_demo_misses_lifts_and_retries() -> None:
     assert 0.0035 < np.median(errors[2:8]) < 0.0085
     assert errors[-1] < 0.001
     assert rec["labels"].count("insert") > plain["labels"].count("insert") + 6
+    # the miss's descent (not the lift and the retry) is marked deliberate: one run of steps inside insert
+    marked = np.flatnonzero(rec["deliberate"])
+    assert not plain["deliberate"].any() and 3 <= marked.size <= 27
+    assert np.all(np.diff(marked) == 1) and {rec["labels"][t] for t in marked} == {"insert"}
+    assert rec["labels"][marked[-1] + 1] == "insert"  # the recovery follows, still labelled insert
     # the runner's insertion record sees the miss and the retry
     assert rec["approaches"] == 2 and plain["approaches"] == 1
     # the miss comes from its own stream: everything before the insertion is the same

@@ -251,6 +251,8 @@ def test_config_validation() -> None:
         TrainConfig(data="x.h5", primitive_balance=1.5)
     with pytest.raises(UserError, match="end_windows"):
         TrainConfig(data="x.h5", end_windows="trim")
+    with pytest.raises(UserError, match="deliberate"):
+        TrainConfig(data="x.h5", deliberate="drop")
     cfg = TrainConfig(data="x.h5", modalities="tactile,proprio")
     assert cfg.policy_config().modalities == (names.PROPRIO, names.TACTILE)
     assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
@@ -341,3 +343,8 @@ def test_end_windows_drop_trains_only_on_windows_with_recorded_executed_actions(
     assert docs[0]["train_windows"] - docs[1]["train_windows"] == dropped > 0
     assert docs[0]["valid_windows"] == docs[1]["valid_windows"]  # validation is the same either way
     assert docs[1]["train"]["end_windows"] == "drop"
+    # demos without deliberate steps (this file's) keep every window with deliberate="skip"
+    skip = train(tiny_cfg(demo_file, tmp_path / "skip", steps=1, deliberate="skip"), progress=False)
+    assert skip.steps == 1
+    doc = json.loads((tmp_path / "skip" / "config.json").read_text())
+    assert doc["train_windows"] == docs[0]["train_windows"] and doc["train"]["deliberate"] == "skip"

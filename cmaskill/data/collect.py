@@ -40,7 +40,7 @@ def record_episode(env: Any, policy: Any, seed: int) -> Episode:
     obs, info = env.reset(seed=seed)
     policy.reset(obs)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
-    actions, rewards, dones, states, labels = [], [], [], [], []
+    actions, rewards, dones, states, labels, deliberate = [], [], [], [], [], []
     prim_index = {p: i for i, p in enumerate(names.PRIMITIVES)}
     done = False
     while not done:
@@ -49,6 +49,7 @@ def record_episode(env: Any, policy: Any, seed: int) -> Episode:
         states.append(np.asarray(env.get_state(), dtype=np.float64))
         action = np.asarray(policy.act(obs), dtype=np.float32)
         labels.append(prim_index.get(getattr(policy, "primitive", None), -1))
+        deliberate.append(bool(getattr(policy, "deliberate", False)))
         obs, reward, terminated, truncated, info = env.step(action)
         done = bool(terminated or truncated)
         actions.append(action)
@@ -68,6 +69,7 @@ def record_episode(env: Any, policy: Any, seed: int) -> Episode:
         success=bool(info.get("success", False)),
         seed=seed,
         info=kept,
+        deliberate=np.asarray(deliberate, dtype=np.uint8) if any(deliberate) else None,
     )
 
 

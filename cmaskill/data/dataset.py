@@ -81,6 +81,9 @@ class WindowDataset(Dataset):
     ``end_margin`` drops the last ``end_margin`` steps of every demo as windows (their frames still serve
     as observations and actions of earlier windows): with ``n_action_steps - 1`` the actions a policy
     executes from a window are always recorded ones, never the repeated last action that pads the end.
+    ``skip_deliberate`` = k > 0 drops every window whose first k actions (the executed ones, with
+    ``n_action_steps``) include a step marked ``deliberate`` (a mistake made on purpose by
+    ``collect --recovery``), so the recovery is imitated and the mistake is not.
     Low-dim arrays are read once into memory. Images too when ``images_in_memory`` is True, or None and
     their decoded size is at most ``IMAGE_MEMORY_BUDGET`` (50 demos at 96x96: ~0.6 GB); otherwise they
     are read (and un-gzipped) per item from the lazily opened file, which costs about a fifth of a
@@ -99,6 +102,7 @@ class WindowDataset(Dataset):
         label_subset: Sequence[int] | None = None,
         images_in_memory: bool | None = None,
         end_margin: int = 0,
+        skip_deliberate: int = 0,
     ) -> None:
         if isinstance(modalities, str):
             modalities = [modalities]
@@ -110,6 +114,8 @@ class WindowDataset(Dataset):
             raise UserError(f"horizon must be >= obs_steps ({obs_steps}), got {horizon}")
         if int(end_margin) < 0:
             raise UserError(f"end_margin must be >= 0, got {end_margin}")
+        if int(skip_deliberate) < 0:
+            raise UserError(f"skip_deliberate must be >= 0, got {skip_deliberate}")
         self.path = os.fspath(path)
         self.modalities = list(dict.fromkeys(modalities))
         self.obs_steps, self.horizon = int(obs_steps), int(horizon)
@@ -144,6 +150,13 @@ class WindowDataset(Dataset):
             self._lowdim = {
                 m: [data[d][schema.OBS][m][()].astype(np.float32) for d in self.demo_keys] for m in lowdim
             }
+            # steps of a deliberate mistake (collect --recovery); demos without any have no dataset
+            self._deliberate = [
+                data[d][schema.DELIBERATE][()].astype(bool)
+                if schema.DELIBERATE in data[d]
+                else np.zeros(int(n), dtype=bool)
+                for d, n in zip(self.demo_keys, self.lengths, strict=True)
+            ]
             self._primitive = []
             for d, n in zip(self.demo_keys, self.lengths, strict=True):
                 if schema.PRIMITIVE in data[d]:
@@ -181,6 +194,11 @@ class WindowDataset(Dataset):
             ok = np.ones(int(n), dtype=bool)
             if end_margin:
                 ok[max(0, int(n) - int(end_margin)) :] = False
+            if skip_deliberate and self._deliberate[i].any():
+                # no window whose first skip_deliberate actions include a step of the deliberate mistake
+                k = int(skip_deliberate)
+                bad = np.convolve(self._deliberate[i].astype(np.int64), np.ones(k, dtype=np.int64))[k - 1 :]
+                ok &= bad[: int(n)] == 0
             if primitives is not None:
                 ok &= np.isin(self._primitive[i], np.asarray(list(primitives), dtype=np.int64))
             if label_subset is not None:

@@ -34,6 +34,8 @@ class Episode:
     success: bool
     seed: int
     info: dict[str, Any] = field(default_factory=dict)  # JSON-able extras (e.g. final stage)
+    # (N,) uint8, 1 on the steps of a deliberate mistake (collect --recovery); None = none in the episode
+    deliberate: np.ndarray | None = None
     cpu_s: float = 0.0  # CPU seconds the source spent (for the summary; never written to the file)
 
     @property
@@ -51,6 +53,8 @@ class Episode:
             "dones": (self.dones, (n,)),
             "primitive": (self.primitive, (n,)),
         }
+        if self.deliberate is not None:
+            expect["deliberate"] = (self.deliberate, (n,))
         for key, (arr, shape) in expect.items():
             if arr.shape != shape:
                 raise ValueError(f"episode {key} has shape {arr.shape}, expected {shape}")

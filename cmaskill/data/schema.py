@@ -10,6 +10,8 @@ Layout::
         dones     (N,)    uint8
         states    (N, S)  float64   env.get_state() before step t (restores obs t)
         primitive (N,)    int64     expert label, index into primitive_names
+        deliberate (N,)   uint8     1 on the steps of a mistake made on purpose (collect --recovery);
+                                    only in demos that have one
         obs/<key> (N, ...)          names.CAMERAS uint8 HWC, proprio/tactile/parts_poses float32
     mask/train, mask/valid      byte-string arrays of demo names (about 90/10 by demo, seeded)
     mask/failed                 only when failed episodes are kept
@@ -33,6 +35,7 @@ REWARDS = "rewards"
 DONES = "dones"
 STATES = "states"
 PRIMITIVE = "primitive"
+DELIBERATE = "deliberate"  # (N,) uint8, only in demos with a deliberate mistake (collect --recovery)
 DEMO_DATASETS: tuple[str, ...] = (ACTIONS, REWARDS, DONES, STATES, PRIMITIVE)
 
 # Observation keys a collected file holds, in storage order (images first).

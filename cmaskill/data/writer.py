@@ -219,6 +219,8 @@ class DemoWriter:
         )
         prim = grp.create_dataset(schema.PRIMITIVE, data=episode.primitive.astype(np.int64, copy=False))
         prim.attrs["names"] = json.dumps(list(names.PRIMITIVES))
+        if episode.deliberate is not None:
+            grp.create_dataset(schema.DELIBERATE, data=episode.deliberate.astype(np.uint8, copy=False))
         grp.attrs[schema.NUM_SAMPLES] = episode.num_samples
         grp.attrs[schema.DEMO_SEED] = int(episode.seed)
         grp.attrs[schema.DEMO_ATTEMPT] = int(attempt)
