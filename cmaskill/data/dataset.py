@@ -150,12 +150,13 @@ class WindowDataset(Dataset):
             self._lowdim = {
                 m: [data[d][schema.OBS][m][()].astype(np.float32) for d in self.demo_keys] for m in lowdim
             }
-            # steps of a deliberate mistake (collect --recovery); demos without any have no dataset
-            self._deliberate = [
-                data[d][schema.DELIBERATE][()].astype(bool)
-                if schema.DELIBERATE in data[d]
-                else np.zeros(int(n), dtype=bool)
-                for d, n in zip(self.demo_keys, self.lengths, strict=True)
+            # steps of a deliberate mistake (collect --recovery), read only when windows skip them;
+            # None for a demo without any (it has no such dataset)
+            deliberate = [
+                data[d][schema.DELIBERATE][()].astype(np.int64)
+                if skip_deliberate and schema.DELIBERATE in data[d]
+                else None
+                for d in self.demo_keys
             ]
             self._primitive = []
             for d, n in zip(self.demo_keys, self.lengths, strict=True):
@@ -194,11 +195,10 @@ class WindowDataset(Dataset):
             ok = np.ones(int(n), dtype=bool)
             if end_margin:
                 ok[max(0, int(n) - int(end_margin)) :] = False
-            if skip_deliberate and self._deliberate[i].any():
+            if deliberate[i] is not None:
                 # no window whose first skip_deliberate actions include a step of the deliberate mistake
                 k = int(skip_deliberate)
-                bad = np.convolve(self._deliberate[i].astype(np.int64), np.ones(k, dtype=np.int64))[k - 1 :]
-                ok &= bad[: int(n)] == 0
+                ok &= np.convolve(deliberate[i], np.ones(k, dtype=np.int64))[k - 1 : k - 1 + int(n)] == 0
             if primitives is not None:
                 ok &= np.isin(self._primitive[i], np.asarray(list(primitives), dtype=np.int64))
             if label_subset is not None:

@@ -76,11 +76,9 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
                 n = 0
             lengths.append(int(n))
             success += bool(grp.attrs.get(schema.DEMO_SUCCESS, True))
-            try:
-                expert = json.loads(grp.attrs.get("info", "{}")).get("expert") or {}
-            except (TypeError, ValueError, AttributeError):
-                expert = {}
-            recovery += int(expert.get("insert_misses", 0) > 0)
+            info = _attr(grp.attrs.get("info", "{}"))
+            expert = info.get("expert") if isinstance(info, dict) else None
+            recovery += isinstance(expert, dict) and expert.get("insert_misses", 0) > 0
 
             def visit(name: str, obj: Any, grp: h5py.Group = grp, d: str = d, n: int = int(n)) -> None:
                 if not isinstance(obj, h5py.Dataset):
