@@ -673,12 +673,13 @@ def train(
         labels=labels,
         label_subset=cfg.label_subset,
     )
-    # passed only when used, so a dataset_factory that predates end_margin (the tests' fakes) still works
+    # filters of the training windows only (validation sees every window); passed only when used, so a
+    # dataset_factory that predates them (the tests' fakes) still works
     margin = end_window_margin(cfg.end_windows, policy_cfg.n_action_steps)
-    end = {"end_margin": margin} if margin else {}
+    train_only = {"end_margin": margin} if margin else {}
     if cfg.deliberate == "skip":
-        end["skip_deliberate"] = policy_cfg.n_action_steps
-    train_ds = make_dataset(mask=cfg.train_mask, **common, **end)
+        train_only["skip_deliberate"] = policy_cfg.n_action_steps
+    train_ds = make_dataset(mask=cfg.train_mask, **common, **train_only)
     if len(train_ds) == 0:
         raise UserError(
             f"no training windows in {cfg.data} (mask {cfg.train_mask!r}, label_subset {cfg.label_subset})"

@@ -2,7 +2,7 @@
 skip`) against each other, against the same arms with the miss kept (session 18) and against the
 clean-demo arms (session 15); every arm from the same 22 000-step base, training seed 0, `drop`, the
 same 200 env seeds, paired by env seed. Prints success, furthest stages, where the first insertion
-came down, how many episodes retried, and the paired differences.
+came down, how many episodes retried, and the paired differences (session 18's pairings included).
 
 Run from docs/results/ (it reads the per-episode JSONs of sessions 15, 18 and 19 there)."""
 
@@ -71,6 +71,8 @@ for a, b in (
     ("flat", "flat_skip"),
     ("hier", "hier_skip"),
     ("flat_rec", "hier_rec"),
+    ("flat", "flat_rec"),
+    ("hier", "hier_rec"),
     ("flat", "hier"),
 ):
     paired(a, b)
