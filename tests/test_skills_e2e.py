@@ -161,6 +161,51 @@ def test_comparison_draws_are_deterministic_and_average(skills_run) -> None:
         flat.compute_loss(batch, reduction="sum")
 
 
+def test_comparison_leaves_out_deliberate_windows_when_a_side_skipped_them(skills_run, tmp_path) -> None:
+    """A side trained with --deliberate skip: the windows whose executed actions include a marked step
+    are not scored (for both sides), the others are; with every side at keep nothing is left out."""
+    import shutil
+
+    import h5py
+
+    from cmaskill.policy import DiffusionPolicy
+    from cmaskill.skills.compare import deliberate_skip_steps, score_policies, write_tables
+    from cmaskill.skills.labels import expert_labels, mask, open_demo_file
+
+    root, data, manifest, _ = skills_run
+    flat = DiffusionPolicy.load(root / "flat")
+    skills = [DiffusionPolicy.load(root / "skills" / s["dir"]) for s in manifest["skills"]]
+    assert deliberate_skip_steps(flat, *skills) == 0
+    k = flat.config.n_action_steps
+    marked = str(tmp_path / "marked.h5")
+    shutil.copy(data, marked)
+    with h5py.File(marked, "a") as f:  # as collect --recovery marks a miss: the first 2 insert steps
+        demo = sorted(mask(f, "valid"))[0]
+        prim = f["data"][demo]["primitive"][:]
+        d = np.zeros(len(prim), np.uint8)
+        d[np.flatnonzero(prim == 4)[:2]] = 1
+        f["data"][demo].create_dataset("deliberate", data=d)
+    # the windows of that demo whose first k actions include a marked step, per primitive
+    hit = np.array([d[t : t + k].any() for t in range(len(d))])
+    lost = {p: int((hit & (prim == p)).sum()) for p in range(len(names.PRIMITIVES))}
+    assert lost[3] > 0 and lost[4] == 2
+
+    with open_demo_file(marked) as f:
+        lab = expert_labels(f)
+    full = score_policies(marked, lab, flat, skills, per_group=10_000)
+    flat.metadata.setdefault("train_config", {})["deliberate"] = "skip"
+    assert deliberate_skip_steps(flat, *skills) == k
+    cut = score_policies(marked, lab, flat, skills, per_group=10_000, skip_deliberate=k)
+    assert full["skip_deliberate"] == 0 and cut["skip_deliberate"] == k
+    for a, b in zip(full["primitives"], cut["primitives"], strict=True):
+        p = list(names.PRIMITIVES).index(a["name"])
+        assert a["windows"] - b["windows"] == lost[p]
+    write_tables(cut, tmp_path, expert=True)
+    assert "are left out" in (tmp_path / "comparison.md").read_text()
+    write_tables(full, tmp_path, expert=True)
+    assert "are left out" not in (tmp_path / "comparison.md").read_text()
+
+
 def _valid_windows(data, policy):
     from cmaskill.data.dataset import WindowDataset
 

@@ -17,6 +17,11 @@ Outputs: ``comparison.csv`` / ``comparison.md`` (per primitive, and per skill la
 not the expert's) and ``comparison.png`` (validation-loss curves over the share of each policy's
 budget spent, from the runs' metrics.csv; at share 1 the skills together have used the same total
 steps as the baseline).
+
+Runs trained with ``--deliberate skip`` never imitate the steps of a deliberate mistake
+(collect --recovery): when either side was, the windows whose executed actions include such a step
+are left out of the comparison for both (``deliberate_skip_steps``), so it scores only windows both
+sides were trained to imitate.
 """
 
 from __future__ import annotations
@@ -142,6 +147,7 @@ def score_policies(
     seed: int = 0,
     dataset_factory=None,
     draws: int = 1,
+    skip_deliberate: int = 0,
 ) -> dict[str, Any]:
     """Losses of the baseline and the routed skill policies on identical windows and noise.
 
@@ -149,7 +155,8 @@ def score_policies(
     evenly spaced ones, each scored with ``draws`` noise draws. Returns {"primitives": [row per
     expert primitive], "skills": [row per skill label]}, a row being {name, windows, demos,
     baseline_loss, skills_loss, ratio, ratio_low, ratio_high} (the ratio's 95 % interval from the
-    paired per-window differences, see ``paired_difference``).
+    paired per-window differences, see ``paired_difference``). ``skip_deliberate`` = k > 0 leaves out
+    the windows whose first k actions include a deliberate-mistake step (WindowDataset's option).
     """
     if dataset_factory is None:
         from cmaskill.data.dataset import WindowDataset as dataset_factory
@@ -161,6 +168,8 @@ def score_policies(
     pairs, prim_names = _groups(data, lab)
     acc: dict[str, list] = defaultdict(list)  # name -> [(baseline losses, skill losses, demo ids)]
     batch_seed = seed
+    # passed only when used, so a dataset_factory without the option (the tests' fakes) still works
+    only = {"skip_deliberate": int(skip_deliberate)} if skip_deliberate else {}
     for p, lbl in pairs:
         ds = dataset_factory(
             path=data,
@@ -171,6 +180,7 @@ def score_policies(
             primitives=[p],
             labels=None if lab.is_expert else lab.labels,
             label_subset=[lbl],
+            **only,
         )
         if len(ds) == 0:
             continue
@@ -199,7 +209,15 @@ def score_policies(
 
     prims = [row(f"p:{n}", n) for n in prim_names if f"p:{n}" in acc]
     skills = [row(f"s:{n}", n) for n in lab.skill_names if f"s:{n}" in acc]
-    return {"primitives": prims, "skills": skills, "draws": draws}
+    return {"primitives": prims, "skills": skills, "draws": draws, "skip_deliberate": int(skip_deliberate)}
+
+
+def deliberate_skip_steps(*policies) -> int:
+    """The k for ``score_policies(skip_deliberate=k)``: 0 when every policy imitated the deliberate
+    mistakes' steps (``--deliberate keep``, the default), else the largest n_action_steps (a window is
+    left out when the executed actions of any side include a marked step)."""
+    skipping = [p for p in policies if p.metadata.get("train_config", {}).get("deliberate") == "skip"]
+    return max((int(p.config.n_action_steps) for p in policies), default=0) if skipping else 0
 
 
 def write_tables(result: dict[str, Any], out: Path, expert: bool) -> None:
@@ -261,6 +279,12 @@ def write_tables(result: dict[str, Any], out: Path, expert: bool) -> None:
         "interval comes from the paired per-window differences with the validation demos as the "
         "independent units (cluster-robust standard error, t with demos - 1 degrees of freedom)."
     )
+    if result.get("skip_deliberate"):
+        lines.append(
+            f"Windows whose first {result['skip_deliberate']} actions include a step of a deliberate mistake "
+            "(collect --recovery) are left out: a side was trained with --deliberate skip, so only windows "
+            "both sides were trained to imitate are scored."
+        )
     (out / "comparison.md").write_text("\n".join(lines) + "\n")
 
 
@@ -360,7 +384,14 @@ def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: boo
     baseline = DiffusionPolicy.load(cfg.baseline, "cpu")
     skills = [DiffusionPolicy.load(out / p.dir, "cpu") for p in plans]
     result = score_policies(
-        cfg.data, lab, baseline, skills, per_group=cfg.compare_windows, seed=cfg.seed, draws=cfg.compare_draws
+        cfg.data,
+        lab,
+        baseline,
+        skills,
+        per_group=cfg.compare_windows,
+        seed=cfg.seed,
+        draws=cfg.compare_draws,
+        skip_deliberate=deliberate_skip_steps(baseline, *skills),
     )
     write_tables(result, out, lab.is_expert)
     meta = read_policy_config(cfg.baseline).get("metadata", {})

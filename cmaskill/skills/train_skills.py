@@ -436,7 +436,10 @@ def format_report(manifest: Mapping[str, Any]) -> str:
     if comp:
         rows = comp["primitives"]
         wins = sum(r["skills_loss"] < r["baseline_loss"] for r in rows)
-        lines.append(f"validation loss, skills vs whole trajectory: lower on {wins}/{len(rows)} primitives")
+        left_out = " (windows of deliberate mistakes left out)" if comp.get("skip_deliberate") else ""
+        lines.append(
+            f"validation loss, skills vs whole trajectory: lower on {wins}/{len(rows)} primitives{left_out}"
+        )
         for r in rows:
             ci = (
                 f"  ratio {r['ratio']:.3f} (95 % {r['ratio_low']:.3f}–{r['ratio_high']:.3f})"
