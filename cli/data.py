@@ -37,6 +37,16 @@ def collect(
         "the axis, down onto the sleeve wall), then lifts, re-aligns and inserts: demos that show a "
         "recovery (default: the expert's own, none).",
     ),
+    takeover: str | None = typer.Option(
+        None,
+        help="Expert relabelling of a learned policy's own misses: the run (a `cmaskill train` or "
+        "`train-skills` run) drives each episode until its first insertion; when that misses the sleeve "
+        "axis, the expert takes over from there (lift, re-align, insert, screw) and the demo is the "
+        "policy's last steps (marked, never imitated with `train --deliberate skip`) plus the expert's.",
+    ),
+    takeover_min_offset: float = typer.Option(
+        2.0, help="With --takeover: a first insertion at least this far off the axis (mm) is a miss."
+    ),
     keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
     live_images: bool = typer.Option(
         False, help="Render cameras during the run (default: re-render successes from states)."
@@ -63,6 +73,7 @@ def collect(
         noise=noise,
         insert_offset=insert_offset,
         recovery=recovery,
+        takeover=None if takeover is None else {"policy": takeover, "min_offset_mm": takeover_min_offset},
         keep_failures=keep_failures,
         live_images=live_images,
         max_attempts=max_attempts,
@@ -83,12 +94,32 @@ def collect(
             + (f" ({cpu:.1f} worker CPU s per demo)" if cpu else "")
             + f"; {s['file_bytes'] / 1e6:.1f} MB"
         )
+        if s["failure_reasons"] and takeover is not None:
+            typer.echo(
+                "failed attempts: " + "; ".join(f"{n} {why}" for why, n in s["failure_reasons"].items())
+            )
     if s["interrupted"]:
         typer.echo(f"interrupted: finished demos kept; continue with --resume --out {out}", err=True)
         raise typer.Exit(130)
     if not s["complete"]:
         typer.echo(f"only {s['successful_demos']} of {n} demos after {s['attempts']} attempts", err=True)
         raise typer.Exit(1)
+
+
+@app.command()
+def merge(
+    inputs: list[str] = typer.Argument(..., help="Demo files; the first keeps its validation demos."),
+    out: str = typer.Option(..., "--out", help="Merged HDF5 file to write."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
+) -> None:
+    """One training file from several demo files: the first as it is, the others' demos added to train."""
+    from cmaskill.data.merge import merge_demo_files
+
+    s = merge_demo_files(inputs, out, overwrite=overwrite)
+    typer.echo(
+        f"{s['path']}: {s['demos']} demos ({s['added']} added to mask/train; the {s['valid']} validation "
+        "demos are the first file's)"
+    )
 
 
 @app.command()

@@ -71,6 +71,9 @@ LEG_INDEX = names.PART_NAMES.index("leg_0")  # the leg to assemble
 # The sleeve to use, in the top's frame: near the robot, on the +y side (closest to the leg's start).
 HOLE_LOCAL = np.array([-HOLES[0][0], HOLES[0][1]])
 RIM_LOCAL_X = -(TOP_SIZE - TOP_RIM) / 2  # centre line of the rim wall nearest the robot
+# leg-centre height over the top's centre from which an insertion resumes after a lift: stud tip ~9 mm
+# above the rim
+RESUME_H = ASSEMBLED_Z + H_MAX + 0.008
 
 Action = np.ndarray
 Script = Generator[Action, None, None]
@@ -238,6 +241,17 @@ class ScriptedExpert:
         self._last = action
         return action
 
+    def take_over(self, obs: Mapping[str, np.ndarray]) -> None:
+        """Finish an episode another controller (a learned policy) began, from the insert phase in the
+        state ``obs`` shows: the leg in the hand near its sleeve. A stud below ~9 mm above the rim (a
+        missed insertion standing on the sleeve wall, or one about to be) is first lifted straight up to
+        there, as after the deliberate miss; then the usual aligned insertion and the screwing.
+        Used for expert relabelling of the states a policy reaches (``collect --takeover``)."""
+        self.reset(obs)  # re-plans the episode's variation; the commanded pose starts at the measured one
+        self.miss_offset = None
+        self.cmd_width = GRIPPER_CLOSED
+        self._script = self._run_from_insert()
+
     def episode_stats(self) -> dict[str, int]:
         """Counts for the episode record: screw cycles done, corner and insertion attempts."""
         return dict(self.stats)
@@ -363,6 +377,18 @@ class ScriptedExpert:
         yield from self._leg()
         yield from self._insert()
         yield from self._screw()
+        yield from self._open_forever()
+
+    def _run_from_insert(self) -> Script:
+        self.primitive = "insert"
+        resume_h = None
+        if self._stud_error()[2] < RESUME_H:
+            resume_h = yield from self._lift_to_resume()
+        yield from self._insert(resume_h)
+        yield from self._screw()
+        yield from self._open_forever()
+
+    def _open_forever(self) -> Script:
         # assembled (the env terminates on success); keep the hand open above the leg
         self.cmd_width = GRIPPER_OPEN
         while True:
@@ -500,8 +526,9 @@ class ScriptedExpert:
         yield from self._goto(mid, rot_hold, settle=0, noisy=True, ang_speed=0.6 * self.cfg.ang_speed)
         yield from self._goto(leg_goal - rot_hold @ d_local + self.carry_offset, rot_hold, settle=6)
 
-    def _insert(self) -> Script:
-        """insert: align the stud over the sleeve from the measured leg pose, lower, release, back out."""
+    def _insert(self, resume_h: float | None = None) -> Script:
+        """insert: align the stud over the sleeve from the measured leg pose, lower, release, back out.
+        ``resume_h``: the leg height to start from (lowering only once back over the axis)."""
         cfg = self.cfg
         self.primitive = "insert"
         self.stats["insert_attempts"] += 1
@@ -512,6 +539,8 @@ class ScriptedExpert:
         h = start_h
         if self.miss_offset is not None:
             h = yield from self._insert_miss(start_h, end_h)
+        elif resume_h is not None:
+            h = resume_h
         for _ in range(40):
             if not self._leg_held():
                 break  # the leg slipped out: nothing to insert (the episode will fail)
@@ -570,11 +599,14 @@ class ScriptedExpert:
         # stay down a moment (the touch shows in the tactile and the proprio), then lift straight up
         yield from self._hold(2)
         self.deliberate = False  # from here on the demo shows the recovery
+        return (yield from self._lift_to_resume())
+
+    def _lift_to_resume(self) -> Generator[Action, None, float]:
+        """Lift the leg straight up until the stud tip is ~9 mm above the rim; returns that height."""
         _, _, cur_h = self._stud_error()
-        resume_h = ASSEMBLED_Z + H_MAX + 0.008  # stud tip ~9 mm above the rim
-        lift = max(0.0, resume_h - cur_h)
+        lift = max(0.0, RESUME_H - cur_h)
         yield from self._goto(self.cmd_pos + np.array([0.0, 0.0, lift]), speed=0.005, settle=2)
-        return resume_h
+        return RESUME_H
 
     def _screw(self) -> Script:
         """screw: grasp from above, twist clockwise, release, turn back; repeat until seated."""

@@ -195,10 +195,24 @@ class EpisodeSource:
     check: Callable[[dict[str, Any]], None] = _no_check
 
 
+def _run_takeover_episode(*args: Any) -> Episode:
+    from cmaskill.data.takeover import run_takeover_episode
+
+    return run_takeover_episode(*args)
+
+
+def _check_takeover(expert_kwargs: dict[str, Any]) -> None:
+    from cmaskill.data.takeover import check_takeover
+
+    check_takeover(expert_kwargs)
+
+
 # "fake" makes random arrays with the real shapes: tests, benchmarks and smoke runs without the sim.
+# "takeover": a learned policy until its missed insertion, then the expert (cmaskill.data.takeover).
 SOURCES: dict[str, EpisodeSource] = {
     "expert": EpisodeSource(run_expert_episode, _expert_env_settings, sim_code_version, _check_expert),
     "fake": EpisodeSource(fake_episode, dict, _fake_code_version),
+    "takeover": EpisodeSource(_run_takeover_episode, _expert_env_settings, sim_code_version, _check_takeover),
 }
 
 
@@ -218,6 +232,9 @@ class CollectConfig:
     noise: float | None = None  # expert action noise; None = the expert's default
     insert_offset: float | None = None  # expert's carry-end error radius (m); None = the expert's default
     recovery: float | None = None  # share of episodes with a missed first insertion and a retry
+    # expert relabelling of a learned policy's missed insertions: TakeoverSettings fields ({"policy":
+    # RUN, ...}); sets the source to "takeover" (cmaskill.data.takeover)
+    takeover: dict[str, Any] | None = None
     keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
     live_images: bool = False  # render cameras during the run (default: afterwards from the states)
     max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
@@ -261,6 +278,19 @@ class CollectConfig:
             raise UserError(
                 f"recovery must be a share in [0, 1], got {self.recovery!r} (e.g. --recovery 0.5)"
             )
+        if self.takeover is not None:
+            from cmaskill.data.takeover import TakeoverSettings
+
+            try:
+                self.takeover = TakeoverSettings(**self.takeover).to_dict()  # UserError on a bad value
+            except TypeError as exc:
+                raise UserError(f"bad takeover settings {self.takeover}: {exc}") from None
+            if self.recovery or self.insert_offset or self.keep_failures:
+                raise UserError(
+                    "--takeover demos start at the policy's own miss: drop --recovery, --insert-offset "
+                    "and --keep-failures"
+                )
+            self.source = "takeover"
         if self.max_attempts is not None and self.max_attempts < 1:
             raise UserError(f"max_attempts must be >= 1, got {self.max_attempts!r}")
         if self.resume and self.overwrite:
@@ -295,6 +325,8 @@ class CollectConfig:
             kw["insert_offset"] = float(self.insert_offset)
         if self.recovery is not None:
             kw["recovery"] = float(self.recovery)
+        if self.takeover is not None:
+            kw["takeover"] = dict(self.takeover)
         return kw
 
     def settings(self) -> dict[str, Any]:
@@ -315,7 +347,10 @@ class CollectConfig:
         return (os.cpu_count() or 1) if self.workers == "auto" else int(self.workers)  # type: ignore[arg-type]
 
     def resolved_max_attempts(self) -> int:
-        return self.max_attempts if self.max_attempts is not None else 2 * self.n + 20
+        if self.max_attempts is not None:
+            return self.max_attempts
+        # a takeover attempt yields a demo only when the policy misses (a third to a half of them)
+        return (5 if self.takeover is not None else 2) * self.n + 20
 
 
 def _json_norm(obj: Any) -> Any:
@@ -547,11 +582,14 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     )
     interrupted = finished = False
     cpu_s = 0.0  # worker CPU time of the attempts consumed (a load-independent cost measure)
+    reasons: dict[str, int] = {}  # failed attempts of this run by cause
     main_thread = threading.current_thread() is threading.main_thread()
     old_term = signal.signal(signal.SIGTERM, _sigterm_as_interrupt) if main_thread else None
     try:
         env_kwargs, expert_kwargs = cfg.env_kwargs(), cfg.expert_kwargs()
         images = "live" if cfg.live_images else ("after" if cfg.keep_failures else "after_success")
+        if cfg.source == "takeover":
+            images = "live"  # the policy looks at the cameras
         next_attempt = writer.attempts
         pending: deque[tuple[int, Any]] = deque()
         while writer.num_success < cfg.n:
@@ -573,6 +611,9 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
                     f"{writer.num_demos} finished demos are kept in {writer.path}"
                 ) from exc
             cpu_s += episode.cpu_s
+            if not episode.success:  # why, where the source says (e.g. a takeover whose policy did not miss)
+                why = str(episode.info.get("failure", "the episode did not succeed"))
+                reasons[why] = reasons.get(why, 0) + 1
             with _DeferSignals():
                 if episode.success or cfg.keep_failures:
                     writer.append(episode, attempt)
@@ -610,4 +651,5 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         "file_bytes": kept.stat().st_size if kept and kept.exists() else 0,
         "episode_cpu_s": round(cpu_s, 2),
         "episode_cpu_s_per_demo": round(cpu_s / new, 2) if new else None,
+        "failure_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
     }

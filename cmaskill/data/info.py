@@ -60,6 +60,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
         prim_runs: dict[int, list[int]] = defaultdict(list)
         success = 0
         recovery = 0  # demos whose expert missed an insertion on purpose and retried (collect --recovery)
+        takeovers = 0  # demos a learned policy began and the expert finished (collect --takeover)
         for d in demos:
             grp = data[d]
             if not isinstance(grp, h5py.Group):
@@ -79,6 +80,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
             info = _attr(grp.attrs.get("info", "{}"))
             expert = info.get("expert") if isinstance(info, dict) else None
             recovery += isinstance(expert, dict) and expert.get("insert_misses", 0) > 0
+            takeovers += isinstance(info, dict) and isinstance(info.get("takeover"), dict)
 
             def visit(name: str, obj: Any, grp: h5py.Group = grp, d: str = d, n: int = int(n)) -> None:
                 if not isinstance(obj, h5py.Dataset):
@@ -142,6 +144,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
             "demos": len(demos),
             "successful_demos": success,
             "recovery_demos": recovery,
+            "takeover_demos": takeovers,
             "attempts": attrs.get(schema.ATTEMPTS),
             "samples": {
                 "total": int(arr.sum()),
@@ -169,6 +172,13 @@ def format_description(desc: dict[str, Any]) -> str:
         *(
             [f"recovery demos (a missed insertion, lifted and retried): {desc['recovery_demos']}"]
             if desc.get("recovery_demos")
+            else []
+        ),
+        *(
+            [
+                f"takeover demos (a policy's missed insertion, finished by the expert): {desc['takeover_demos']}"
+            ]
+            if desc.get("takeover_demos")
             else []
         ),
         f"samples: {s['total']} total, per demo min {s['min']} / mean {s['mean']} / max {s['max']}"

@@ -124,6 +124,9 @@ def replay(cfg: ReplayConfig) -> dict[str, Any]:
         rec_frames = [grp[schema.OBS][c][()] for c in cams] if cfg.frames == "recorded" and cfg.out else []
         seed = int(grp.attrs[schema.DEMO_SEED]) if schema.DEMO_SEED in grp.attrs else None
         rec_success = bool(grp.attrs.get(schema.DEMO_SUCCESS, True))
+        # a takeover demo (collect --takeover) starts mid-episode: only the replay from its first state applies
+        info = _json_attr(grp.attrs.get("info", "{}"))
+        taken_over = isinstance(info, dict) and isinstance(info.get("takeover"), dict)
     n = int(actions.shape[0])
     report: dict[str, Any] = {"demo": name, "steps": n, "seed": seed, "config": asdict(cfg)}
     recorded_code = (
@@ -148,7 +151,7 @@ def replay(cfg: ReplayConfig) -> dict[str, Any]:
             report.update(_write_video(cfg, env, states, prim, rec_frames, name, n))
         if cfg.check_actions:
             assert env is not None and states is not None
-            if seed is not None:
+            if seed is not None and not taken_over:
                 env.reset(seed=seed)
                 report["from_seed"] = _drift(env, actions, rec, rec_success)
             env.set_state(states[0])
