@@ -118,7 +118,8 @@ def test_merge_keeps_the_first_files_validation_demos(tmp_path: Path, capsys) ->
             "demo_12",
         }
         np.testing.assert_array_equal(fo["data/demo_11/actions"][()], fb["data/demo_1/actions"][()])
-        assert fo["data"].attrs["total"] == fa["data"].attrs["total"] + fb["data"].attrs["total"]
+        for key in ("total", "attempts"):
+            assert fo["data"].attrs[key] == fa["data"].attrs[key] + fb["data"].attrs[key]
     assert describe(out)["demos"] == 13
     # the merged file is not one collect run's: --resume refuses it, and nothing is overwritten
     with pytest.raises(UserError, match="other settings"):
@@ -128,3 +129,16 @@ def test_merge_keeps_the_first_files_validation_demos(tmp_path: Path, capsys) ->
     assert run(["merge", str(a), "--out", str(tmp_path / "c.h5")]) == 2
     assert run(["merge", str(a), str(tmp_path / "missing.h5"), "--out", str(tmp_path / "c.h5")]) == 2
     assert not (tmp_path / "c.h5").exists()
+
+
+def test_cli_takeover_bad_run_is_one_line_and_exit_2(tmp_path: Path, capsys) -> None:
+    from cli.main import run
+
+    out = tmp_path / "t.h5"
+    assert run(["collect", "--n", "1", "--takeover", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "no such run" in err and len(err.splitlines()) == 1 and "Traceback" not in err
+    (tmp_path / "empty").mkdir()
+    assert run(["collect", "--n", "1", "--takeover", str(tmp_path / "empty"), "--out", str(out)]) == 2
+    assert "not a policy checkpoint" in capsys.readouterr().err
+    assert not out.exists()

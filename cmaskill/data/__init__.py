@@ -1,6 +1,7 @@
-"""Data layer: collect expert demos into robomimic-layout HDF5, read training windows, inspect, replay.
+"""Data layer: collect expert demos into robomimic-layout HDF5 (or the expert's takeovers of a learned
+policy's missed insertions), merge demo files, read training windows, inspect, replay.
 
-Imports are lazy so that collection workers (spawned processes) never import torch.
+Imports are lazy so that expert collection workers (spawned processes) never import torch.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ _EXPORTS = {
     "run_expert_episode": "cmaskill.data.collect",
     "Episode": "cmaskill.data.episode",
     "DemoWriter": "cmaskill.data.writer",
+    "merge_demo_files": "cmaskill.data.merge",
     "describe": "cmaskill.data.info",
     "ReplayConfig": "cmaskill.data.replay",
     "replay": "cmaskill.data.replay",

@@ -73,6 +73,7 @@ def merge_demo_files(inputs: Sequence[str], out: str, overwrite: bool = False) -
             origin = [{"path": str(paths[0]), "demos": len(names_now), "first_demo": 0}]
             settings = [_json_attr(data.attrs.get(schema.COLLECT_SETTINGS, "{}"))]
             k, total, added = len(names_now), int(data.attrs.get(schema.TOTAL, 0)), 0
+            counts = {key: int(data.attrs.get(key, 0)) for key in (schema.ATTEMPTS, schema.FAILURES)}
             for p in paths[1:]:
                 with h5py.File(p, "r", locking=False) as src:
                     sdata = src[schema.DATA]
@@ -83,6 +84,8 @@ def merge_demo_files(inputs: Sequence[str], out: str, overwrite: bool = False) -
                     ]
                     origin.append({"path": str(p), "demos": len(good), "first_demo": k})
                     settings.append(_json_attr(sdata.attrs.get(schema.COLLECT_SETTINGS, "{}")))
+                    for key in counts:  # the episodes run to make all the demos
+                        counts[key] += int(sdata.attrs.get(key, 0))
                     for d in good:
                         name = schema.demo_name(k)
                         src.copy(sdata[d], data, name=name)
@@ -91,6 +94,8 @@ def merge_demo_files(inputs: Sequence[str], out: str, overwrite: bool = False) -
                         k += 1
                         added += 1
             data.attrs[schema.TOTAL] = total
+            for key, value in counts.items():
+                data.attrs[key] = value
             data.attrs[MERGED_FROM] = json.dumps(origin)
             # not the settings of any one collect run: `collect --resume` refuses this file
             data.attrs[schema.COLLECT_SETTINGS] = json.dumps({"merged": settings}, sort_keys=True)
