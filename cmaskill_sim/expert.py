@@ -27,6 +27,8 @@ the insert phase of every demo is a straight descent, which teaches a learned po
 comes down 4-8 mm off the sleeve axis until it stands on the sleeve's wall, then the expert lifts it
 about a centimetre, re-aligns over the axis and inserts (all labelled ``insert``), so the demos show a recovery from a missed
 insertion (learned policies miss by 3-10 mm and, trained on clean demos only, never retry).
+``take_over(obs)`` finishes an episode a learned policy began, from its insertion (a missed one first
+lifted off the sleeve wall): the expert relabelling of ``collect --takeover``.
 
 The script is a Python generator: each ``yield`` is one action, and ``self.obs`` always holds the
 latest observation when it resumes, so every phase re-measures the world: grasps are re-aimed just

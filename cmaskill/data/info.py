@@ -104,7 +104,8 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
                     prim_steps[value] += length
                     prim_runs[value].append(length)
         for name, entry in keys.items():
-            if entry["demos"] != len(demos):
+            # only demos with a deliberate mistake have the marks (collect --recovery / --takeover)
+            if entry["demos"] != len(demos) and name != schema.DELIBERATE:
                 warnings.append(f"{name} is in {entry['demos']} of {len(demos)} demos")
 
         prim_names = data.attrs.get(schema.PRIMITIVE_NAMES)
