@@ -142,3 +142,12 @@ def test_cli_takeover_bad_run_is_one_line_and_exit_2(tmp_path: Path, capsys) -> 
     assert run(["collect", "--n", "1", "--takeover", str(tmp_path / "empty"), "--out", str(out)]) == 2
     assert "not a policy checkpoint" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_takeover_policy_kind_follows_the_run(tmp_path: Path) -> None:
+    flat, skills = tmp_path / "flat", tmp_path / "skills"
+    flat.mkdir()
+    skills.mkdir()
+    (skills / "skills.json").write_text("{}")
+    assert takeover.TakeoverSettings(policy=str(flat)).spec().kind == "checkpoint"
+    assert takeover.TakeoverSettings(policy=str(skills)).spec().kind == "hierarchical"
