@@ -47,6 +47,12 @@ def collect(
     takeover_min_offset: float = typer.Option(
         2.0, help="With --takeover: a first insertion at least this far off the axis (mm) is a miss."
     ),
+    takeover_above: float | None = typer.Option(
+        None,
+        help="With --takeover: take over before contact, as soon as the stud tip is below this height "
+        "over the rim (mm, e.g. 15) while at least --takeover-min-offset off the axis; the expert "
+        "re-aligns from there (default: at the miss on the sleeve wall, then lift).",
+    ),
     keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
     live_images: bool = typer.Option(
         False, help="Render cameras during the run (default: re-render successes from states)."
@@ -61,7 +67,12 @@ def collect(
     """Run the scripted expert and write successful demos to a robomimic-layout HDF5 file."""
     from cmaskill.data.collect import CollectConfig
     from cmaskill.data.collect import collect as run_collect
+    from cmaskill_sim.errors import UserError
 
+    if takeover is None and takeover_above is not None:
+        raise UserError(
+            "--takeover-above needs --takeover RUN (the policy whose approach the expert takes over)"
+        )
     cfg = CollectConfig(
         n=n,
         out=out,
@@ -73,7 +84,9 @@ def collect(
         noise=noise,
         insert_offset=insert_offset,
         recovery=recovery,
-        takeover=None if takeover is None else {"policy": takeover, "min_offset_mm": takeover_min_offset},
+        takeover=None
+        if takeover is None
+        else {"policy": takeover, "min_offset_mm": takeover_min_offset, "above_rim_mm": takeover_above},
         keep_failures=keep_failures,
         live_images=live_images,
         max_attempts=max_attempts,

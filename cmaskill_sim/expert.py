@@ -76,6 +76,8 @@ RIM_LOCAL_X = -(TOP_SIZE - TOP_RIM) / 2  # centre line of the rim wall nearest t
 # leg-centre height over the top's centre from which an insertion resumes after a lift: stud tip ~9 mm
 # above the rim
 RESUME_H = ASSEMBLED_Z + H_MAX + 0.008
+# the leg-centre height an insertion starts from: the stud tip ~2 cm above the thread start
+INSERT_START_H = ASSEMBLED_Z + H_MAX + 0.02
 
 Action = np.ndarray
 Script = Generator[Action, None, None]
@@ -247,7 +249,8 @@ class ScriptedExpert:
         """Finish an episode another controller (a learned policy) began, from the insert phase in the
         state ``obs`` shows: the leg in the hand near its sleeve. A stud below ~9 mm above the rim (a
         missed insertion standing on the sleeve wall, or one about to be) is first lifted straight up to
-        there, as after the deliberate miss; then the usual aligned insertion and the screwing.
+        there, as after the deliberate miss; one higher up is re-aligned from where it is (no lift back
+        to the usual start height); then the usual aligned insertion and the screwing.
         Used for expert relabelling of the states a policy reaches (``collect --takeover``)."""
         self.reset(obs)  # re-plans the episode's variation; the commanded pose starts at the measured one
         self.miss_offset = None
@@ -383,9 +386,11 @@ class ScriptedExpert:
 
     def _run_from_insert(self) -> Script:
         self.primitive = "insert"
-        resume_h = None
-        if self._stud_error()[2] < RESUME_H:
+        cur_h = self._stud_error()[2]
+        if cur_h < RESUME_H:
             resume_h = yield from self._lift_to_resume()
+        else:  # still above the rim: lower from here, only once aligned (the first cm: regardless)
+            resume_h = min(cur_h, INSERT_START_H)
         yield from self._insert(resume_h)
         yield from self._screw()
         yield from self._open_forever()
@@ -536,7 +541,7 @@ class ScriptedExpert:
         self.stats["insert_attempts"] += 1
         # leg-centre height above the top's centre: start ~2 cm above the thread start, end with the
         # stud ~5 mm inside the sleeve (the coupling engages once the tip is 1 mm in)
-        start_h = ASSEMBLED_Z + H_MAX + 0.02
+        start_h = INSERT_START_H
         end_h = ASSEMBLED_Z + H_MAX - 0.004
         h = start_h
         if self.miss_offset is not None:

@@ -74,6 +74,27 @@ def test_takeover_after_a_miss_records_the_expert_recovery(tmp_path: Path, monke
     assert len(keep) - len(skip) == 4
 
 
+def test_early_takeover_re_aligns_before_contact(tmp_path: Path, monkeypatch) -> None:
+    # --takeover-above 15: the expert takes over during the off-axis descent, before the stud touches
+    out, summary = _collect(tmp_path, monkeypatch, recovery=1.0, above_rim_mm=15.0)
+    assert summary["successful_demos"] == 1
+    with h5py.File(out, "r") as f:
+        grp = f["data/demo_0"]
+        actions, marked = grp[schema.ACTIONS][()], grp[schema.DELIBERATE][()]
+        labels = grp[schema.PRIMITIVE][()]
+        info = json.loads(grp.attrs["info"])
+    t = info["takeover"]
+    assert t["first_insertion"] is None  # the policy never came down to the rim
+    assert 3.0 <= t["trigger"]["above_rim_mm"] < 15.0 and t["trigger"]["offset_mm"] >= 2.0
+    assert t["takeover_step"] - t["start_step"] == 4 and marked[:4].all() and not marked[4:].any()
+    assert labels[4] == INSERT and labels[-1] == SCREW and info["expert"]["insert_attempts"] == 1
+    # no lift back: the expert's first targets stay at or below the policy's last commanded height
+    assert actions[4:8, 2].max() <= actions[3, 2] + 1e-3
+    # the aligned policy is not taken over: its descent stays within 2 mm of the axis
+    _, summary = _collect(tmp_path, monkeypatch, recovery=0.0, above_rim_mm=15.0)
+    assert summary["successful_demos"] == 0 and summary["failures"] == 1
+
+
 def test_takeover_skips_an_insertion_that_was_not_a_miss(tmp_path: Path, monkeypatch) -> None:
     out, summary = _collect(tmp_path, monkeypatch, recovery=0.0)
     assert summary["successful_demos"] == 0 and summary["failures"] == 1
@@ -87,6 +108,8 @@ def test_takeover_skips_an_insertion_that_was_not_a_miss(tmp_path: Path, monkeyp
         ({"policy": ".", "min_offset_mm": -1.0}, "min_offset_mm"),
         ({"policy": ".", "press_steps": -2}, "press_steps"),
         ({"policy": ".", "colour": 3}, "bad takeover settings"),
+        ({"policy": ".", "above_rim_mm": 2.0}, "above_rim_mm"),
+        ({"policy": ".", "above_rim_mm": "high"}, "above_rim_mm"),
     ],
 )
 def test_bad_takeover_settings_are_one_line(tmp_path: Path, kw, match) -> None:
@@ -141,6 +164,8 @@ def test_cli_takeover_bad_run_is_one_line_and_exit_2(tmp_path: Path, capsys) -> 
     (tmp_path / "empty").mkdir()
     assert run(["collect", "--n", "1", "--takeover", str(tmp_path / "empty"), "--out", str(out)]) == 2
     assert "not a policy checkpoint" in capsys.readouterr().err
+    assert run(["collect", "--n", "1", "--takeover-above", "15", "--out", str(out)]) == 2
+    assert "needs --takeover" in capsys.readouterr().err
     assert not out.exists()
 
 

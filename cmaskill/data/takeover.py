@@ -9,6 +9,12 @@ sleeve, the moment the rollout runner's ``insertion`` record describes); if the 
 ``press_steps`` more steps, and then the scripted expert takes over from that state
 (``ScriptedExpert.take_over``): it lifts the stud to ~9 mm above the rim, re-aligns, inserts and screws.
 
+With ``above_rim_mm`` set the expert takes over earlier, before any contact: at the first step the stud
+tip is below that height over the rim (near a sleeve) while at least ``min_offset_mm`` off the axis; the
+expert then re-aligns from there and inserts. The relabelled states are then approach states, where the
+right action is a lateral correction, rather than states on the sleeve wall, where it is a lift (which
+clean demos never show from a nearby state).
+
 The demo written is the end of the episode: ``keep_before`` policy steps before the takeover (labelled
 ``insert`` and marked ``deliberate``, so `train --deliberate skip` never imitates them; they give the
 first windows their observation history) and every expert step after it, labelled by the expert. A
@@ -30,6 +36,7 @@ from cmaskill.data.episode import Episode
 from cmaskill_sim import names
 from cmaskill_sim.errors import UserError
 
+NEAR_RIM_MM = 3.0  # the rollout runner's insertion moment (cmaskill.rollout._InsertionApproach)
 KEY = "takeover"  # the expert_kwargs entry holding the TakeoverSettings (recorded in the file's settings)
 
 
@@ -40,12 +47,20 @@ class TakeoverSettings:
     press_steps: int = 3  # policy steps after the miss before the expert takes over
     keep_before: int = 4  # policy steps kept before the takeover (observation history; never imitated)
     max_policy_steps: int = 400  # no insertion attempt by then: a failed attempt
+    above_rim_mm: float | None = None  # None: take over at the miss; a height: before contact (above)
 
     def __post_init__(self) -> None:
         if not Path(self.policy).exists():
             raise UserError(f"--takeover {self.policy!r}: no such run (give a `cmaskill train` run dir)")
         if not 0.0 <= self.min_offset_mm <= 30.0:
             raise UserError(f"takeover min_offset_mm must be in [0, 30], got {self.min_offset_mm!r}")
+        if self.above_rim_mm is not None and not (
+            isinstance(self.above_rim_mm, (int, float)) and NEAR_RIM_MM < self.above_rim_mm <= 50.0
+        ):
+            raise UserError(
+                f"takeover above_rim_mm must be in ({NEAR_RIM_MM:g}, 50] mm (or unset: take over at the "
+                f"miss), got {self.above_rim_mm!r}"
+            )
         for name in ("press_steps", "keep_before", "max_policy_steps"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < (1 if name == "max_policy_steps" else 0):
@@ -110,11 +125,12 @@ def run_takeover_episode(
         frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
         actions, rewards, dones, states, labels, deliberate = [], [], [], [], [], []
         approach = _InsertionApproach()
-        expert, miss_step, takeover_step, why = None, None, None, None
+        expert, miss_step, takeover_step, why, trigger = None, None, None, None, None
+        press = settings.press_steps if settings.above_rim_mm is None else 0
         done = False
         while not done:
             t = len(actions)
-            if expert is None and miss_step is not None and t >= miss_step + settings.press_steps:
+            if expert is None and miss_step is not None and t >= miss_step + press:
                 if int(info.get("stage_index", 0)) >= in_sleeve:
                     why = "the thread caught the leg"  # not a miss after all
                     break
@@ -138,8 +154,15 @@ def run_takeover_episode(
             rewards.append(float(reward))
             dones.append(int(terminated))
             if expert is None:
-                approach.update(info.get("stud"), t + 1)
+                stud = info.get("stud")
+                approach.update(stud, t + 1)
                 first = approach.result
+                if (
+                    miss_step is None
+                    and settings.above_rim_mm is not None
+                    and _off_axis_above(stud, settings)
+                ):
+                    miss_step, trigger = t + 1, {k: round(float(v), 2) for k, v in stud.items()}
                 if miss_step is None and first is not None:
                     if first["offset_mm"] < settings.min_offset_mm:
                         why = f"first insertion under {settings.min_offset_mm} mm off the axis: not a miss"
@@ -160,6 +183,8 @@ def run_takeover_episode(
             "takeover_step": takeover_step,
             "first_insertion": approach.result,
         }
+        if settings.above_rim_mm is not None:
+            kept[KEY]["trigger"] = trigger  # the stud where the expert was called in, before contact
         if why is not None:
             kept["failure"] = why  # counted in collect's summary
         if expert is not None:
@@ -180,3 +205,15 @@ def run_takeover_episode(
         )
     finally:
         env.close()
+
+
+def _off_axis_above(stud: dict[str, float] | None, settings: TakeoverSettings) -> bool:
+    """The early trigger: the stud tip near a sleeve, below ``above_rim_mm`` over the rim (and still
+    above the insertion moment), and at least ``min_offset_mm`` off the axis."""
+    if stud is None or stud["offset_mm"] >= 30.0:  # _InsertionApproach.NEAR_AXIS_MM
+        return False
+    assert settings.above_rim_mm is not None
+    return (
+        NEAR_RIM_MM <= stud["above_rim_mm"] < settings.above_rim_mm
+        and stud["offset_mm"] >= settings.min_offset_mm
+    )
