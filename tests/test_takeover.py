@@ -72,6 +72,10 @@ def test_takeover_after_a_miss_records_the_expert_recovery(tmp_path: Path, monke
     keep = WindowDataset(out, [names.PROPRIO], mask=None)
     skip = WindowDataset(out, [names.PROPRIO], mask=None, skip_deliberate=8)
     assert len(keep) - len(skip) == 4
+    from cmaskill.data.info import describe
+
+    desc = describe(out)
+    assert desc["takeover_demos"] == 1 and desc["early_takeover_demos"] == 0
 
 
 def test_early_takeover_re_aligns_before_contact(tmp_path: Path, monkeypatch) -> None:
@@ -90,6 +94,9 @@ def test_early_takeover_re_aligns_before_contact(tmp_path: Path, monkeypatch) ->
     assert labels[4] == INSERT and labels[-1] == SCREW and info["expert"]["insert_attempts"] == 1
     # no lift back: the expert's first targets stay at or below the policy's last commanded height
     assert actions[4:8, 2].max() <= actions[3, 2] + 1e-3
+    from cmaskill.data.info import describe
+
+    assert describe(out)["early_takeover_demos"] == 1
     # the aligned policy is not taken over: its descent stays within 2 mm of the axis
     _, summary = _collect(tmp_path, monkeypatch, recovery=0.0, above_rim_mm=15.0)
     assert summary["successful_demos"] == 0 and summary["failures"] == 1

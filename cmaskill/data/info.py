@@ -61,6 +61,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
         success = 0
         recovery = 0  # demos whose expert missed an insertion on purpose and retried (collect --recovery)
         takeovers = 0  # demos a learned policy began and the expert finished (collect --takeover)
+        early_takeovers = 0  # of those, taken over before contact (--takeover-above)
         for d in demos:
             grp = data[d]
             if not isinstance(grp, h5py.Group):
@@ -80,7 +81,9 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
             info = _attr(grp.attrs.get("info", "{}"))
             expert = info.get("expert") if isinstance(info, dict) else None
             recovery += isinstance(expert, dict) and expert.get("insert_misses", 0) > 0
-            takeovers += isinstance(info, dict) and isinstance(info.get("takeover"), dict)
+            took = info.get("takeover") if isinstance(info, dict) else None
+            takeovers += isinstance(took, dict)
+            early_takeovers += isinstance(took, dict) and took.get("trigger") is not None
 
             def visit(name: str, obj: Any, grp: h5py.Group = grp, d: str = d, n: int = int(n)) -> None:
                 if not isinstance(obj, h5py.Dataset):
@@ -146,6 +149,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
             "successful_demos": success,
             "recovery_demos": recovery,
             "takeover_demos": takeovers,
+            "early_takeover_demos": early_takeovers,
             "attempts": attrs.get(schema.ATTEMPTS),
             "samples": {
                 "total": int(arr.sum()),
@@ -177,7 +181,8 @@ def format_description(desc: dict[str, Any]) -> str:
         ),
         *(
             [
-                f"takeover demos (a policy's missed insertion, finished by the expert): {desc['takeover_demos']}"
+                f"takeover demos (a policy's episode finished by the expert): {desc['takeover_demos']}"
+                f" ({desc.get('early_takeover_demos', 0)} taken over before contact, the others at a miss)"
             ]
             if desc.get("takeover_demos")
             else []
