@@ -105,6 +105,11 @@ def compare(
     ),
     names: str = typer.Option(None, help="Comma list of labels, one per policy (default: file names)."),
     json_path: str = typer.Option(None, "--json", help="Also write the comparison to this JSON file."),
+    common_seeds: bool = typer.Option(
+        False,
+        "--common-seeds",
+        help="Summarise every policy on the seeds all of them ran (default: each on its own).",
+    ),
 ) -> None:
     """Compare policies evaluated on the same seeds: success with 95 % CIs, furthest stages, and a
     paired exact McNemar test of each against the first."""
@@ -121,7 +126,7 @@ def compare(
         load_group([p for p in arg.split(",") if p], label)
         for arg, label in zip(results, labels, strict=True)
     ]
-    result = compare_groups(groups)
+    result = compare_groups(groups, common_seeds=common_seeds)
     typer.echo(format_comparison(result))
     if json_path:
         from pathlib import Path

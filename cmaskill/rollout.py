@@ -545,7 +545,11 @@ def _summarize_insertion(records: list[dict[str, Any]]) -> dict[str, Any]:
         else:
             bins["over_10mm"] += 1
     retried = [r for r in records if (r.get("insertion") or {}).get("approaches", 0) > 1]
+    came_down = [r["insertion"]["offset_mm"] for r in records if r.get("insertion")]
     return {
+        "came_down": len(came_down),  # episodes whose stud came down to the rim near a sleeve
+        # ... and of those, the first time within the radius the thread catches
+        "first_within_catch": sum(off < CATCH_RADIUS_MM for off in came_down),
         "retried": len(retried),  # episodes whose stud came down to the rim more than once
         "retried_success": sum(bool(r["success"]) for r in retried),
         "median_offset_mm_success": median([r for r in records if r["success"]]),

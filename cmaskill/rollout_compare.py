@@ -18,7 +18,7 @@ from typing import Any
 
 from scipy.stats import binomtest
 
-from cmaskill.rollout import summarize
+from cmaskill.rollout import CATCH_RADIUS_MM, summarize
 from cmaskill_sim import names
 from cmaskill_sim.errors import UserError
 
@@ -132,10 +132,16 @@ def paired(a: Mapping[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
-def compare(groups: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Each group's summary, and every group after the first paired against the first."""
+def compare(groups: Sequence[Mapping[str, Any]], common_seeds: bool = False) -> dict[str, Any]:
+    """Each group's summary, and every group after the first paired against the first.
+    ``common_seeds``: summarise every group on the seeds all of them ran (else each on its own)."""
     if len(groups) < 2:
         raise UserError("give at least two rollout results to compare (one per policy)")
+    if common_seeds:
+        shared = set.intersection(*({int(r["seed"]) for r in g["records"]} for g in groups))
+        if not shared:
+            raise UserError("the rollout results share no seed; drop --common-seeds or run the same seeds")
+        groups = [{**g, "records": [r for r in g["records"] if int(r["seed"]) in shared]} for g in groups]
     ref = groups[0]
     for g in groups[1:]:
         _require_same_randomness(
@@ -169,7 +175,12 @@ def compare(groups: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         for k in set(g["conditions"]) | set(ref["conditions"])
         if g["conditions"].get(k) != ref["conditions"].get(k)
     }
-    return {"reference": ref["name"], "policies": rows, "env_settings_differ": sorted(env_differs)}
+    return {
+        "reference": ref["name"],
+        "policies": rows,
+        "env_settings_differ": sorted(env_differs),
+        "common_seeds": common_seeds,
+    }
 
 
 def format_comparison(result: Mapping[str, Any]) -> str:
@@ -187,6 +198,18 @@ def format_comparison(result: Mapping[str, Any]) -> str:
             f"{r['name']:<{width}}  {r['episodes']:>8}  {succ:<22}  "
             + " / ".join(str(r["stage_reached"].get(s, 0)) for s in stages)
         )
+    if any(r["insertion"].get("came_down") for r in rows):
+        lines.append("")
+        lines.append(
+            f"{'insertion':<{width}}  first came down within {CATCH_RADIUS_MM:g} mm of the sleeve axis / "
+            "came down at all; retried (of them assembled)"
+        )
+        for r in rows:
+            ins = r["insertion"]
+            lines.append(
+                f"{r['name']:<{width}}  {ins.get('first_within_catch', 0)} / {ins.get('came_down', 0)}; "
+                f"{ins.get('retried', 0)} ({ins.get('retried_success', 0)})"
+            )
     lines.append("")
     lines.append(
         f"paired by seed against {result['reference']} (exact McNemar test on the seeds only one solves):"

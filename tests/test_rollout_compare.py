@@ -76,6 +76,25 @@ def test_cli_prints_the_table_and_writes_json(tmp_path: Path, capsys: pytest.Cap
     assert doc["reference"] == "flat" and doc["policies"][1]["paired"]["only_this"] == 4
 
 
+def test_common_seeds_and_the_insertion_counts(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a = _result(tmp_path / "a.json", {s: s % 2 == 0 for s in range(10)})  # 5 of 10
+    b = _result(tmp_path / "b.json", {s: True for s in range(6)})  # seeds 0-5 only
+    own = compare([load_group([a]), load_group([b])])
+    assert own["policies"][0]["episodes"] == 10 and not own["common_seeds"]
+    common = compare([load_group([a]), load_group([b])], common_seeds=True)
+    ref, other = common["policies"]
+    assert (ref["episodes"], ref["successes"], other["episodes"]) == (6, 3, 6)
+    assert other["paired"] == own["policies"][1]["paired"] | {"seeds_only_in_one": 0}
+    # every test record came down at the rim: successes 1.5 mm off the axis, failures 6 mm
+    assert (ref["insertion"]["came_down"], ref["insertion"]["first_within_catch"]) == (6, 3)
+    assert run(["compare", str(a), str(b), "--common-seeds"]) == 0
+    text = capsys.readouterr().out
+    assert "3/6 = 50 %" in text and "3 / 6; 0 (0)" in text and "6 / 6; 0 (0)" in text
+    far = _result(tmp_path / "far.json", {500: True})
+    assert run(["compare", str(a), str(b), str(far), "--common-seeds"]) == 2
+    assert "share no seed" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "make_args, needle",
     [
