@@ -103,7 +103,12 @@ def compare(
         help="Rollout JSON files (`rollout --json`), one argument per policy; a comma list merges "
         "several files of one policy (e.g. two seed ranges). The first is the reference.",
     ),
-    names: str = typer.Option(None, help="Comma list of labels, one per policy (default: file names)."),
+    names: str = typer.Option(
+        None,
+        help="Comma list of labels, one per policy (default: file names). A label given more than once "
+        "names training draws of one recipe: each is shown as LABEL#i, and the recipes are also "
+        "compared pooled over their draws (draw i against the reference's draw i).",
+    ),
     json_path: str = typer.Option(None, "--json", help="Also write the comparison to this JSON file."),
     common_seeds: bool = typer.Option(
         False,
@@ -122,10 +127,17 @@ def compare(
         raise UserError(
             f"--names gives {len(labels)} labels for {len(results)} policies; give one per policy"
         )
-    groups = [
-        load_group([p for p in arg.split(",") if p], label)
-        for arg, label in zip(results, labels, strict=True)
-    ]
+    # a label given to several policies names training draws of one recipe: rows "hier#1", "hier#2"
+    # and one pooled paired test of the recipe
+    draws = {label: labels.count(label) for label in labels if label}
+    seen: dict[str, int] = {}
+    groups = []
+    for arg, label in zip(results, labels, strict=True):
+        group = load_group([p for p in arg.split(",") if p], label)
+        if label and draws[label] > 1:
+            seen[label] = seen.get(label, 0) + 1
+            group = {**group, "name": f"{label}#{seen[label]}", "recipe": label}
+        groups.append(group)
     result = compare_groups(groups, common_seeds=common_seeds)
     typer.echo(format_comparison(result))
     if json_path:

@@ -7,6 +7,13 @@ two-sided p-value is the binomial test of the discordant counts; with 50 episode
 often not significant, which is the point of printing it beside the success rates.
 
 A policy may be given as several files (e.g. seeds 100000-49 and 100050-99), merged into one record set.
+
+Several training draws of one recipe (the same commands with another training seed, or on another
+machine) are given as several policies under one label. Besides the per-draw rows, each recipe is then
+paired with the reference recipe draw by draw (draw i against the reference's draw i), and the seeds
+only one side solves are summed over the draws: one paired test of the recipe rather than of one
+training run, whose closed-loop success moves by several points from draw to draw. The test counts each
+(draw, seed) pair as one unit, as if the draws' episodes were independent.
 """
 
 from __future__ import annotations
@@ -178,9 +185,49 @@ def compare(groups: Sequence[Mapping[str, Any]], common_seeds: bool = False) -> 
     return {
         "reference": ref["name"],
         "policies": rows,
+        "pooled": pooled_over_draws(groups),
         "env_settings_differ": sorted(env_differs),
         "common_seeds": common_seeds,
     }
+
+
+def pooled_over_draws(groups: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Recipes given as several groups of one ``recipe`` label, each paired with the reference recipe
+    draw by draw and the paired counts summed; empty when no label names more than one draw."""
+    recipes: dict[str, list[Mapping[str, Any]]] = {}
+    for g in groups:
+        recipes.setdefault(g.get("recipe") or g["name"], []).append(g)
+    if all(len(draws) == 1 for draws in recipes.values()):
+        return []
+    (ref_name, ref_draws), *others = recipes.items()
+    pooled = []
+    for name, draws in [(ref_name, ref_draws), *others]:
+        entry: dict[str, Any] = {
+            "name": name,
+            "draws": len(draws),
+            "episodes": sum(len(g["records"]) for g in draws),
+            "successes": sum(bool(r["success"]) for g in draws for r in g["records"]),
+        }
+        if name != ref_name:
+            if len(draws) != len(ref_draws):
+                raise UserError(
+                    f"{name} has {len(draws)} training draws but the reference {ref_name} has "
+                    f"{len(ref_draws)}; give every label the same number of draws to pool them"
+                )
+            pairs = [paired(a, b) for a, b in zip(ref_draws, draws, strict=True)]
+            counts = {k: sum(p[k] for p in pairs) for k in ("seeds", "both", "only_reference", "only_this")}
+            n = counts["seeds"]
+            entry["paired"] = {
+                "against": ref_name,
+                "units": n,
+                **{k: counts[k] for k in ("both", "only_reference", "only_this")},
+                "neither": n - counts["both"] - counts["only_reference"] - counts["only_this"],
+                "difference_points": 100.0 * (counts["only_this"] - counts["only_reference"]) / n,
+                "mcnemar_p": mcnemar_exact(counts["only_reference"], counts["only_this"]),
+                "per_draw_points": [p["difference_points"] for p in pairs],
+            }
+        pooled.append(entry)
+    return pooled
 
 
 def format_comparison(result: Mapping[str, Any]) -> str:
@@ -222,6 +269,24 @@ def format_comparison(result: Mapping[str, Any]) -> str:
             f"both {p['both']}, only {result['reference']} {p['only_reference']}, only this {p['only_this']}, "
             f"neither {p['neither']}; p = {p['mcnemar_p']:.3f}{extra}"
         )
+    if result.get("pooled"):
+        ref = result["pooled"][0]
+        lines.append("")
+        lines.append(
+            f"pooled over training draws (draw i paired with {ref['name']}'s draw i; "
+            "each draw and seed one unit):"
+        )
+        for r in result["pooled"]:
+            line = f"  {r['name']:<{width}}  {r['draws']} draws, {r['successes']}/{r['episodes']}"
+            if "paired" in r:
+                p = r["paired"]
+                per_draw = ", ".join(f"{d:+.1f}" for d in p["per_draw_points"])
+                line += (
+                    f"; {p['difference_points']:+.1f} points over {p['units']} (draw, seed) pairs "
+                    f"(per draw {per_draw}): only {ref['name']} {p['only_reference']}, only this "
+                    f"{p['only_this']}; p = {p['mcnemar_p']:.3f}"
+                )
+            lines.append(line)
     if result["env_settings_differ"]:
         lines.append(
             "note: env settings differ between the files: " + ", ".join(result["env_settings_differ"])

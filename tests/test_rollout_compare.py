@@ -95,6 +95,45 @@ def test_common_seeds_and_the_insertion_counts(tmp_path: Path, capsys: pytest.Ca
     assert "share no seed" in capsys.readouterr().err
 
 
+def test_training_draws_under_one_label_pool(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A label given twice names two training draws: rows flat#1/flat#2, and draw i paired with draw i."""
+    f1 = _result(tmp_path / "f1.json", {s: s < 4 for s in range(10)})  # 4 of 10
+    h1 = _result(tmp_path / "h1.json", {s: s < 7 for s in range(10)})  # only h1: seeds 4-6
+    f2 = _result(tmp_path / "f2.json", {s: s >= 5 for s in range(10)})  # 5 of 10
+    h2 = _result(
+        tmp_path / "h2.json", {s: s >= 4 or s == 0 for s in range(10)}
+    )  # only h2: 0, 4; only f2: none
+    out = tmp_path / "pooled.json"
+    args = [
+        "compare",
+        str(f1),
+        str(h1),
+        str(f2),
+        str(h2),
+        "--names",
+        "flat,hier,flat,hier",
+        "--json",
+        str(out),
+    ]
+    assert run(args) == 0
+    text = capsys.readouterr().out
+    assert "flat#1" in text and "hier#2" in text and "pooled over training draws" in text
+    flat, hier = json.loads(out.read_text())["pooled"]
+    assert (flat["name"], flat["draws"], flat["successes"], flat["episodes"]) == ("flat", 2, 9, 20)
+    assert "paired" not in flat
+    p = hier["paired"]
+    # draw 1: only hier 3, only flat 0; draw 2: only hier 2, only flat 0 -> 5 of 20 units, +25 points
+    assert (p["units"], p["only_this"], p["only_reference"], p["both"]) == (20, 5, 0, 4 + 5)
+    assert p["per_draw_points"] == [pytest.approx(30.0), pytest.approx(20.0)]
+    assert p["difference_points"] == pytest.approx(25.0)
+    assert p["mcnemar_p"] == pytest.approx(mcnemar_exact(0, 5))
+    # a single draw per label pools nothing
+    assert compare([load_group([f1], "flat"), load_group([h1], "hier")])["pooled"] == []
+    # draws that do not line up are refused
+    assert run(["compare", str(f1), str(h1), str(h2), "--names", "flat,hier,hier"]) == 2
+    assert "same number of draws" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "make_args, needle",
     [
