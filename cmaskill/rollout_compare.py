@@ -230,6 +230,10 @@ def pooled_over_draws(groups: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
     return pooled
 
 
+def _p_value(p: float) -> str:
+    return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
+
+
 def format_comparison(result: Mapping[str, Any]) -> str:
     """The comparison as a plain-text table: one row per policy, then the paired tests."""
     rows = result["policies"]
@@ -267,7 +271,7 @@ def format_comparison(result: Mapping[str, Any]) -> str:
         lines.append(
             f"  {r['name']:<{width}}  {p['difference_points']:+.1f} points over {p['seeds']} seeds: "
             f"both {p['both']}, only {result['reference']} {p['only_reference']}, only this {p['only_this']}, "
-            f"neither {p['neither']}; p = {p['mcnemar_p']:.3f}{extra}"
+            f"neither {p['neither']}; {_p_value(p['mcnemar_p'])}{extra}"
         )
     if result.get("pooled"):
         ref = result["pooled"][0]
@@ -284,7 +288,7 @@ def format_comparison(result: Mapping[str, Any]) -> str:
                 line += (
                     f"; {p['difference_points']:+.1f} points over {p['units']} (draw, seed) pairs "
                     f"(per draw {per_draw}): only {ref['name']} {p['only_reference']}, only this "
-                    f"{p['only_this']}; p = {p['mcnemar_p']:.3f}"
+                    f"{p['only_this']}; {_p_value(p['mcnemar_p'])}"
                 )
             lines.append(line)
     if result["env_settings_differ"]:

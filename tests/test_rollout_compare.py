@@ -127,6 +127,7 @@ def test_training_draws_under_one_label_pool(tmp_path: Path, capsys: pytest.Capt
     assert p["per_draw_points"] == [pytest.approx(30.0), pytest.approx(20.0)]
     assert p["difference_points"] == pytest.approx(25.0)
     assert p["mcnemar_p"] == pytest.approx(mcnemar_exact(0, 5))
+    assert "p = 0.062" in text  # 0 vs 5 discordant: 2 / 32
     # a single draw per label pools nothing
     assert compare([load_group([f1], "flat"), load_group([h1], "hier")])["pooled"] == []
     # draws that do not line up are refused
