@@ -199,9 +199,9 @@ def pooled_over_draws(groups: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
         recipes.setdefault(g.get("recipe") or g["name"], []).append(g)
     if all(len(draws) == 1 for draws in recipes.values()):
         return []
-    (ref_name, ref_draws), *others = recipes.items()
+    ref_name, ref_draws = next(iter(recipes.items()))
     pooled = []
-    for name, draws in [(ref_name, ref_draws), *others]:
+    for name, draws in recipes.items():
         entry: dict[str, Any] = {
             "name": name,
             "draws": len(draws),
@@ -215,13 +215,12 @@ def pooled_over_draws(groups: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
                     f"{len(ref_draws)}; give every label the same number of draws to pool them"
                 )
             pairs = [paired(a, b) for a, b in zip(ref_draws, draws, strict=True)]
-            counts = {k: sum(p[k] for p in pairs) for k in ("seeds", "both", "only_reference", "only_this")}
-            n = counts["seeds"]
+            counts = {k: sum(p[k] for p in pairs) for k in ("both", "only_reference", "only_this", "neither")}
+            n = sum(p["seeds"] for p in pairs)
             entry["paired"] = {
                 "against": ref_name,
                 "units": n,
-                **{k: counts[k] for k in ("both", "only_reference", "only_this")},
-                "neither": n - counts["both"] - counts["only_reference"] - counts["only_this"],
+                **counts,
                 "difference_points": 100.0 * (counts["only_this"] - counts["only_reference"]) / n,
                 "mcnemar_p": mcnemar_exact(counts["only_reference"], counts["only_this"]),
                 "per_draw_points": [p["difference_points"] for p in pairs],

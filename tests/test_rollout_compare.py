@@ -100,9 +100,8 @@ def test_training_draws_under_one_label_pool(tmp_path: Path, capsys: pytest.Capt
     f1 = _result(tmp_path / "f1.json", {s: s < 4 for s in range(10)})  # 4 of 10
     h1 = _result(tmp_path / "h1.json", {s: s < 7 for s in range(10)})  # only h1: seeds 4-6
     f2 = _result(tmp_path / "f2.json", {s: s >= 5 for s in range(10)})  # 5 of 10
-    h2 = _result(
-        tmp_path / "h2.json", {s: s >= 4 or s == 0 for s in range(10)}
-    )  # only h2: 0, 4; only f2: none
+    # only h2: seeds 0 and 4; only f2: none
+    h2 = _result(tmp_path / "h2.json", {s: s >= 4 or s == 0 for s in range(10)})
     out = tmp_path / "pooled.json"
     args = [
         "compare",
