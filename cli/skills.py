@@ -15,7 +15,9 @@ def train_skills_cmd(
         "expert", help="'expert' (the expert's primitives) or a segments.h5 from `cmaskill segment`."
     ),
     total_steps: int = typer.Option(
-        None, help="Steps over all skills (default: the baseline's, else the preset's)."
+        None,
+        help="Steps over all skills (default: the --baseline's minus the --init-from run's; with "
+        "--init-from alone half its steps; else the preset's).",
     ),
     budget: str = typer.Option(
         "equal",
@@ -35,9 +37,9 @@ def train_skills_cmd(
     baseline: str = typer.Option(None, help="Run dir of the whole-trajectory policy to compare against."),
     init_from: str = typer.Option(
         None,
-        help="Start every skill policy from this finished run (pretrain, then specialise); its steps "
-        "count in the total: by default the skills get the baseline's steps minus its. Skills may see a "
-        "subset of its modalities (--modalities attention).",
+        help="Start every skill policy from this finished run (pretrain, then specialise: the recipe "
+        "that assembles best). Its steps count in the total; the skills continue at the learning rate "
+        "its schedule reaches when stretched to the total. Skills may see a subset of its modalities.",
     ),
     out: str = typer.Option("runs/skills", help="Output run directory."),
     preset: str = typer.Option("cpu", help="Training preset of each skill policy: cpu or paper."),

@@ -1,18 +1,25 @@
-"""`cmaskill reproduce`: the paper's study end to end, with a report people can read.
+"""`cmaskill reproduce`: the study end to end on the tool's default recipe, with a report people can read.
 
-collect -> train (whole-trajectory baseline) -> attend -> segment -> train-skills (expert labels, then
-unsupervised labels) -> rollout (flat, hierarchical x 2) -> report.md + report.html.
+collect -> train the whole-trajectory base -> train the flat policy on to the total budget -> attend ->
+segment -> train-skills from the base (expert labels, unsupervised labels, and attention-selected
+modalities when the selection rule drops any) -> rollouts on the same unseen seeds -> report.md +
+report.html.
+
+Both arms get the same total budget: the flat policy is the base trained on to the total, and each
+hierarchy's skills start from the base and share the remaining steps (``train-skills --init-from``).
+Every other setting is the commands' own default, so the study measures the recipe the README gives.
 
 Each stage records its outputs and summary in ``<out>/study.json`` when it finishes; ``--resume`` skips
-finished stages and lets an interrupted one continue from its own resume mechanism (collect, train and
-train-skills each resume). Budgets: ``smoke`` (minutes, CI), ``cpu`` (default, hours on a 2-core
-laptop), ``paper`` (the paper's sizes and 1.2 M steps, for a GPU machine).
+finished stages and lets an interrupted one continue through its own resume mechanism (collect, train
+and train-skills each resume). Budgets: ``smoke`` (every stage at toy size, for tests), ``cpu`` (the
+default: the `cpu` preset on a 2-core laptop), ``paper`` (the paper's network sizes, for a GPU machine).
 """
 
 from __future__ import annotations
 
 import html
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -26,6 +33,8 @@ from cmaskill.errors import UserError
 from cmaskill_sim import names
 
 STATE_FILE = "study.json"
+# the stage list below; a study folder made by another recipe cannot be resumed by this one
+RECIPE = "pretrained-skills-v1"
 
 # Tiny networks for the smoke budget (same structure, fewer channels).
 _SMOKE_POLICY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
@@ -33,17 +42,18 @@ _SMOKE_POLICY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "s
 
 @dataclass(frozen=True)
 class StudyBudget:
-    """Sizes of one study budget (every stage reads its settings from here)."""
+    """Sizes of one study budget; every other setting is the commands' default."""
 
     demos: int  # expert demos collected
     image_size: int  # camera side (px)
     preset: str  # `cmaskill train` preset
-    train_steps: int | None  # baseline steps (None = the preset's); skills share the same total
+    base_steps: int | None  # the whole-trajectory base both arms start from (None = the preset's)
+    extra_steps: int | None  # steps each arm trains beyond the base (None = half the base's)
     policy: dict[str, Any] = field(default_factory=dict)  # PolicyConfig overrides
     train_options: dict[str, Any] = field(default_factory=dict)  # further TrainConfig fields (all runs)
     rollout_workers: int | None = None  # None = the study's --workers
     batch_size: int | None = None  # None = the preset's
-    episodes: int = 50  # rollout episodes per policy
+    episodes: int = 100  # rollout episodes per policy, the same seeds for every policy
     rollout_max_steps: int | None = None  # None = the env's 700
     tsne_points: int = 1500
     selector_epochs: int = 30
@@ -56,7 +66,8 @@ BUDGETS: dict[str, StudyBudget] = {
         demos=4,
         image_size=32,
         preset="cpu",
-        train_steps=30,
+        base_steps=20,
+        extra_steps=12,
         policy=_SMOKE_POLICY,
         train_options={"val_items": 16, "mse_items": 4, "eval_every": 0},
         rollout_workers=1,  # two 40-step episodes: a worker pool's start-up would cost more than them
@@ -67,10 +78,17 @@ BUDGETS: dict[str, StudyBudget] = {
         selector_epochs=2,
         select_ks=(2, 3, 4),
     ),
-    # The default: the `cpu` preset's model and budget on 50 demos (hours on a 2-core laptop).
-    "cpu": StudyBudget(demos=50, image_size=96, preset="cpu", train_steps=None),
-    # The paper's sizes: U-Net 256/512/1024, batch 32, 1.2 M steps (weeks on a CPU; use a GPU).
-    "paper": StudyBudget(demos=50, image_size=96, preset="paper", train_steps=None),
+    # The default: the `cpu` preset's model and steps on 50 demos, then half as many again per arm.
+    "cpu": StudyBudget(demos=50, image_size=96, preset="cpu", base_steps=None, extra_steps=None),
+    # The paper's network sizes and 1.2 M steps per arm (800 k base + 400 k): weeks on a CPU; use a GPU.
+    "paper": StudyBudget(demos=50, image_size=96, preset="paper", base_steps=800_000, extra_steps=400_000),
+}
+
+# The hierarchies the study trains: (labels, skill modalities).
+HIERARCHIES: dict[str, tuple[str, str]] = {
+    "expert": ("expert", "all"),
+    "unsupervised": ("segments", "all"),
+    "attention": ("expert", "attention"),  # trained only when the selection rule drops a modality
 }
 
 
@@ -81,7 +99,7 @@ class StudyConfig:
     budget: str = "cpu"  # a key of BUDGETS
     out: str = "study"
     resume: bool = False
-    seed: int = 0  # collect seed; rollouts use unseen seeds above the collect range
+    seed: int = 0  # collect and training seed; rollouts use unseen seeds above the collect range
     workers: int | str = "auto"  # collect/rollout worker processes
     device: str = "auto"  # torch device for training
     randomness: str = "low"
@@ -100,8 +118,6 @@ class StudyConfig:
         return BUDGETS[self.budget]
 
     def resolved_workers(self) -> int:
-        import os
-
         return (os.cpu_count() or 1) if self.workers == "auto" else int(self.workers)
 
 
@@ -118,8 +134,12 @@ class Study:
         return self.root / "data" / "one_leg.h5"
 
     @property
-    def baseline(self) -> Path:
-        return self.root / "runs" / "baseline"
+    def base(self) -> Path:
+        return self.root / "runs" / "base"
+
+    @property
+    def flat(self) -> Path:
+        return self.root / "runs" / "flat"
 
     @property
     def attention(self) -> Path:
@@ -129,8 +149,8 @@ class Study:
     def segments(self) -> Path:
         return self.root / "analysis" / "segments.h5"
 
-    def skills(self, labels: str) -> Path:
-        return self.root / "runs" / f"skills_{labels}"
+    def skills(self, variant: str) -> Path:
+        return self.root / "runs" / f"skills_{variant}"
 
     def rollout_json(self, name: str) -> Path:
         return self.root / "rollouts" / f"{name}.json"
@@ -139,10 +159,30 @@ class Study:
     def figures(self) -> Path:
         return self.root / "figures"
 
+    def base_steps(self) -> int:
+        from cmaskill.train import preset_steps
+
+        b = self.config.sizes
+        return b.base_steps if b.base_steps is not None else preset_steps(b.preset)
+
+    def total_steps(self) -> int:
+        """Steps per arm: the base's plus the extra steps both arms train after it."""
+        extra = self.config.sizes.extra_steps
+        return self.base_steps() + (extra if extra is not None else self.base_steps() // 2)
+
     def save(self) -> None:
         tmp = self.root / (STATE_FILE + ".tmp")
-        tmp.write_text(json.dumps(self.state, indent=2, default=str))
+        # paths relative to the study folder, so the record stays true when the folder moves
+        tmp.write_text(json.dumps(_relative(self.state, self.root), indent=2, default=str))
         tmp.replace(self.root / STATE_FILE)
+
+
+def _skipped(reason: str, **extra: Any) -> dict[str, Any]:
+    return {"skipped": True, "reason": reason, **extra}
+
+
+def is_skipped(stage: dict[str, Any] | None) -> bool:
+    return bool(stage and stage.get("summary", {}).get("skipped"))
 
 
 # ---- stages ---------------------------------------------------------------------------------------
@@ -170,7 +210,7 @@ def _collect(s: Study) -> dict[str, Any]:
     return summary
 
 
-def _train_config(s: Study, out: Path, **kw: Any) -> Any:
+def _train_config(s: Study, out: Path, steps: int) -> Any:
     from cmaskill.train import TrainConfig
 
     b = s.config.sizes
@@ -178,21 +218,36 @@ def _train_config(s: Study, out: Path, **kw: Any) -> Any:
         data=str(s.data),
         modalities="all",
         preset=b.preset,
-        steps=b.train_steps,
+        steps=steps,
         batch_size=b.batch_size,
         device=s.config.device,
         seed=s.config.seed,
         out=str(out),
         resume=out.exists(),
         policy=dict(b.policy),
-        **{**b.train_options, **kw},
+        **b.train_options,
     )
 
 
-def _train(s: Study) -> dict[str, Any]:
+def _train_base(s: Study) -> dict[str, Any]:
     from cmaskill.train import train
 
-    return train(_train_config(s, s.baseline)).to_dict()
+    return train(_train_config(s, s.base, s.base_steps())).to_dict()
+
+
+def _train_flat(s: Study) -> dict[str, Any]:
+    """The flat arm: the base run trained on to the total budget (its checkpoint copied, then resumed,
+    so the learning-rate schedule is stretched to the total as `train --steps TOTAL --resume` does)."""
+    from cmaskill.train import train
+
+    if not s.flat.exists():
+        tmp = s.flat.with_name(s.flat.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        shutil.copytree(s.base / "checkpoint", tmp / "checkpoint")
+        shutil.copy2(s.base / "metrics.csv", tmp / "metrics.csv")
+        tmp.rename(s.flat)
+    return train(_train_config(s, s.flat, s.total_steps())).to_dict()
 
 
 def _attend(s: Study) -> dict[str, Any]:
@@ -200,7 +255,7 @@ def _attend(s: Study) -> dict[str, Any]:
 
     res = run_attend(
         AttendConfig(
-            policy=str(s.baseline),
+            policy=str(s.base),
             data=str(s.data),
             demos="all",
             out=str(s.attention),
@@ -228,31 +283,53 @@ def _segment(s: Study) -> dict[str, Any]:
     return {k: v for k, v in asdict(res).items() if k != "rows"} | {"rows": res.rows}
 
 
-def _train_skills(labels: str) -> Callable[[Study], dict[str, Any]]:
-    def stage(s: Study) -> dict[str, Any]:
-        from cmaskill.skills.selector import SelectorConfig
-        from cmaskill.skills.train_skills import TrainSkillsConfig, train_skills
+def _skills_config(s: Study, variant: str) -> Any:
+    from cmaskill.skills.selector import SelectorConfig
+    from cmaskill.skills.train_skills import TrainSkillsConfig
 
-        b = s.config.sizes
-        out = s.skills(labels)
-        return train_skills(
-            TrainSkillsConfig(
-                data=str(s.data),
-                labels="expert" if labels == "expert" else str(s.segments),
-                total_steps=None,  # = the baseline's steps: equal total budget, as the paper
-                modalities="attention",
-                attention=str(s.attention),
-                baseline=str(s.baseline),
-                out=str(out),
-                preset=b.preset,
-                batch_size=b.batch_size,
-                device=s.config.device,
-                seed=s.config.seed,
-                train_options={**b.train_options, **({"policy": dict(b.policy)} if b.policy else {})},
-                selector=SelectorConfig(epochs=b.selector_epochs),
-                resume=out.exists(),
-            )
-        )
+    b = s.config.sizes
+    labels, modalities = HIERARCHIES[variant]
+    out = s.skills(variant)
+    return TrainSkillsConfig(
+        data=str(s.data),
+        labels="expert" if labels == "expert" else str(s.segments),
+        total_steps=None,  # = the flat arm's steps minus the base's: equal total budget
+        modalities=modalities,
+        attention=str(s.attention),
+        baseline=str(s.flat),
+        init_from=str(s.base),
+        out=str(out),
+        preset=b.preset,
+        batch_size=b.batch_size,
+        device=s.config.device,
+        seed=s.config.seed,
+        train_options={**b.train_options, **({"policy": dict(b.policy)} if b.policy else {})},
+        selector=SelectorConfig(epochs=b.selector_epochs),
+        resume=out.exists(),
+    )
+
+
+def attention_selection(s: Study) -> list[dict[str, Any]]:
+    """What the attention selection rule keeps per expert-label skill (no training)."""
+    from cmaskill.skills.train_skills import plan_skills
+
+    plans, _, _ = plan_skills(_skills_config(s, "attention"))
+    return [{"skill": p.name, "modalities": p.modalities} for p in plans]
+
+
+def _train_skills(variant: str) -> Callable[[Study], dict[str, Any]]:
+    def stage(s: Study) -> dict[str, Any]:
+        from cmaskill.skills.train_skills import train_skills
+
+        if variant == "attention":
+            selection = attention_selection(s)
+            if all(set(sel["modalities"]) == set(names.MODALITIES) for sel in selection):
+                return _skipped(
+                    "the attention selection rule keeps all four modalities for every skill, so the "
+                    "attention-selected hierarchy is the expert-label hierarchy",
+                    selection=selection,
+                )
+        return train_skills(_skills_config(s, variant))
 
     return stage
 
@@ -263,9 +340,13 @@ def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
 
         b = s.config.sizes
         if name == "flat":
-            spec = PolicySpec(kind="checkpoint", path=str(s.baseline))
+            spec = PolicySpec(kind="checkpoint", path=str(s.flat))
         else:
-            spec = PolicySpec(kind="hierarchical", path=str(s.skills(name.removeprefix("hierarchical_"))))
+            variant = name.removeprefix("hierarchical_")
+            trained = s.state["stages"].get(f"train_skills_{variant}")
+            if is_skipped(trained):
+                return _skipped(f"no {variant} hierarchy was trained (see train_skills_{variant})")
+            spec = PolicySpec(kind="hierarchical", path=str(s.skills(variant)))
         path = s.rollout_json(name)
         # the runner `cmaskill rollout` uses: same JSON, and the check against the demos' seeds
         result = run_rollout(
@@ -286,14 +367,13 @@ def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
 
 STAGES: tuple[tuple[str, Callable[[Study], dict[str, Any]]], ...] = (
     ("collect", _collect),
-    ("train", _train),
+    ("train_base", _train_base),
+    ("train_flat", _train_flat),
     ("attend", _attend),
     ("segment", _segment),
-    ("train_skills_expert", _train_skills("expert")),
-    ("train_skills_unsupervised", _train_skills("unsupervised")),
+    *((f"train_skills_{v}", _train_skills(v)) for v in HIERARCHIES),
     ("rollout_flat", _rollout("flat")),
-    ("rollout_hierarchical_expert", _rollout("hierarchical_expert")),
-    ("rollout_hierarchical_unsupervised", _rollout("hierarchical_unsupervised")),
+    *((f"rollout_hierarchical_{v}", _rollout(f"hierarchical_{v}")) for v in HIERARCHIES),
 )
 
 
@@ -325,17 +405,28 @@ def _versions() -> dict[str, str]:
         "torch": torch.__version__,
         "numpy": numpy.__version__,
         "pybullet_api": str(pybullet.getAPIVersion()),
-        "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+        "machine": f"{_cpu_name()}, {os.cpu_count()} cores",
     }
 
 
-def _finished_output_present(study: Study, name: str) -> bool:
-    """Whether train or train-skills already has a complete output (collect tells by its summary)."""
-    if name == "train":
-        from cmaskill.train import finished_run
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
-        steps = int(_train_config(study, study.baseline).resolved("steps"))
-        return finished_run(study.baseline, steps) is not None
+
+def _finished_output_present(study: Study, name: str) -> bool:
+    """Whether a training stage already has a complete output (collect tells by its summary)."""
+    from cmaskill.train import finished_run
+
+    if name == "train_base":
+        return finished_run(study.base, study.base_steps()) is not None
+    if name == "train_flat":
+        return finished_run(study.flat, study.total_steps()) is not None
     if name.startswith("train_skills_"):
         from cmaskill.skills.hierarchical import read_manifest
 
@@ -350,12 +441,27 @@ def _finished_output_present(study: Study, name: str) -> bool:
 def _output_wall_s(name: str, summary: dict[str, Any]) -> float | None:
     """Wall time recorded by a training output itself (train: its final run; skills: the skills' runs
     summed), shown for a stage that reused it."""
-    if name == "train":
-        return summary.get("wall_s")
     if name.startswith("train_skills_"):
         walls = [r.get("wall_s") for r in summary.get("skill_results", [])]
         return round(sum(walls), 2) if walls and None not in walls else None
+    if name.startswith("train_"):
+        return summary.get("wall_s")
     return None
+
+
+def _relative(value: Any, root: Path) -> Any:
+    """``value`` with every path string inside the study folder made relative to it."""
+    if isinstance(value, dict):
+        return {k: _relative(v, root) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relative(v, root) for v in value]
+    if isinstance(value, str):
+        for prefix in {str(root.resolve()), str(root)}:
+            if value == prefix:
+                return "."
+            if value.startswith(prefix + os.sep):
+                return value[len(prefix) + 1 :]
+    return value
 
 
 def reproduce(config: StudyConfig, progress: bool = True) -> Path:
@@ -372,13 +478,19 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
             raise UserError(
                 f"{root} holds a {state.get('budget')!r} study, not {config.budget!r}; use another --out"
             )
+        if state.get("recipe") != RECIPE:
+            raise UserError(
+                f"{root} holds a study of another recipe ({state.get('recipe', 'an older one')}); "
+                "this version cannot resume it: choose another --out"
+            )
     elif root.exists() and any(root.iterdir()) and not config.resume:
         raise UserError(f"{root} exists and is not empty; choose another --out (or --resume a study there)")
     else:
-        state = {"budget": config.budget, "config": asdict(config), "stages": {}}
+        state = {"budget": config.budget, "recipe": RECIPE, "config": asdict(config), "stages": {}}
     root.mkdir(parents=True, exist_ok=True)
     study = Study(config, root, state)
     state["budget_sizes"] = asdict(config.sizes)
+    state["steps"] = {"base": study.base_steps(), "per_arm": study.total_steps()}
     state["versions"] = _versions()
     study.save()
     for name, run in STAGES:
@@ -421,6 +533,17 @@ def _unseen_seed(config: StudyConfig) -> int:
 # ("table", header, rows), ("img", path relative to the study folder, caption), ("md", markdown file).
 Block = tuple
 
+# What the paper reports for each of its findings (read from the paper; it evaluates no hierarchy).
+PAPER_FINDINGS: dict[str, str] = {
+    "attention": "the per-modality attention weights change along the trajectory and differ by primitive",
+    "loss": "each primitive policy reaches a lower validation loss than the whole-trajectory policy at "
+    "equal budget (6 x 200 k vs 1.2 M steps), except Screw (ambiguous labels)",
+    "segments": "t-SNE of CMA embeddings separates the primitives; Screw splits into two clusters "
+    "(screwing vs re-positioning the gripper)",
+    "hierarchy": "future work: a skill selector with per-skill policies, each on the modalities its "
+    "attention selects (not evaluated)",
+}
+
 
 def _table(header: list[str], rows: list[list[Any]]) -> Block:
     return ("table", header, [[_fmt(v) for v in r] for r in rows])
@@ -432,48 +555,169 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f} %"
+
+
+def _or_dash(v: Any) -> Any:
+    return "-" if v is None else v
+
+
+def _p(p: float) -> str:
+    return "< 0.001" if p < 0.001 else f"{p:.3f}"
+
+
 def _rel(study: Study, path: str | Path | None) -> str | None:
+    """``path`` relative to the study folder (stage summaries already hold such paths)."""
     if not path:
         return None
     p = Path(path)
     if not p.is_absolute():
-        p = Path.cwd() / p
+        return str(p) if (study.root / p).exists() else str(_relative(str(p), study.root))
     try:
         return str(p.resolve().relative_to(study.root.resolve()))
     except ValueError:
         return str(p)
 
 
-def _md_table_file(path: str | Path | None) -> Block | None:
+def _md_table_file(study: Study, path: str | Path | None) -> Block | None:
     """A Markdown file a tool wrote, its headings pushed two levels down to nest under the report's."""
-    if path and Path(path).is_file():
-        lines = Path(path).read_text().strip().splitlines()
+    if not path:
+        return None
+    p = Path(path) if Path(path).is_absolute() else study.root / path
+    if p.is_file():
+        text = p.read_text()
+        for prefix in {str(study.root.resolve()), str(study.root)}:
+            text = text.replace(prefix + os.sep, "")  # paths relative to the study folder
+        lines = text.strip().splitlines()
         return ("md", "\n".join("##" + ln if ln.startswith("#") else ln for ln in lines))
     return None
+
+
+def _rollouts(study: Study) -> list[tuple[str, dict[str, Any]]]:
+    """(policy name, rollout summary) of every rollout stage that ran, in stage order."""
+    st = study.state["stages"]
+    return [
+        (name.removeprefix("rollout_"), st[name]["summary"])
+        for name, _ in STAGES
+        if name.startswith("rollout_") and name in st and not is_skipped(st[name])
+    ]
+
+
+def paired_with_flat(study: Study) -> dict[str, dict[str, Any]]:
+    """Each hierarchy's rollout paired seed by seed with the flat policy's (exact McNemar test)."""
+    from cmaskill.rollout_compare import load_group, paired
+
+    names_ = [n for n, _ in _rollouts(study)]
+    if "flat" not in names_:
+        return {}
+    flat = load_group([study.rollout_json("flat")], "flat")
+    return {n: paired(flat, load_group([study.rollout_json(n)], n)) for n in names_ if n != "flat"}
+
+
+def _recipe_text(study: Study) -> str:
+    b, c = study.config.sizes, study.config
+    base, total = study.base_steps(), study.total_steps()
+    return (
+        "Recipe (every setting not named here is the command's default): "
+        f"`cmaskill collect --n {b.demos} --image-size {b.image_size} --seed {c.seed}`; the base "
+        f"`cmaskill train --preset {b.preset} --steps {base}`; the flat arm: that run trained on to "
+        f"{total} steps (`--steps {total} --resume` on a copy); each hierarchy: `cmaskill train-skills "
+        f"--init-from runs/base --baseline runs/flat` (the {total - base} remaining steps split equally "
+        f"over the skills, learning rate continuing the base's schedule), with expert labels or the "
+        f"labels of `cmaskill segment --k {len(names.PRIMITIVES)}`; every policy rolled out on the same "
+        f"{b.episodes} unseen seeds (`cmaskill rollout --episodes {b.episodes} --seed {_unseen_seed(c)}`)."
+    )
+
+
+def _findings_rows(study: Study) -> list[list[str]]:
+    st = study.state["stages"]
+    rows: list[list[str]] = []
+    cls = st.get("attend", {}).get("summary", {}).get("classification", {})
+    if "accuracy_attention" in cls:
+        trained, chance = cls["accuracy_attention"], cls.get("chance_majority", float("nan"))
+        control = cls.get("accuracy_attention_untrained")
+        text = (
+            f"the primitive is predicted from the attention with accuracy {trained:.3f} (chance {chance:.3f})"
+        )
+        if control is not None:
+            verdict = (
+                "about as well: the pattern follows the inputs, not what the policy learned"
+                if control >= trained - 0.02
+                else "less well: part of the pattern is learned"
+            )
+            text += f"; an untrained copy of the network does {control:.3f}, {verdict}"
+        rows.append(["attention differs by primitive", PAPER_FINDINGS["attention"], text])
+    comp = (st.get("train_skills_expert", {}).get("summary") or {}).get("comparison")
+    if comp:
+        prims = comp["primitives"]
+        lower = [r["name"] for r in prims if r["skills_loss"] < r["baseline_loss"]]
+        ratios = ", ".join(f"{r['name']} {r['ratio']:.2f}" for r in prims)
+        rows.append(
+            [
+                "primitive policies have lower loss",
+                PAPER_FINDINGS["loss"],
+                f"lower on {len(lower)} of {len(prims)} primitives at equal budget, skills started from the "
+                f"base (loss ratio skills / flat: {ratios})",
+            ]
+        )
+    seg = st.get("segment", {}).get("summary", {})
+    best = seg.get("best", {})
+    if best.get("metrics"):
+        m = best["metrics"]
+        text = (
+            f"best unsupervised segmentation ({best['method']} on {best['features']}): MoF {m['mof']:.1f}, "
+            f"Edit {m['edit']:.1f}, F1@50 {m['f1@50']:.1f}"
+        )
+        if best.get("baseline_proprio"):
+            text += f" (the same method on raw proprioception: MoF {best['baseline_proprio']['mof']:.1f})"
+        split = next((x for x in seg.get("screw_split", []) if x.get("screw_frames")), None)
+        if split:
+            text += (
+                f"; with k = {split['k']} Screw spreads over {split['n_main_clusters']} main clusters, "
+                f"which predict the gripper open/closed with {split['gripper_agreement']:.2f} "
+                f"(majority {split['gripper_majority']:.2f})"
+            )
+        rows.append(["segments without labels", PAPER_FINDINGS["segments"], text])
+    pairs = paired_with_flat(study)
+    if pairs:
+        flat = dict(_rollouts(study))["flat"]
+        parts = [f"flat {flat['successes']}/{flat['episodes']}"]
+        for name, pr in pairs.items():
+            mine = dict(_rollouts(study))[name]
+            parts.append(
+                f"{name.removeprefix('hierarchical_')} labels {mine['successes']}/{mine['episodes']} "
+                f"({pr['difference_points']:+.1f} points, McNemar p {_p(pr['mcnemar_p'])})"
+            )
+        rows.append(
+            ["hierarchy (skill selector + skill policies)", PAPER_FINDINGS["hierarchy"], "; ".join(parts)]
+        )
+    return rows
 
 
 def _report_blocks(study: Study) -> list[Block]:
     st = study.state["stages"]
     b = study.config.sizes
+    c = study.config
     blocks: list[Block] = [
         ("h", 1, "cmaskill study: modality selection and skill segmentation via CMA"),
         (
             "p",
-            f"Budget **{study.config.budget}** ({b.demos} demos at {b.image_size} px, `{b.preset}` preset, "
-            f"baseline steps {st.get('train', {}).get('summary', {}).get('steps', 'n/a')}, "
-            f"{b.episodes} rollout episodes per policy at `{study.config.randomness}` randomness). "
+            f"Budget **{c.budget}**: {b.demos} demos at {b.image_size} px, `{b.preset}` preset, base "
+            f"{study.base_steps()} steps, {study.total_steps()} steps per arm, {b.episodes} rollout episodes "
+            f"per policy at `{c.randomness}` randomness on the same seeds. "
             + (
                 "Smoke budget: every stage runs, the numbers are not meaningful."
-                if study.config.budget == "smoke"
+                if c.budget == "smoke"
                 else ""
             ),
         ),
+        ("p", _recipe_text(study)),
     ]
-    c = study.config
     attempts = st.get("collect", {}).get("summary", {}).get("attempts", b.demos)
-    rolls = [v["summary"] for k, v in st.items() if k.startswith("rollout_")]
-    overlap = sorted({x for r in rolls for x in r.get("seed_overlap", [])})
-    checked = bool(rolls) and all("seed_overlap" in r for r in rolls)  # older studies did not check
+    rolls = _rollouts(study)
+    overlap = sorted({x for _, r in rolls for x in r.get("seed_overlap", [])})
+    checked = bool(rolls) and all("seed_overlap" in r for _, r in rolls)
     blocks.append(
         (
             "p",
@@ -482,79 +726,198 @@ def _report_blocks(study: Study) -> list[Block]:
             + (f" (seeds that were also demos': {overlap or 'none'})." if checked else "."),
         )
     )
-    # stages, wall time, provenance, versions
+
+    # ---- headline: closed-loop success, each hierarchy paired with the flat policy ---------------
+    if rolls:
+        pairs = paired_with_flat(study)
+        rows = []
+        for name, r in rolls:
+            lo, hi = r["success_ci95"]
+            pr = pairs.get(name)
+            rows.append(
+                [
+                    name,
+                    f"{r['successes']}/{r['episodes']}",
+                    f"{_pct(r['success_rate'])} ({100 * lo:.0f}-{100 * hi:.0f})",
+                    f"{pr['both']} / {pr['only_reference']} / {pr['only_this']}" if pr else "-",
+                    f"{pr['difference_points']:+.1f}" if pr else "-",
+                    _p(pr["mcnemar_p"]) if pr else "-",
+                ]
+            )
+        blocks += [
+            ("h", 2, "Closed-loop success (unseen seeds)"),
+            _table(
+                [
+                    "policy",
+                    "successes",
+                    "success (Wilson 95 % CI)",
+                    "seeds both / only flat / only this",
+                    "vs flat (points)",
+                    "exact McNemar p",
+                ],
+                rows,
+            ),
+        ]
+        skipped = [f"`{n}`: {st[n]['summary']['reason']}" for n, _ in STAGES if n in st and is_skipped(st[n])]
+        if skipped:
+            blocks.append(("p", "Not run: " + "; ".join(skipped) + "."))
+
+    findings = _findings_rows(study)
+    if findings:
+        blocks += [
+            ("h", 2, "The paper's findings, side by side"),
+            _table(["finding", "the paper", "this study"], findings),
+        ]
+
+    if rolls:
+        stage_names = list(names.STAGES)
+        blocks += [
+            ("h", 2, "Where the episodes end"),
+            _table(
+                ["policy", *[f"furthest: {s}" for s in stage_names], "policy ms/step", "episodes/min"],
+                [
+                    [
+                        n,
+                        *[r["stage_reached"].get(s, 0) for s in stage_names],
+                        round(r["policy_ms_per_step"], 1) if "policy_ms_per_step" in r else "n/a",
+                        round(r["episodes_per_min"], 1) if "episodes_per_min" in r else "n/a",
+                    ]
+                    for n, r in rolls
+                ],
+            ),
+        ]
+        ins_rows = []
+        for n, r in rolls:
+            ins = r.get("insertion") or {}
+            if not ins:
+                continue
+            bins = ins.get("failures_by_offset", {})
+            ins_rows.append(
+                [
+                    n,
+                    f"{ins.get('first_within_catch')}/{ins.get('came_down')}",
+                    _or_dash(ins.get("median_offset_mm_success")),
+                    _or_dash(ins.get("median_offset_mm_failure")),
+                    " / ".join(str(v) for v in bins.values()),
+                    f"{ins.get('retried')} ({ins.get('retried_success')} assembled)",
+                ]
+            )
+        if ins_rows:
+            first = next((r["insertion"]["failures_by_offset"] for _, r in rolls if r.get("insertion")), {})
+            bin_names = " / ".join(first)
+            blocks.append(
+                _table(
+                    [
+                        "policy",
+                        "first insertions within 3 mm of the sleeve axis",
+                        "median offset, successes (mm)",
+                        "median offset, failures (mm)",
+                        f"failures by offset ({bin_names})",
+                        "episodes that retried",
+                    ],
+                    ins_rows,
+                )
+            )
+
+    # ---- stages, wall time, provenance, versions ----------------------------------------------------
     rows = []
     for name in [n for n, _ in STAGES if n in st]:  # pipeline order, also for stages redone later
         v = st[name]
-        note = ""
+        note = "skipped: " + v["summary"]["reason"] if is_skipped(v) else ""
         if v.get("reused_output"):
             own = v.get("output_wall_s")
             note = "output found complete and reused" + (f"; its own run took {own:.0f} s" if own else "")
         rows.append(
             [name, v["wall_s"], v.get("commit", "not recorded"), v.get("finished", "not recorded"), note]
         )
+    total_s = sum(st[n]["wall_s"] for n, _ in STAGES if n in st)
     blocks += [
         ("h", 2, "Stages"),
         _table(["stage", "wall time (s)", "commit", "finished", "note"], rows),
+        ("p", f"All stages: {total_s / 60:.1f} min."),
     ]
     ver = study.state.get("versions", {})
     blocks.append(("p", "Versions: " + ", ".join(f"{k} {v}" for k, v in ver.items())))
 
+    # ---- the stages' own results ---------------------------------------------------------------------
     if "collect" in st:
-        c = st["collect"]["summary"]
+        col = st["collect"]["summary"]
         blocks += [
             ("h", 2, "Expert demonstrations"),
             _table(
                 ["demos", "attempts", "expert success", "file size (MB)", "wall (s)"],
                 [
                     [
-                        c.get("successful_demos"),
-                        c.get("attempts"),
-                        f"{100 * c.get('successful_demos', 0) / max(1, c.get('attempts', 1)):.0f} %",
-                        round(c.get("file_bytes", 0) / 1e6, 1),
-                        c.get("wall_s") if c.get("new_demos") else "file found complete",
+                        col.get("successful_demos"),
+                        col.get("attempts"),
+                        _pct(col.get("successful_demos", 0) / max(1, col.get("attempts", 1))),
+                        round(col.get("file_bytes", 0) / 1e6, 1),
+                        col.get("wall_s") if col.get("new_demos") else "file found complete",
                     ]
                 ],
             ),
         ]
-    if "train" in st:
-        t = st["train"]["summary"]
-        blocks += [
-            ("h", 2, "Whole-trajectory policy (baseline)"),
-            _table(
-                ["preset", "steps", "train loss", "valid loss", "action MSE", "steps/s", "wall (min)"],
+    train_rows = []
+    for name, label in (("train_base", "base"), ("train_flat", "flat (base trained on)")):
+        if name in st:
+            t = st[name]["summary"]
+            train_rows.append(
                 [
-                    [
-                        t["preset"],
-                        t["steps"],
-                        t["train_loss"],
-                        t["val_loss"],
-                        t["action_mse"],
-                        t["steps_per_s"],
-                        round(t["wall_s"] / 60, 1) if t.get("wall_s") else "n/a",
-                    ]
-                ],
+                    label,
+                    t["preset"],
+                    t["steps"],
+                    t["train_loss"],
+                    t["val_loss"],
+                    t["action_mse"],
+                    t["steps_per_s"],
+                    round(t["wall_s"] / 60, 1) if t.get("wall_s") else "n/a",
+                ]
+            )
+    if train_rows:
+        blocks += [
+            ("h", 2, "Whole-trajectory policy"),
+            _table(
+                ["run", "preset", "steps", "train loss", "valid loss", "action MSE", "steps/s", "wall (min)"],
+                train_rows,
             ),
         ]
-        png = study.baseline / "loss.png"
-        if png.is_file():
-            blocks.append(("img", _rel(study, png), "training and validation loss"))
+        for run_dir, caption in ((study.flat, "flat run"), (study.base, "base run")):
+            if (run_dir / "loss.png").is_file():
+                blocks.append(
+                    ("img", _rel(study, run_dir / "loss.png"), f"training and validation loss ({caption})")
+                )
+                break
     if "attend" in st:
         a = st["attend"]["summary"]
         cls = a.get("classification", {})
+        nan = float("nan")
         blocks += [
-            ("h", 2, "Where the policy looks (last-layer CMA attention, head-averaged)"),
+            ("h", 2, "Where the policy looks (last-layer CMA attention of the base, head-averaged)"),
+            _table(
+                ["features", "trained policy", "untrained copy (control)"],
+                [
+                    [
+                        "attention matrix",
+                        cls.get("accuracy_attention", nan),
+                        cls.get("accuracy_attention_untrained", "not run"),
+                    ],
+                    [
+                        "4 per-modality weights",
+                        cls.get("accuracy_modality_importance", nan),
+                        cls.get("accuracy_modality_importance_untrained", "not run"),
+                    ],
+                ],
+            ),
             (
                 "p",
-                "Accuracy of predicting the primitive from the attention matrix alone (cross-validated, "
-                f"grouped by demo): {_fmt(cls.get('accuracy_attention', float('nan')))}; from the 4 "
-                f"per-modality weights: {_fmt(cls.get('accuracy_modality_importance', float('nan')))}; "
-                f"majority chance {_fmt(cls.get('chance_majority', float('nan')))}; shuffled labels "
-                f"{_fmt(cls.get('accuracy_shuffled_labels', float('nan')))}.",
+                "Accuracy of predicting the expert's primitive from attention alone (cross-validated, grouped "
+                f"by demo); majority chance {_fmt(cls.get('chance_majority', nan))}, shuffled labels "
+                f"{_fmt(cls.get('accuracy_shuffled_labels', nan))}. An importance measure that scores as well "
+                "on an untrained network reads the input, not what the policy learned.",
             ),
         ]
         files = a.get("files", {})
-        if (blk := _md_table_file(files.get("table_md"))) is not None:
+        if (blk := _md_table_file(study, files.get("table_md"))) is not None:
             blocks.append(blk)
         if files.get("bar_chart"):
             blocks.append(
@@ -566,26 +929,27 @@ def _report_blocks(study: Study) -> list[Block]:
     if "segment" in st:
         g = st["segment"]["summary"]
         files = g.get("files", {})
-        blocks.append(("h", 2, "Unsupervised skill segmentation (k = 6)"))
-        if (blk := _md_table_file(files.get("table_md"))) is not None:
+        blocks.append(("h", 2, f"Unsupervised skill segmentation (k = {len(names.PRIMITIVES)})"))
+        if (blk := _md_table_file(study, files.get("table_md"))) is not None:
             blocks.append(blk)
         if files.get("tsne"):
             blocks.append(("img", _rel(study, files["tsne"]), "t-SNE of CMA embeddings"))
         if files.get("ribbons"):
             blocks.append(("img", _rel(study, files["ribbons"]), "found segments vs expert labels"))
-    for labels in ("expert", "unsupervised"):
-        key = f"train_skills_{labels}"
-        if key not in st:
+    for variant, (labels, modalities) in HIERARCHIES.items():
+        key = f"train_skills_{variant}"
+        if key not in st or is_skipped(st[key]):
             continue
-        out = study.skills(labels)
-        blocks.append(("h", 2, f"Skill policies vs whole trajectory ({labels} labels, equal total budget)"))
-        if (blk := _md_table_file(out / "comparison.md")) is not None:
+        out = study.skills(variant)
+        what = f"{'expert' if labels == 'expert' else 'unsupervised'} labels, modalities {modalities}"
+        blocks.append(("h", 2, f"Skill policies vs the flat policy ({what}, equal total budget)"))
+        if (blk := _md_table_file(study, out / "comparison.md")) is not None:
             blocks.append(blk)
         if (out / "comparison.png").is_file():
             blocks.append(("img", _rel(study, out / "comparison.png"), "validation loss per primitive"))
         man = st[key]["summary"]
-        sel_rows = [[sk["name"], ",".join(sk["modalities"])] for sk in man.get("skills", [])]
-        blocks.append(_table(["skill", "modalities (attention-selected)"], sel_rows))
+        sel_rows = [[sk["name"], sk["steps"], ",".join(sk["modalities"])] for sk in man.get("skills", [])]
+        blocks.append(_table(["skill", "steps", "modalities"], sel_rows))
         sm = man.get("selector_metrics", {})
         blocks.append(
             (
@@ -595,33 +959,7 @@ def _report_blocks(study: Study) -> list[Block]:
                 f"chance {_fmt(sm.get('chance_accuracy', float('nan')))}).",
             )
         )
-    roll = [k for k in st if k.startswith("rollout_")]
-    if roll:
-        blocks.append(("h", 2, "Closed-loop success (unseen seeds)"))
-        rows = []
-        for k in roll:
-            r = st[k]["summary"]
-            lo, hi = r["success_ci95"]
-            stages = ", ".join(f"{n} {c}" for n, c in r["stage_reached"].items() if c)
-            rows.append(
-                [
-                    k.removeprefix("rollout_"),
-                    f"{r['successes']}/{r['episodes']}",
-                    f"{100 * r['success_rate']:.0f} % ({100 * lo:.0f}-{100 * hi:.0f})",
-                    stages,
-                    r.get("policy_ms_per_step", "n/a"),
-                    r.get("episodes_per_min", "n/a"),
-                ]
-            )
-        header = [
-            "policy",
-            "successes",
-            "success (95 % CI)",
-            "furthest stage reached",
-            "policy ms/step",
-            "episodes/min",
-        ]
-        blocks.append(_table(header, rows))
+    if rolls:
         blocks.append(
             ("p", "Per-episode results (seeds, stages, skill sequences, switches): `rollouts/*.json`.")
         )

@@ -418,7 +418,7 @@ def validation_metrics(
 
 
 # ---- run-dir helpers ------------------------------------------------------------------------------
-def _lr_at(step: int, base_lr: float, warmup: int, total: int) -> float:
+def lr_at(step: int, base_lr: float, warmup: int, total: int) -> float:
     """Linear warm-up then cosine decay to 0 (the schedule of diffusers' get_cosine_schedule_with_warmup)."""
     if step < warmup:
         return base_lr * (step + 1) / warmup
@@ -859,7 +859,7 @@ def train(
     t_loop, steps_done = time.time(), 0
     t_row, steps_at_row = t_loop, 0  # metrics.csv rate: training steps since the previous row only
     for step in range(start_step, steps):
-        lr = _lr_at(step, base_lr, warmup, steps)
+        lr = lr_at(step, base_lr, warmup, steps)
         for group in opt.param_groups:
             group["lr"] = lr
         batch = next(batches)

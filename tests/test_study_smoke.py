@@ -10,6 +10,7 @@ import pytest
 
 from cli.main import run
 from cmaskill.study import STAGES
+from cmaskill.train import lr_at
 
 
 @pytest.fixture(scope="module")
@@ -29,13 +30,17 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
     assert all(v["commit"] and v["finished"] for v in state["stages"].values())
     report = (smoke_study / "report.md").read_text()
     for heading in (
+        "Closed-loop success",
+        "exact McNemar p",
+        "The paper's findings, side by side",
+        "Where the episodes end",
         "Expert demonstrations",
         "Whole-trajectory policy",
         "Where the policy looks",
+        "untrained copy (control)",
         "Unsupervised skill segmentation",
-        "Skill policies vs whole trajectory (expert labels",
-        "Skill policies vs whole trajectory (unsupervised labels",
-        "Closed-loop success",
+        "Skill policies vs the flat policy (expert labels",
+        "Skill policies vs the flat policy (unsupervised labels",
     ):
         assert heading in report, heading
     assert "| policy ms/step | episodes/min |" in report
@@ -46,11 +51,32 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
     for line in report.splitlines():  # every figure the report shows exists
         if line.startswith("!["):
             assert (smoke_study / line.split("](", 1)[1].rstrip(")")).is_file(), line
+    # paths in the report and the study record are relative to the study folder (it can be moved)
+    assert str(smoke_study) not in report
+    assert str(smoke_study) not in (smoke_study / "study.json").read_text()
     html = (smoke_study / "report.html").read_text()
     assert "<table>" in html and "<img" in html
     for name in ("flat", "hierarchical_expert", "hierarchical_unsupervised"):
         result = json.loads((smoke_study / "rollouts" / f"{name}.json").read_text())
         assert result["episodes"] == 2 and all(s >= 100_000 for s in result["seeds"])
+
+
+def test_both_arms_get_the_same_total_budget_from_one_base(smoke_study: Path) -> None:
+    """The flat arm is the base trained on to the total; the skills start from the base and share the
+    rest, continuing at the learning rate the flat arm's stretched schedule continues at."""
+    stages = json.loads((smoke_study / "study.json").read_text())["stages"]
+    base, flat = stages["train_base"]["summary"], stages["train_flat"]["summary"]
+    assert (base["steps"], flat["steps"]) == (20, 32)
+    skills = json.loads((smoke_study / "runs" / "skills_expert" / "skills.json").read_text())
+    assert skills["init_steps"] == 20 and skills["total_steps"] == 12
+    assert sum(s["steps"] for s in skills["skills"]) == 12
+    steps_logged = [
+        int(r.split(",")[0])
+        for r in (smoke_study / "runs" / "flat" / "metrics.csv").read_text().splitlines()[1:]
+    ]
+    assert min(steps_logged) <= 20 and max(steps_logged) == 32  # the base's rows, then the continuation
+    base_cfg = json.loads((smoke_study / "runs" / "base" / "config.json").read_text())["resolved"]
+    assert skills["skill_lr"] == pytest.approx(lr_at(20, base_cfg["lr"], base_cfg["warmup_steps"], 32))
 
 
 def test_resume_skips_finished_stages(smoke_study: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -80,10 +106,10 @@ def test_a_stage_whose_output_is_complete_is_marked_reused(
     that output; the report must not pass the re-read's seconds off as the training's."""
     state_file = smoke_study / "study.json"
     state = json.loads(state_file.read_text())
-    trained = state["stages"].pop("train")
+    trained = state["stages"].pop("train_base")
     state_file.write_text(json.dumps(state))
     assert run(["reproduce", "--budget", "smoke", "--out", str(smoke_study), "--resume"]) == 0
-    redo = json.loads(state_file.read_text())["stages"]["train"]
+    redo = json.loads(state_file.read_text())["stages"]["train_base"]
     assert redo["reused_output"] is True
     assert redo["output_wall_s"] == pytest.approx(trained["summary"]["wall_s"])
     assert redo["summary"] == trained["summary"]

@@ -55,8 +55,9 @@ class TrainSkillsConfig:
     """Settings of one ``cmaskill train-skills`` run (JSON-able, validated).
 
     data: demo file (HDF5). labels: ``expert`` or a segment-label file from ``cmaskill segment``.
-    total_steps: steps summed over all skill policies; None = the baseline run's steps (equal budget,
-        as the paper: 6 x 200 k = 1.2 M), or the preset's default when no baseline is given.
+    total_steps: steps summed over all skill policies; None = the baseline run's steps minus the
+        --init-from run's (equal budget; from scratch as the paper: 6 x 200 k = 1.2 M), with
+        --init-from alone half its steps, else the preset's default.
     budget: ``equal`` (paper), ``proportional`` to each skill's training frames, ``matched`` to
         the share of updates the whole-trajectory run spends on each skill's frames (its primitive
         balance read from --baseline, else --init-from, else the preset), or ``loss``: to the
@@ -68,7 +69,8 @@ class TrainSkillsConfig:
     baseline: run dir of the whole-trajectory policy to compare against (optional).
     init_from: a finished run every skill policy starts from instead of random weights ("pretrain,
         then specialise"); its steps count in the budget, so by default the skills share the
-        baseline's steps minus the init run's; every skill uses the init run's modalities or a subset.
+        baseline's steps minus the init run's; every skill uses the init run's modalities or a subset,
+        and (unless train_options sets lr) the learning rate the init run's schedule continues at.
     out: run directory. preset, batch_size, device, seed, image_encoder, r3m_weights: passed to each
         skill's ``cmaskill train``. train_options: further TrainConfig fields (JSON-able).
     selector: selector architecture/training and its switching rule.
@@ -287,6 +289,8 @@ def _plan(
                 f"baseline {cfg.baseline} trained {total + init_steps} steps, no more than --init-from "
                 f"{cfg.init_from} ({init_steps}): nothing is left for the skills; pass --total-steps"
             )
+    elif init_steps:
+        total = init_steps // 2  # the study's recipe: half the init run's steps again
     else:
         from cmaskill.train import preset_steps
 
@@ -354,11 +358,43 @@ def _plan(
     return plans, total, selections
 
 
-def _train_skill(cfg: TrainSkillsConfig, plan: SkillPlan, labels, out_dir: Path, progress: bool) -> dict:
+def continuing_lr(init_from: str, init_steps: int, total_steps: int) -> float:
+    """The learning rate the --init-from run's schedule reaches at its last step when stretched to
+    ``init_steps + total_steps``: what the flat run trained on to the same total (`train --steps
+    TOTAL --resume`) continues at, so both arms of the study's comparison specialise at the same rate."""
+    from cmaskill.policy import resolve_policy_dir
+    from cmaskill.train import lr_at
+
+    doc_path = resolve_policy_dir(init_from).parent / "config.json"
+    try:
+        resolved = json.loads(doc_path.read_text())["resolved"]
+        base_lr, warmup = float(resolved["lr"]), int(resolved["warmup_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        raise UserError(
+            f"{doc_path} does not record the run's learning rate (a `cmaskill train` run dir has it); "
+            "pass --train-options '{\"lr\": LR}'"
+        ) from None
+    return lr_at(init_steps, base_lr, warmup, init_steps + total_steps)
+
+
+def skill_lr(cfg: TrainSkillsConfig, total: int) -> float | None:
+    """Each skill's peak learning rate: --train-options lr, else with --init-from the continuing rate,
+    else None (the preset's)."""
+    if "lr" in cfg.train_options:
+        return float(cfg.train_options["lr"])
+    if cfg.init_from:
+        return continuing_lr(cfg.init_from, init_run_steps(cfg), total)
+    return None
+
+
+def _train_skill(
+    cfg: TrainSkillsConfig, plan: SkillPlan, labels, out_dir: Path, progress: bool, lr: float | None
+) -> dict:
     """One ``cmaskill train`` run on the skill's windows (label_subset = its id)."""
     from cmaskill.train import TrainConfig, train
 
     options = dict(cfg.train_options)
+    options["lr"] = lr
     # about 10 validation points per skill, so its curve can be drawn beside the baseline's
     options.setdefault("eval_every", max(1, plan.steps // 10))
     tcfg = TrainConfig(
@@ -503,11 +539,14 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
 
     # ---- one policy per skill ------------------------------------------------------------------
     labels_arg = None if lab.is_expert else lab.labels
+    lr = skill_lr(cfg, total)
+    if progress and lr is not None:
+        print(f"skills' peak learning rate {lr:.4g}")
     results = []
     for p in plans:
         if progress:
             print(f"== skill {p.index}/{len(plans)} {p.name}")
-        results.append(_train_skill(cfg, p, labels_arg, out / p.dir, progress))
+        results.append(_train_skill(cfg, p, labels_arg, out / p.dir, progress, lr))
         if is_main:  # the skill's own record of what it was trained on (after train(): it wants an empty dir)
             (out / p.dir / SKILL_FILE).write_text(json.dumps({**asdict(p), "rule": SELECTION_RULE}, indent=2))
 
@@ -541,6 +580,7 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         "total_steps": total,
         "init_from": cfg.init_from,
         "init_steps": init_run_steps(cfg),
+        "skill_lr": lr,
         "budget": cfg.budget,
         "budget_primitive_balance": flat_primitive_balance(cfg) if cfg.budget == "matched" else None,
         "modalities_mode": cfg.modalities,
