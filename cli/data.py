@@ -35,7 +35,7 @@ def collect(
         None,
         help="Share of episodes (0..1) whose first insertion the expert misses on purpose (stud 4-8 mm off "
         "the axis, down onto the sleeve wall), then lifts, re-aligns and inserts: demos that show a "
-        "recovery (default: the expert's own, none).",
+        "recovery (default 0.5, the recipe's demos; 0 = clean demos).",
     ),
     takeover: str | None = typer.Option(
         None,

@@ -12,7 +12,7 @@ from cli.app import app
 @app.command()
 def rollout(
     policy: str = typer.Option("expert", help="'expert', or a trained run / checkpoint path."),
-    episodes: int = typer.Option(50, help="Number of episodes; episode i uses env seed SEED + i."),
+    episodes: int = typer.Option(100, help="Number of episodes; episode i uses env seed SEED + i."),
     seed: int = typer.Option(
         None,
         help="Env seed of the first episode (default: 0 for the expert; for a learned policy "

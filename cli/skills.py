@@ -21,9 +21,8 @@ def train_skills_cmd(
     ),
     budget: str = typer.Option(
         "equal",
-        help="Split of the steps: equal (paper), proportional to frames, matched to the updates the "
-        "whole-trajectory run spends on each skill's frames, or loss: to the --init-from policy's loss "
-        "on each skill's windows.",
+        help="Split of the steps: equal (paper, the recipe) or matched to the updates the "
+        "whole-trajectory run spends on each skill's frames.",
     ),
     modalities: str = typer.Option(
         "all", help="all | attention | a comma list (e.g. proprio,tactile) for every skill."

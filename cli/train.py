@@ -51,12 +51,12 @@ def train_cmd(
         None, help="Torch intra-op threads (1 is far faster on a busy shared machine)."
     ),
     end_windows: str = typer.Option(
-        "pad",
+        "drop",
         help="Last steps of each demo: pad (train on every step; actions past the end repeat the last) "
         "or drop (no window whose executed actions run past the end, as Diffusion Policy).",
     ),
     deliberate: str = typer.Option(
-        "keep",
+        "skip",
         help="Steps of a deliberate mistake (collect --recovery): keep (imitate them like any step) or "
         "skip (no training window whose executed actions include one: learn the recovery, not the miss).",
     ),

@@ -129,11 +129,11 @@ class TrainConfig:
     # repeat its last one (so the final windows teach "hold still" as the executed actions); "drop" =
     # steps whose n_action_steps executed actions would reach past the end are not training windows
     # (Diffusion Policy's pad_after = n_action_steps - 1). Validation windows are the same either way.
-    end_windows: str = "pad"
+    end_windows: str = "drop"
     # steps of a deliberate mistake (collect --recovery): "keep" = imitated like any step; "skip" = no
     # training window whose executed actions include one (the policy learns the recovery, not the miss).
     # Validation windows are the same either way.
-    deliberate: str = "keep"
+    deliberate: str = "skip"
 
     def __post_init__(self) -> None:
         if isinstance(self.modalities, (list, tuple)):

@@ -26,13 +26,13 @@ def test_budget_equal_matches_paper() -> None:
 @pytest.mark.parametrize("total", [6, 7, 11, 1001, 999_999])
 def test_budget_exact_sum_and_min_one(total: int) -> None:
     frames = [1000, 10, 1, 300, 5000, 2]
-    for mode in ("equal", "proportional"):
+    for mode in ("equal", "matched"):
         out = split_budget(total, frames, mode)
         assert sum(out) == total and min(out) >= 1 and len(out) == 6
 
 
-def test_budget_proportional_follows_frames() -> None:
-    out = split_budget(1000, [100, 300, 600], "proportional")
+def test_budget_matched_follows_the_weights() -> None:
+    out = split_budget(1000, [100, 300, 600], "matched")
     assert out[0] < out[1] < out[2]
     assert abs(out[2] - 600) <= 2
 
@@ -64,10 +64,9 @@ def test_budget_bad_inputs() -> None:
     with pytest.raises(UserError, match="mode"):
         split_budget(10, [1, 1], "random")
     with pytest.raises(UserError, match="no"):
-        split_budget(10, [1, 0], "proportional")
-    with pytest.raises(UserError, match="loss"):
-        split_budget(10, [0.01, float("nan")], "loss")
-    assert split_budget(10, [0.01, 0.03], "loss") == [3, 7]
+        split_budget(10, [1, 0], "matched")
+    with pytest.raises(UserError, match="mode"):
+        split_budget(10, [1, 1], "loss")
 
 
 # ---- modality selection -------------------------------------------------------------------------

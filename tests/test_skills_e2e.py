@@ -175,6 +175,8 @@ def test_comparison_leaves_out_deliberate_windows_when_a_side_skipped_them(skill
     root, data, manifest, _ = skills_run
     flat = DiffusionPolicy.load(root / "flat")
     skills = [DiffusionPolicy.load(root / "skills" / s["dir"]) for s in manifest["skills"]]
+    for policy in (flat, *skills):  # as trained with --deliberate keep
+        policy.metadata.setdefault("train_config", {})["deliberate"] = "keep"
     assert deliberate_skip_steps(flat, *skills) == 0
     k = flat.config.n_action_steps
     marked = str(tmp_path / "marked.h5")

@@ -91,7 +91,7 @@ def test_plan_segment_labels_and_mismatch(demo_file, tmp_path) -> None:
         features="embedding",
     )
     plans, _, lab = plan_skills(
-        TrainSkillsConfig(data=demo_file, labels=str(seg), total_steps=30, budget="proportional")
+        TrainSkillsConfig(data=demo_file, labels=str(seg), total_steps=30, budget="matched")
     )
     assert lab.k == 3 and lab.method == "temporal" and sum(p.steps for p in plans) == 30
     # lengths that do not match the demos
@@ -278,56 +278,6 @@ def test_plan_init_from_counts_its_steps(demo_file, tmp_path, capsys) -> None:
     argv = ["train-skills", "--data", demo_file, "--init-from", init, "--total-steps", "60", "--plan"]
     assert run(argv + ["--out", str(tmp_path / "o")]) == 0
     assert "starting from the --init-from run's 3 steps" in capsys.readouterr().out
-
-
-def test_plan_loss_budget_follows_the_init_policys_loss(demo_file, tmp_path, capsys) -> None:
-    from cmaskill.policy import DiffusionPolicy
-    from cmaskill.skills.compare import label_losses
-    from cmaskill.skills.labels import expert_labels, open_demo_file
-
-    init = tiny_init_run(demo_file, tmp_path / "init")
-    plans, total, _ = plan_skills(
-        TrainSkillsConfig(data=demo_file, init_from=init, total_steps=600, budget="loss")
-    )
-    weights = [p.budget_weight for p in plans]
-    assert total == 600 and all(np.isfinite(w) and w > 0 for w in weights)
-    assert [p.steps for p in plans] == split_budget(600, weights, "loss")
-    # the split follows the loss: the skill the start fits worst gets the most steps, the best the fewest
-    steps = [p.steps for p in plans]
-    assert np.argmax(steps) == np.argmax(weights) and np.argmin(steps) == np.argmin(weights)
-    assert len(set(steps)) > 1
-    # the weights are the init policy's losses on each skill's training windows, reproducibly
-    with open_demo_file(demo_file) as f:
-        lab = expert_labels(f)
-    policy = DiffusionPolicy.load(init, "cpu")
-    assert label_losses(demo_file, lab, policy, "train", 256, 0, 2) == pytest.approx(weights, rel=1e-9)
-    # --train-options end_windows=drop: the last 7 steps of every demo are no windows; they lie in
-    # skills 4-5 (4-9 steps each), so skills 0-3 keep theirs and the last skill loses some
-    drop = TrainSkillsConfig(
-        data=demo_file, init_from=init, total_steps=600, budget="loss", train_options={"end_windows": "drop"}
-    )
-    dropped = [p.budget_weight for p in plan_skills(drop)[0]]
-    assert dropped[:4] == pytest.approx(weights[:4], rel=1e-9) and dropped[5] != pytest.approx(weights[5])
-    # the plan says what decided the split
-    argv = [
-        "train-skills",
-        "--data",
-        demo_file,
-        "--init-from",
-        init,
-        "--total-steps",
-        "600",
-        "--budget",
-        "loss",
-    ]
-    assert run(argv + ["--plan", "--out", str(tmp_path / "o")]) == 0
-    assert "split by the --init-from policy's loss" in capsys.readouterr().out
-    # without a starting policy there is no loss to split by: one line, exit 2, nothing written
-    with pytest.raises(UserError, match="--init-from"):
-        TrainSkillsConfig(data=demo_file, total_steps=600, budget="loss")
-    assert run(["train-skills", "--data", demo_file, "--budget", "loss", "--out", str(tmp_path / "o2")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--init-from" in err[0] and not (tmp_path / "o2").exists()
 
 
 def test_cli_passes_selector_options(demo_file, tmp_path, monkeypatch) -> None:

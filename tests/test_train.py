@@ -333,8 +333,8 @@ def test_the_resolved_balance_is_saved_with_the_run(demo_file: Path, tmp_path: P
 def test_end_windows_drop_trains_only_on_windows_with_recorded_executed_actions(
     demo_file: Path, tmp_path: Path
 ) -> None:
-    pad = train(tiny_cfg(demo_file, tmp_path / "pad", steps=1), progress=False)
-    drop = train(tiny_cfg(demo_file, tmp_path / "drop", steps=1, end_windows="drop"), progress=False)
+    pad = train(tiny_cfg(demo_file, tmp_path / "pad", steps=1, end_windows="pad"), progress=False)
+    drop = train(tiny_cfg(demo_file, tmp_path / "drop", steps=1), progress=False)  # the default
     assert pad.steps == drop.steps == 1
     docs = [json.loads((tmp_path / name / "config.json").read_text()) for name in ("pad", "drop")]
     n_exec = docs[1]["policy"]["n_action_steps"]
@@ -344,7 +344,9 @@ def test_end_windows_drop_trains_only_on_windows_with_recorded_executed_actions(
     assert docs[0]["valid_windows"] == docs[1]["valid_windows"]  # validation is the same either way
     assert docs[1]["train"]["end_windows"] == "drop"
     # demos without deliberate steps (this file's) keep every window with deliberate="skip"
-    skip = train(tiny_cfg(demo_file, tmp_path / "skip", steps=1, deliberate="skip"), progress=False)
+    skip = train(
+        tiny_cfg(demo_file, tmp_path / "skip", steps=1, end_windows="pad", deliberate="skip"), progress=False
+    )
     assert skip.steps == 1
     doc = json.loads((tmp_path / "skip" / "config.json").read_text())
     assert doc["train_windows"] == docs[0]["train_windows"] and doc["train"]["deliberate"] == "skip"

@@ -216,6 +216,11 @@ SOURCES: dict[str, EpisodeSource] = {
 }
 
 
+# the default share of recovery demos: the demos of the best measured recipe (docs/results/README.md,
+# "Which demos help insertion?")
+RECOVERY_SHARE = 0.5
+
+
 @dataclass
 class CollectConfig:
     """Settings of one collection run (JSON-able; ``settings()`` is what must match on --resume)."""
@@ -231,7 +236,9 @@ class CollectConfig:
     max_steps: int = names.MAX_EPISODE_STEPS
     noise: float | None = None  # expert action noise; None = the expert's default
     insert_offset: float | None = None  # expert's carry-end error radius (m); None = the expert's default
-    recovery: float | None = None  # share of episodes with a missed first insertion and a retry
+    # share of episodes whose first insertion the expert misses on purpose, then retries; None = the
+    # recipe's RECOVERY_SHARE for expert demos, 0 for takeover demos (which start at the policy's miss)
+    recovery: float | None = None
     # expert relabelling of a learned policy's missed insertions: TakeoverSettings fields ({"policy":
     # RUN, ...}); sets the source to "takeover" (cmaskill.data.takeover)
     takeover: dict[str, Any] | None = None
@@ -291,6 +298,8 @@ class CollectConfig:
                     "and --keep-failures"
                 )
             self.source = "takeover"
+        elif self.recovery is None:
+            self.recovery = RECOVERY_SHARE
         if self.max_attempts is not None and self.max_attempts < 1:
             raise UserError(f"max_attempts must be >= 1, got {self.max_attempts!r}")
         if self.resume and self.overwrite:

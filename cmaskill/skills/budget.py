@@ -1,19 +1,13 @@
 """Split a total training-step budget across skills.
 
 The paper trains one whole-trajectory policy for 1.2 M steps and six primitive policies for 200 k each,
-so the default is an equal split of the baseline's budget. ``proportional`` gives each skill steps in
-proportion to its number of training frames (skills with few frames then get few steps, which keeps the
-number of passes over each skill's data roughly the same). ``matched`` gives each skill the share of
+so the default is an equal split of the baseline's budget. ``matched`` gives each skill the share of
 updates the whole-trajectory run spends on its frames: that run samples windows with primitive
 balancing (``train --primitive-balance B``: a primitive of frame share f gets draws ∝ f^(1−B)), so a
 skill's share is the sum of those sampling weights over its frames. Then each skill policy sees its
 frames as often as the whole-trajectory policy did, and a difference in loss comes from specialising,
 not from more or fewer updates; with ``equal`` the skill of screwing (60 % of frames) gets a sixth of
-the steps while the whole-trajectory run spends about a third on it. ``loss`` gives each skill steps in
-proportion to the --init-from policy's mean diffusion loss on that skill's training windows
-(``cmaskill.skills.compare.label_losses``): a pretrained policy's steps go where it still fits worst,
-not where the demos spend most time (with ``equal`` and ``matched`` a skill the start already does well
-gets as many steps as one it does badly).
+the steps while the whole-trajectory run spends about a third on it.
 """
 
 from __future__ import annotations
@@ -24,7 +18,7 @@ import numpy as np
 
 from cmaskill.errors import UserError
 
-BUDGET_MODES: tuple[str, ...] = ("equal", "proportional", "matched", "loss")
+BUDGET_MODES: tuple[str, ...] = ("equal", "matched")
 
 
 def split_budget(total: int, frames: Sequence[int], mode: str = "equal") -> list[int]:
@@ -33,10 +27,9 @@ def split_budget(total: int, frames: Sequence[int], mode: str = "equal") -> list
     Args:
         total: total optimisation steps across all skills (e.g. the baseline's budget).
         frames: a weight per skill (its length is the number of skills; ``equal`` ignores the values):
-            for ``proportional`` its number of training frames, for ``matched`` the whole-trajectory
-            run's sampling weight summed over its frames (``matched_exposure``), for ``loss`` the
-            starting policy's mean loss on its windows (``label_losses``).
-        mode: ``equal``, ``proportional``, ``matched`` or ``loss`` (the latter three split by ``frames``).
+            for ``matched`` the whole-trajectory run's sampling weight summed over its frames
+            (``matched_exposure``).
+        mode: ``equal`` or ``matched`` (split by ``frames``).
     Rounding uses the largest-remainder method, ties broken toward earlier skills, so the result is
     deterministic and the sum exact.
     """
@@ -54,11 +47,6 @@ def split_budget(total: int, frames: Sequence[int], mode: str = "equal") -> list
         weights = np.asarray(frames, dtype=np.float64)
         if not np.all(np.isfinite(weights) & (weights > 0)):
             bad = [i for i, w in enumerate(weights) if not (np.isfinite(w) and w > 0)]
-            if mode == "loss":
-                raise UserError(
-                    f"loss budget needs a finite loss > 0 per skill; skills {bad} have none "
-                    "(no training windows?); use another --budget or other labels"
-                )
             raise UserError(f"{mode} budget needs > 0 frames per skill; skills {bad} have none")
     # Reserve the guaranteed 1 step per skill, then share the rest by weight.
     rest = total - n

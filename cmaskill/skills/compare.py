@@ -83,43 +83,6 @@ def _window_losses(policy, batches: Sequence[dict], seed: int, draws: int) -> np
     return out / draws
 
 
-def label_losses(
-    data: str,
-    lab: SkillLabels,
-    policy,
-    mask_name: str = "train",
-    per_label: int = 256,
-    seed: int = 0,
-    draws: int = 2,
-    end_margin: int = 0,
-) -> list[float]:
-    """Mean diffusion loss (EMA weights) of one ``policy`` on each skill label's windows of
-    ``mask_name``: at most ``per_label`` evenly spaced windows per label, ``draws`` seeded noise draws
-    each (the ``loss`` budget of ``train-skills``). ``end_margin`` leaves out the last windows of every
-    demo as ``train --end-windows drop`` does. NaN for a label with no windows."""
-    from cmaskill.data.dataset import WindowDataset
-
-    cfg = policy.config
-    out = []
-    for lbl in range(lab.k):
-        ds = WindowDataset(
-            path=data,
-            modalities=list(cfg.modalities),
-            mask=mask_name,
-            obs_steps=cfg.obs_steps,
-            horizon=cfg.horizon,
-            labels=None if lab.is_expert else lab.labels,
-            label_subset=[lbl],
-            end_margin=end_margin,
-        )
-        if len(ds) == 0:
-            out.append(math.nan)
-            continue
-        batches = _spaced_batches(ds, per_label)
-        out.append(float(_window_losses(policy, batches, seed + 1_000 * lbl, draws).mean()))
-    return out
-
-
 def paired_difference(skill: np.ndarray, base: np.ndarray, demo: np.ndarray) -> dict[str, float]:
     """Mean of skill - baseline over windows, with a 95 % interval that treats the validation demos
     as the independent units (windows of one demo overlap and are correlated): cluster-robust

@@ -58,10 +58,9 @@ class TrainSkillsConfig:
     total_steps: steps summed over all skill policies; None = the baseline run's steps minus the
         --init-from run's (equal budget; from scratch as the paper: 6 x 200 k = 1.2 M), with
         --init-from alone half its steps, else the preset's default.
-    budget: ``equal`` (paper), ``proportional`` to each skill's training frames, ``matched`` to
-        the share of updates the whole-trajectory run spends on each skill's frames (its primitive
-        balance read from --baseline, else --init-from, else the preset), or ``loss``: to the
-        --init-from policy's mean loss on each skill's training windows (cmaskill.skills.budget).
+    budget: ``equal`` (paper) or ``matched`` to the share of updates the whole-trajectory run spends
+        on each skill's frames (its primitive balance read from --baseline, else --init-from, else the
+        preset; cmaskill.skills.budget).
     modalities: ``all`` (every policy modality in the file), a comma list used for every skill, or
         ``attention`` (per-skill selection from ``attention``, rule in cmaskill.skills.selection).
     attention: attention file from ``cmaskill attend`` (needed for ``modalities=attention``).
@@ -110,11 +109,6 @@ class TrainSkillsConfig:
             raise UserError(f"total_steps={self.total_steps} must be a positive integer")
         if self.budget not in BUDGET_MODES:
             raise UserError(f"budget={self.budget!r} must be one of {', '.join(BUDGET_MODES)}")
-        if self.budget == "loss" and not self.init_from:
-            raise UserError(
-                "--budget loss splits the steps by the --init-from policy's loss on each skill; "
-                "pass --init-from RUN or choose another --budget"
-            )
         if self.modalities not in MODALITY_MODES:
             mods = [m.strip() for m in self.modalities.split(",") if m.strip()]
             bad = [m for m in mods if m not in names.MODALITIES]
@@ -175,7 +169,6 @@ class SkillPlan:
     train_frames: int
     valid_frames: int
     selection: dict | None = None
-    budget_weight: float | None = None  # --budget loss: the --init-from policy's loss on its windows
 
 
 def _safe_name(name: str) -> str:
@@ -251,19 +244,6 @@ def init_run_steps(cfg: TrainSkillsConfig) -> int:
     return steps
 
 
-def init_policy_losses(cfg: TrainSkillsConfig, lab: SkillLabels) -> list[float]:
-    """``--budget loss``: the --init-from policy's mean loss on each skill's training windows (the
-    windows its skill policy will train on: ``end_windows`` from --train-options is honoured)."""
-    from cmaskill.policy import DiffusionPolicy
-    from cmaskill.skills.compare import label_losses
-    from cmaskill.train import TrainConfig, end_window_margin
-
-    policy = DiffusionPolicy.load(cfg.init_from, "cpu")
-    end_windows = cfg.train_options.get("end_windows", TrainConfig.end_windows)
-    end_margin = end_window_margin(end_windows, policy.config.n_action_steps)
-    return label_losses(cfg.data, lab, policy, "train", cfg.compare_windows, cfg.seed, 2, end_margin)
-
-
 def _plan(
     cfg: TrainSkillsConfig, f, lab: SkillLabels
 ) -> tuple[list[SkillPlan], int, list[SkillSelection] | None]:
@@ -295,7 +275,6 @@ def _plan(
         from cmaskill.train import preset_steps
 
         total = preset_steps(cfg.preset)
-    weights: list[float] | None = None  # --budget loss only
     if cfg.budget == "matched":
         exposure = matched_exposure(
             # a file without the expert's primitives was trained unbalanced (-1 = unknown)
@@ -310,9 +289,6 @@ def _plan(
             flat_primitive_balance(cfg),
         )
         steps = split_budget(total, exposure, "matched")
-    elif cfg.budget == "loss":
-        weights = init_policy_losses(cfg, lab)
-        steps = split_budget(total, weights, "loss")
     else:
         steps = split_budget(total, train_frames, cfg.budget)
     have = _file_modalities(f)
@@ -351,7 +327,6 @@ def _plan(
             train_frames=train_frames[i],
             valid_frames=valid_frames[i],
             selection=None if selections is None else selections[i].to_dict(),
-            budget_weight=None if weights is None else weights[i],
         )
         for i in range(lab.k)
     ]
@@ -443,11 +418,6 @@ def format_plan(plans: Sequence[SkillPlan], total: int, init_steps: int = 0) -> 
             f"  {p.index} {p.name:<16} {p.steps:>7} {p.train_frames:>6} {p.valid_frames:>6}  {cells}  "
             + ",".join(p.modalities)
         )
-    if any(p.budget_weight is not None for p in plans):
-        lines.append(
-            "steps split by the --init-from policy's loss on each skill's windows: "
-            + ", ".join(f"{p.name} {p.budget_weight:.4f}" for p in plans)
-        )
     threshold = next((p.selection["threshold"] for p in plans if p.selection), None)
     if threshold is not None:
         lines.append(f"kept: mean importance >= {threshold:.3f} within the skill (attention)")
@@ -531,6 +501,11 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
         (out / CONFIG_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
+    if progress and not cfg.init_from:
+        print(
+            "note: the skill policies start from random weights; the recipe that assembles best starts "
+            "them from a finished `cmaskill train` run (--init-from RUN)"
+        )
     if progress:
         for p in plans:
             print(
