@@ -1,4 +1,5 @@
-"""Ad hoc (session 16): the two arms over two training seeds, paired by (training seed, env seed). Run in this folder."""
+"""Ad hoc (end windows dropped, training seed 1, 2026-12-18): the two arms over two training seeds, paired by
+(training seed, env seed). Run in this folder."""
 
 import glob
 import json
@@ -12,9 +13,9 @@ def load(pattern):
 
 
 runs = {
-    ("flat", 0): load("../session15/flatdrop_1*.json"),
+    ("flat", 0): load("../2026-12-18-end-windows-drop/flatdrop_1*.json"),
     ("flat", 1): load("flatdrop_s1_1*.json"),
-    ("hier", 0): load("../session15/hierdrop_1*.json"),
+    ("hier", 0): load("../2026-12-18-end-windows-drop/hierdrop_1*.json"),
     ("hier", 1): load("hierdrop_s1_1*.json"),
 }
 seeds = sorted(set.intersection(*(set(r) for r in runs.values())))

@@ -1,4 +1,4 @@
-"""Ad hoc (session 15): trace one hierarchical episode step by step — ee height/yaw, gripper, action, selector
+"""Ad hoc (the end-of-demo windows experiment, 2026-12-18): trace one hierarchical episode step by step — ee height/yaw, gripper, action, selector
 probabilities, screw turns — to a JSON list. Usage: python trace_episode.py RUN_DIR SEED OUT.json (run from the
 folder the run dir is relative to)."""
 

@@ -1,4 +1,4 @@
-"""Ad hoc (session 16): the active skill over an episode under the consecutive and the vote regression
+"""Ad hoc (the switch-rule vote experiment, 2026-12-18): the active skill over an episode under the consecutive and the vote regression
 rules, for the development episodes that never grasped the leg. Run in this folder:
 ``python plot_regress.py regress_dev.png``."""
 

@@ -1,6 +1,8 @@
-"""Ad hoc (session 17): #7 arms over training seeds, paired by (training seed, env seed).
+"""Ad hoc (unsupervised labels, training seed 1, 2026-12-18): the equal-budget arms over training seeds, paired
+by (training seed, env seed).
 
-Run from docs/results/ (it reads the per-episode JSONs of sessions 15-17 there)."""
+Run from docs/results/ (it reads the per-episode JSONs of the end-windows, training-seed-1 and budget-split
+experiments there)."""
 
 import glob
 import json
@@ -15,13 +17,13 @@ def load(pattern):
 
 R = ""
 runs = {
-    ("flat", 0): load(R + "session15/flatdrop_1*.json"),
-    ("flat", 1): load(R + "session16/flatdrop_s1_1*.json"),
-    ("hier", 0): load(R + "session15/hierdrop_1*.json"),
-    ("hier", 1): load(R + "session16/hierdrop_s1_1*.json"),
-    ("unsup", 0): load(R + "session15/unsupdrop_1*.json"),
-    ("unsup", 1): load(R + "session17/unsupdrop_s1_1*.json"),
-    ("loss", 0): load(R + "session17/lossdrop_1*.json"),
+    ("flat", 0): load(R + "2026-12-18-end-windows-drop/flatdrop_1*.json"),
+    ("flat", 1): load(R + "2026-12-18-end-windows-drop-training-seed-1/flatdrop_s1_1*.json"),
+    ("hier", 0): load(R + "2026-12-18-end-windows-drop/hierdrop_1*.json"),
+    ("hier", 1): load(R + "2026-12-18-end-windows-drop-training-seed-1/hierdrop_s1_1*.json"),
+    ("unsup", 0): load(R + "2026-12-18-end-windows-drop/unsupdrop_1*.json"),
+    ("unsup", 1): load(R + "2026-12-18-unsupervised-labels-training-seed-1/unsupdrop_s1_1*.json"),
+    ("loss", 0): load(R + "2026-12-18-budget-split-loss/lossdrop_1*.json"),
 }
 for k, r in runs.items():
     st = Counter(e["stage"] for e in r.values())

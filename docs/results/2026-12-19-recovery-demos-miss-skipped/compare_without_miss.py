@@ -1,4 +1,4 @@
-"""Ad hoc (session 19): the per-primitive comparison of `train-skills --baseline`, scored again on the
+"""Ad hoc (recovery demos with the miss skipped, 2026-12-19): the per-primitive comparison of `train-skills --baseline`, scored again on the
 validation windows whose 8 executed actions include no deliberate-miss step (the windows that
 `--deliberate skip` trains on), beside the full validation set that `train-skills` scores.
 

@@ -1,10 +1,10 @@
-"""Ad hoc (session 19): the arms trained on the recovery demos with the miss left out (`--deliberate
-skip`) against each other, against the same arms with the miss kept (session 18) and against the
-clean-demo arms (session 15); every arm from the same 22 000-step base, training seed 0, `drop`, the
+"""Ad hoc (recovery demos with the miss skipped, 2026-12-19): the arms trained on the recovery demos with the miss left out (`--deliberate
+skip`) against each other, against the same arms with the miss kept (2026-12-18) and against the
+clean-demo arms (end windows dropped, 2026-12-18); every arm from the same 22 000-step base, training seed 0, `drop`, the
 same 200 env seeds, paired by env seed. Prints success, furthest stages, where the first insertion
-came down, how many episodes retried, and the paired differences (session 18's pairings included).
+came down, how many episodes retried, and the paired differences (the miss-kept experiment's pairings included).
 
-Run from docs/results/ (it reads the per-episode JSONs of sessions 15, 18 and 19 there)."""
+Run from docs/results/ (it reads the per-episode JSONs of those three experiments there)."""
 
 import glob
 import json
@@ -19,12 +19,12 @@ def load(pattern):
 
 
 runs = {
-    "flat": load("session15/flatdrop_1*.json"),
-    "hier": load("session15/hierdrop_1*.json"),
-    "flat_rec": load("session18/flatrec_1*.json"),
-    "hier_rec": load("session18/hierrec_1*.json"),
-    "flat_skip": load("session19/flatskip_1*.json"),
-    "hier_skip": load("session19/hierskip_1*.json"),
+    "flat": load("2026-12-18-end-windows-drop/flatdrop_1*.json"),
+    "hier": load("2026-12-18-end-windows-drop/hierdrop_1*.json"),
+    "flat_rec": load("2026-12-18-recovery-demos-miss-kept/flatrec_1*.json"),
+    "hier_rec": load("2026-12-18-recovery-demos-miss-kept/hierrec_1*.json"),
+    "flat_skip": load("2026-12-19-recovery-demos-miss-skipped/flatskip_1*.json"),
+    "hier_skip": load("2026-12-19-recovery-demos-miss-skipped/hierskip_1*.json"),
 }
 for name, r in runs.items():
     if not r:
@@ -42,7 +42,7 @@ for name, r in runs.items():
         f"{name}: {sum(e['success'] for e in r.values())}/{len(r)}, stages {dict(stages)}; "
         f"first insertion within 3 mm {within3} of {len(ins)}"
     )
-    if name not in ("flat", "hier"):  # the approach counter postdates session 15's records
+    if name not in ("flat", "hier"):  # the approach counter postdates the end-windows records
         line += f"; retried {len(retried)}, of which assembled {sum(e['success'] for e in retried)}"
         line += f"; failed at leg_grasped after one approach {len(once)}"
         if name.startswith("hier"):  # how long the selector kept the insert skill active

@@ -1,11 +1,11 @@
-"""Ad hoc (session 20): the arms trained on the recovery demos plus 50 takeover demos of the session-19
-flat policy's own missed insertions (`collect --takeover`, `merge`; both arms `--deliberate skip`),
-against each other and against session 19's arms on the recovery demos alone; every arm from the same
+"""Ad hoc (takeover at the rim, 2026-12-19): the arms trained on the recovery demos plus 50 takeover demos of
+the miss-skipped experiment's flat policy's own missed insertions (`collect --takeover`, `merge`; both arms `--deliberate skip`),
+against each other and against the miss-skipped experiment's arms on the recovery demos alone; every arm from the same
 22 000-step base, training seed 0, `drop`, the same 200 env seeds, paired by env seed. Prints success,
 furthest stages, where the first insertion came down, how many episodes retried, and the paired
 differences.
 
-Run from docs/results/ (it reads the per-episode JSONs of sessions 19 and 20 there)."""
+Run from docs/results/ (it reads the per-episode JSONs of both experiments there)."""
 
 import glob
 import json
@@ -20,10 +20,10 @@ def load(pattern):
 
 
 runs = {
-    "flat_skip": load("session19/flatskip_1*.json"),
-    "hier_skip": load("session19/hierskip_1*.json"),
-    "flat_tk": load("session20/flattk_1*.json"),
-    "hier_tk": load("session20/hiertk_1*.json"),
+    "flat_skip": load("2026-12-19-recovery-demos-miss-skipped/flatskip_1*.json"),
+    "hier_skip": load("2026-12-19-recovery-demos-miss-skipped/hierskip_1*.json"),
+    "flat_tk": load("2026-12-19-takeover-at-the-rim/flattk_1*.json"),
+    "hier_tk": load("2026-12-19-takeover-at-the-rim/hiertk_1*.json"),
 }
 for name, r in runs.items():
     if not r:
