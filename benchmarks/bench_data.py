@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +24,10 @@ from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.data.dataset import WindowDataset
 from cmaskill.data.info import describe
 from cmaskill_sim import names
+
+# the fake file is written by the tests' fake episode source (a test double, so it lives in tests/)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from fakes import FAKE_SOURCE  # noqa: E402
 
 
 def windows_per_s(
@@ -65,12 +70,11 @@ def main() -> None:
             cfg = CollectConfig(
                 n=args.demos,
                 out=str(path),
-                source="fake",
                 workers=1,
                 image_size=args.image_size,
                 env_options={"fake_steps": args.steps},
             )
-            s = collect(cfg, progress=False)
+            s = collect(cfg, progress=False, source=FAKE_SOURCE)
             result["write_demos_per_s"] = round(s["demos_per_s"], 3)
             result["write_steps_per_s"] = round(s["demos_per_s"] * args.steps, 1)
         desc = describe(path)

@@ -7,6 +7,9 @@ import json
 import typer
 
 from cli.app import app, split_list
+from cmaskill.data.collect import EXPERT_SOURCE, CollectConfig
+from cmaskill.data.collect import collect as run_collect
+from cmaskill.errors import UserError
 from cmaskill_sim import names
 
 
@@ -60,18 +63,21 @@ def collect(
     max_attempts: int | None = typer.Option(None, help="Give up after this many attempts (default 2n+20)."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted file up to --n."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing file."),
-    source: str = typer.Option("expert", hidden=True, help="Episode source: expert | fake (no simulator)."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
     """Run the scripted expert and write successful demos to a robomimic-layout HDF5 file."""
-    from cmaskill.data.collect import CollectConfig
-    from cmaskill.data.collect import collect as run_collect
-    from cmaskill_sim.errors import UserError
-
     if takeover is None and takeover_above is not None:
         raise UserError(
             "--takeover-above needs --takeover RUN (the policy whose approach the expert takes over)"
+        )
+    source = EXPERT_SOURCE
+    if takeover is not None:
+        # imported only for --takeover: it loads a learned policy (torch, seconds at start-up)
+        from cmaskill.improve.takeover import TakeoverSettings, takeover_source
+
+        source = takeover_source(
+            TakeoverSettings(policy=takeover, min_offset_mm=takeover_min_offset, above_rim_mm=takeover_above)
         )
     cfg = CollectConfig(
         n=n,
@@ -84,17 +90,13 @@ def collect(
         noise=noise,
         insert_offset=insert_offset,
         recovery=recovery,
-        takeover=None
-        if takeover is None
-        else {"policy": takeover, "min_offset_mm": takeover_min_offset, "above_rim_mm": takeover_above},
         keep_failures=keep_failures,
         live_images=live_images,
         max_attempts=max_attempts,
         resume=resume,
         overwrite=overwrite,
-        source=source,
     )
-    s = run_collect(cfg, progress=progress)
+    s = run_collect(cfg, progress=progress, source=source)
     if as_json:
         typer.echo(json.dumps(s, indent=2))
     else:

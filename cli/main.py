@@ -9,7 +9,7 @@ import sys
 import typer
 
 from cli.app import app
-from cmaskill_sim.errors import UserError
+from cmaskill.errors import UserError
 
 # One module per pipeline stage; each defines its commands with @app.command().
 COMMAND_MODULES: tuple[str, ...] = (

@@ -48,6 +48,7 @@ def rollout(
     ),
 ) -> None:
     """Run episodes, print a summary table, optionally write JSON and videos."""
+    from cmaskill.errors import UserError
     from cmaskill.rollout import (
         UNSEEN_SEED_BASE,
         RolloutConfig,
@@ -55,7 +56,6 @@ def rollout(
         policy_spec_from_arg,
         run_rollout,
     )
-    from cmaskill_sim.errors import UserError
 
     try:
         options = json.loads(env_options) if env_options else {}
@@ -118,9 +118,9 @@ def compare(
 ) -> None:
     """Compare policies evaluated on the same seeds: success with 95 % CIs, furthest stages, and a
     paired exact McNemar test of each against the first."""
+    from cmaskill.errors import UserError
     from cmaskill.rollout_compare import compare as compare_groups
     from cmaskill.rollout_compare import format_comparison, load_group
-    from cmaskill_sim.errors import UserError
 
     labels = [s.strip() for s in names.split(",")] if names else [None] * len(results)
     if len(labels) != len(results):

@@ -1,19 +1,25 @@
-"""The evaluation runner's "checkpoint" kind: a trained flat DiffusionPolicy in closed loop.
+"""The episode runner's "checkpoint" kind: a trained flat DiffusionPolicy in closed loop.
 
 ``make_checkpoint_policy`` loads the checkpoint inside each rollout worker; ``checkpoint_env_kwargs``
 rebuilds the env the policy was trained on (from the dataset's ``env_args`` saved in the checkpoint),
 rendering only the cameras the policy reads; ``training_seeds`` lists the env seeds of the training demos
-so a rollout can warn when its seeds overlap them.
+so a rollout can warn when its seeds overlap them; ``effective_sampler`` gives the sampler settings a
+policy runs with.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import h5py
+import torch
+
+from cmaskill.data import schema
+from cmaskill.data.provenance import env_kwargs_from_args
 from cmaskill.errors import UserError
+from cmaskill.policy import SAMPLER_FIELDS, DiffusionPolicy, PolicyConfig, read_policy_config, with_sampler
 from cmaskill_sim import names
 
 
@@ -21,8 +27,6 @@ def spec_device(spec: Any) -> str:
     """The torch device a runner spec asks for, with "auto" resolved (CUDA when present)."""
     device = getattr(spec, "device", "cpu") or "cpu"
     if device == "auto":
-        import torch
-
         device = "cuda" if torch.cuda.is_available() else "cpu"
     return device
 
@@ -34,15 +38,11 @@ def make_checkpoint_policy(spec: Any) -> Any:
 
 def load_with_sampler(path: Any, device: str, options: Mapping[str, Any] | None) -> Any:
     """``DiffusionPolicy.load`` with the spec's sampler options (``--inference-steps``/``--action-steps``/``--plan-samples``)."""
-    from cmaskill.policy import DiffusionPolicy
-
     policy = DiffusionPolicy.load(path, device=device)
     return policy.set_sampler(**options) if options else policy
 
 
 def _read(spec_or_path: Any) -> dict[str, Any]:
-    from cmaskill.policy import read_policy_config
-
     path = getattr(spec_or_path, "path", spec_or_path)
     if path is None:
         raise UserError("a checkpoint rollout needs --policy PATH (a `cmaskill train --out` dir)")
@@ -52,12 +52,7 @@ def _read(spec_or_path: Any) -> dict[str, Any]:
 def env_kwargs_from_env_args(env_args: Mapping[str, Any]) -> dict[str, Any]:
     """EnvConfig kwargs recorded in a dataset's env_args (unknown keys and randomness dropped: the
     rollout's ``--randomness`` decides). Reads env_args the way ``cmaskill replay`` does."""
-    from cmaskill.data.replay import env_kwargs_from_args
-    from cmaskill_sim.env import EnvConfig
-
-    known = {f.name for f in dataclasses.fields(EnvConfig)}
-    raw = env_kwargs_from_args(dict(env_args))
-    return {k: v for k, v in raw.items() if k in known and k != "randomness"}
+    return {k: v for k, v in env_kwargs_from_args(dict(env_args)).items() if k != "randomness"}
 
 
 def checkpoint_env_kwargs(spec: Any) -> dict[str, Any]:
@@ -92,10 +87,6 @@ def training_seeds(path: str | Path) -> set[int] | None:
 
     Demo seeds are the collection seed plus each demo's attempt index (see cmaskill.data.collect).
     """
-    import h5py
-
-    from cmaskill.data import schema
-
     meta = _read(path).get("metadata", {})
     data = meta.get("data")
     seed0 = meta.get("env_args", {}).get("collection", {}).get("seed")
@@ -106,4 +97,37 @@ def training_seeds(path: str | Path) -> set[int] | None:
             group = f[schema.DATA]
             return {int(seed0) + int(group[d].attrs.get(schema.DEMO_ATTEMPT, -1)) for d in group}
     except (OSError, KeyError):
+        return None
+
+
+def effective_sampler(dirs: Sequence[str | Path], sampler: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """The sampler settings the policies in ``dirs`` run with: their checkpoints', then ``sampler`` on
+    top (checked: UserError when a value does not fit a checkpoint). One value per setting when all
+    agree, else the list of the policies' values."""
+    configs = [
+        with_sampler(PolicyConfig.from_dict(read_policy_config(d)["policy"]), **(sampler or {})) for d in dirs
+    ]
+    out: dict[str, Any] = {}
+    for name in SAMPLER_FIELDS:
+        values = [getattr(c, name) for c in configs]
+        out[name] = values[0] if len(set(values)) == 1 else values
+    return out
+
+
+def check_checkpoint_spec(spec: Any) -> None:
+    """Runner hook (kind "checkpoint"): the spec's sampler settings fit the checkpoint (UserError)."""
+    if spec.options:
+        effective_sampler([spec.path], spec.options)
+
+
+def describe_checkpoint_spec(spec: Any) -> dict[str, Any]:
+    """Runner hook (kind "checkpoint"): the sampler settings the policy runs with, for the result."""
+    return {"sampler": effective_sampler([spec.path], spec.options)}
+
+
+def checkpoint_training_seeds(spec: Any) -> set[int] | None:
+    """Runner hook (kind "checkpoint"): the env seeds of the training demos (None when unknown)."""
+    try:
+        return training_seeds(spec.path)
+    except UserError:
         return None

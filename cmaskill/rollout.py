@@ -2,148 +2,51 @@
 
 ``evaluate(spec, episodes, seed, randomness, workers)`` runs episode ``i`` at env seed ``seed + i`` in
 whichever worker process picks it up, and returns a JSON-able dict (success rate with a Wilson 95 %
-interval, furthest stage reached, per-episode records, settings, throughput).
-
-Policies are described by a picklable ``PolicySpec`` and built *inside* each worker by the factory
-registered for ``spec.kind`` (see ``register_policy_kind``). A factory is named by an import string
-("module:function") rather than a function object so that worker processes started with "spawn" or
-"forkserver" resolve it by importing the module. Later issues add kinds ("checkpoint",
-"hierarchical") by registering them; the runner loop itself does not change.
-
-The policy protocol: ``reset()`` (or ``reset(seed=...)`` if the policy accepts a seed),
-``select_action(obs) -> (10,) array``, and optionally the attributes ``primitive`` (str or None, the
-label of the action just selected), ``last_attention`` ({modality: weight} or None) and the method
-``episode_stats() -> dict`` (extra JSON-able numbers for the episode record).
+interval, furthest stage reached, per-episode records, settings, throughput). The policy protocol, the
+kind registry, the episode loop and the worker pool are cmaskill.episodes'.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib
-import inspect
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections import deque
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from cmaskill.episodes import (
+    DEFAULT_ENV_FACTORY,
+    UNSEEN_SEED_BASE,
+    InsertionApproach,
+    Policy,
+    PolicyKind,
+    PolicySpec,
+    Recorder,
+    Step,
+    check_policy_spec,
+    describe_policy_spec,
+    episode_env,
+    make_pool,
+    policy_env_kwargs,
+    policy_kind,
+    policy_training_seeds,
+    resolve,
+    run_episode,
+)
+from cmaskill.errors import UserError
+from cmaskill.video import VideoWriter, camera_images
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
-DEFAULT_ENV_FACTORY = "cmaskill_sim.env:OneLegEnv"
-# A runaway guard only: the env truncates at its own max_steps (700 by default).
-_HARD_STEP_CAP = 100_000
-
-
-class Policy(Protocol):
-    """What the runner needs from a policy (see the module docstring for the optional parts)."""
-
-    def reset(self) -> None: ...
-
-    def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray: ...
-
-
-# ---- policy specs and the kind registry -------------------------------------------------------------
-
-
-@dataclass
-class PolicySpec:
-    """Picklable description of the policy to evaluate; turned into a policy by ``make_policy``.
-
-    kind: a registered kind ("expert", "checkpoint", "hierarchical"; see ``register_policy_kind``).
-    path: checkpoint folder or file for learned kinds (None for the expert).
-    device: torch device for learned kinds ("cpu", "cuda", "auto").
-    options: kind-specific JSON-able settings (expert: ``noise``).
-    """
-
-    kind: str = "expert"
-    path: str | None = None
-    device: str = "cpu"
-    options: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.kind, str) or not self.kind:
-            raise UserError(f"PolicySpec.kind must be a non-empty string, got {self.kind!r}")
-        if self.path is not None:
-            self.path = str(self.path)
-        try:
-            json.dumps(self.options)
-        except TypeError as exc:
-            raise UserError(f"PolicySpec.options must be JSON-able, got {self.options!r}") from exc
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-
-@dataclass(frozen=True)
-class PolicyKind:
-    """How to build a policy of one kind: import strings "module:function".
-
-    make: ``f(spec: PolicySpec) -> Policy`` (called once per worker).
-    env_kwargs: optional ``g(spec) -> dict`` of env constructor kwargs the policy needs (e.g. the
-        cameras and image size a checkpoint was trained with); the user's overrides win over them.
-    """
-
-    make: str
-    env_kwargs: str | None = None
-
-
-_POLICY_KINDS: dict[str, PolicyKind] = {
-    "expert": PolicyKind(make="cmaskill.rollout:make_expert_policy"),
-    # a flat policy from `cmaskill train` (issue 5)
-    "checkpoint": PolicyKind(
-        make="cmaskill.checkpoint_policy:make_checkpoint_policy",
-        env_kwargs="cmaskill.checkpoint_policy:checkpoint_env_kwargs",
-    ),
-    # selector + per-skill policies from `cmaskill train-skills` (issue 7)
-    "hierarchical": PolicyKind(
-        make="cmaskill.skills.hierarchical:make_hierarchical_policy",
-        env_kwargs="cmaskill.skills.hierarchical:hierarchical_env_kwargs",
-    ),
-}
-# Kinds that later issues provide; named here so the error says what is missing.
-_PLANNED_KINDS: tuple[str, ...] = ()
-
-
-def register_policy_kind(kind: str, make: str, env_kwargs: str | None = None) -> None:
-    """Register (or replace) the factory for ``kind``; ``make``/``env_kwargs`` are "module:function"."""
-    for target in (make, env_kwargs):
-        if target is not None and ":" not in target:
-            raise ValueError(f"policy factory must be 'module:function', got {target!r}")
-    _POLICY_KINDS[kind] = PolicyKind(make=make, env_kwargs=env_kwargs)
-
-
-def policy_kinds() -> tuple[str, ...]:
-    """The registered kinds."""
-    return tuple(_POLICY_KINDS)
-
-
-def _resolve(target: str) -> Callable[..., Any]:
-    module, _, attr = target.partition(":")
-    return getattr(importlib.import_module(module), attr)
-
-
-def _policy_kind(spec: PolicySpec) -> PolicyKind:
-    kind = _POLICY_KINDS.get(spec.kind)
-    if kind is None:
-        if spec.kind in _PLANNED_KINDS:
-            raise UserError(
-                f"policy kind {spec.kind!r} is not available in this build yet; use --policy expert"
-            )
-        raise UserError(f"unknown policy kind {spec.kind!r}; known: {', '.join(_POLICY_KINDS)}")
-    return kind
-
-
-def make_policy(spec: PolicySpec) -> Policy:
-    """Build the policy described by ``spec`` (inside the calling process)."""
-    return _resolve(_policy_kind(spec).make)(spec)
+__all__ = ["UNSEEN_SEED_BASE", "PolicySpec", "evaluate", "run_rollout"]
 
 
 def policy_spec_from_arg(
@@ -173,83 +76,13 @@ def policy_spec_from_arg(
     if not Path(policy).exists():
         raise UserError(f"--policy {policy!r}: neither 'expert' nor an existing checkpoint path")
     kind = "hierarchical" if hierarchical else "checkpoint"
-    if sampler:  # check now against every policy it applies to, not inside every worker
-        effective_sampler(policy, hierarchical, sampler)
     options: dict[str, Any] = dict(sampler)
     if switch:
-        from cmaskill.skills.hierarchical import switch_rule
-
-        switch_rule(policy, override=switch)  # a bad field or value: one line, now
         options["switch"] = dict(switch)
-    return PolicySpec(kind=kind, path=policy, device=device, options=options)
-
-
-def effective_sampler(
-    path: str | Path, hierarchical: bool = False, sampler: Mapping[str, int] | None = None
-) -> dict[str, Any]:
-    """The sampler settings a learned policy runs with: its checkpoint's, then ``sampler`` on top
-    (checked: UserError when a value does not fit a checkpoint). For a skills run, one value per
-    setting when all skills agree, else the list of the skills' values."""
-    from cmaskill.policy import SAMPLER_FIELDS, PolicyConfig, read_policy_config, with_sampler
-
-    if hierarchical:
-        from cmaskill.skills.hierarchical import read_manifest
-
-        dirs = [Path(path) / skill["dir"] for skill in read_manifest(path)["skills"]]
-    else:
-        dirs = [Path(path)]
-    configs = [
-        with_sampler(PolicyConfig.from_dict(read_policy_config(d)["policy"]), **(sampler or {})) for d in dirs
-    ]
-    out: dict[str, Any] = {}
-    for name in SAMPLER_FIELDS:
-        values = [getattr(c, name) for c in configs]
-        out[name] = values[0] if len(set(values)) == 1 else values
-    return out
-
-
-# Default first seed for learned policies: far above any collect seed (collect uses seed + attempt).
-UNSEEN_SEED_BASE = 100_000
-
-
-class ExpertPolicy:
-    """The scripted expert behind the policy protocol: a fresh, seeded ``ScriptedExpert`` per episode.
-
-    The expert needs the first observation to plan, so it is (re)built at the first ``select_action``
-    after ``reset``.
-    """
-
-    def __init__(self, noise: float | None = None) -> None:
-        self.noise = noise
-        self.primitive: str | None = None
-        self._seed = 0
-        self._expert = None
-
-    def reset(self, seed: int | None = None) -> None:
-        self._seed = 0 if seed is None else int(seed)
-        self._expert = None
-        self.primitive = None
-
-    def select_action(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
-        if self._expert is None:
-            from cmaskill_sim.expert import ScriptedExpert
-
-            kwargs = {} if self.noise is None else {"noise": self.noise}
-            self._expert = ScriptedExpert(seed=self._seed, **kwargs)
-            self._expert.reset(obs)
-        action = self._expert.act(obs)
-        self.primitive = self._expert.primitive
-        return action
-
-    def episode_stats(self) -> dict[str, Any]:
-        stats = getattr(self._expert, "episode_stats", None)
-        return stats() if callable(stats) else {}
-
-
-def make_expert_policy(spec: PolicySpec) -> ExpertPolicy:
-    """Factory for kind "expert" (option ``noise``: action noise of the scripted expert)."""
-    noise = spec.options.get("noise")
-    return ExpertPolicy(noise=None if noise is None else float(noise))
+    spec = PolicySpec(kind=kind, path=policy, device=device, options=options)
+    # a sampler or switching-rule value that does not fit the run: one line now, not in every worker
+    check_policy_spec(spec)
+    return spec
 
 
 # ---- statistics -------------------------------------------------------------------------------------
@@ -275,7 +108,7 @@ def primitives_in_order(visited: list[str], order: Sequence[str] | None = None) 
     return list(visited) == list(order or names.PRIMITIVES)
 
 
-# ---- the episode loop -------------------------------------------------------------------------------
+# ---- one episode in a worker -----------------------------------------------------------------------
 
 
 @dataclass
@@ -291,160 +124,103 @@ class _Job:
     threads: int
 
 
+# This process's job and the policy built for it (once per worker).
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(job: _Job, subprocess: bool = True) -> None:
-    # one torch thread per worker process: the workers already use the cores
-    if subprocess and job.threads > 0:
+def _init_worker(job: _Job) -> None:
+    """Worker initializer: one torch thread per worker process (the workers already use the cores)."""
+    # Nothing that can fail happens here: the policy is built at the first episode, whose errors
+    # reach the parent with that episode's result.
+    if job.threads > 0:
         os.environ.setdefault("OMP_NUM_THREADS", str(job.threads))
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(job.threads)
-    # Nothing that can fail happens here: an exception in a Pool initializer kills the worker and
-    # the pool respawns it forever. Policy and env are built in _run_episode, whose errors reach
-    # the parent.
+    _WORKER.clear()
     _WORKER["job"] = job
 
 
-def _reset_policy(policy: Policy, seed: int) -> None:
-    try:
-        accepts_seed = "seed" in inspect.signature(policy.reset).parameters
-    except (TypeError, ValueError):
-        accepts_seed = False
-    if accepts_seed:
-        policy.reset(seed=seed)
-    else:
-        policy.reset()
+class _Bookkeeping(Recorder):
+    """The per-episode record's counts: primitives in the order visited, steps per primitive, and how
+    the insertion approached the sleeve."""
+
+    def __init__(self) -> None:
+        self.visited: list[str] = []
+        self.primitive_steps: dict[str, int] = {}
+        self.approach = InsertionApproach()
+
+    def after_step(self, step: Step) -> None:
+        if step.primitive is not None:
+            primitive = str(step.primitive)
+            self.primitive_steps[primitive] = self.primitive_steps.get(primitive, 0) + 1
+            if not self.visited or self.visited[-1] != primitive:
+                self.visited.append(primitive)
+        self.approach.update(step.info.get("stud"), step.t)
 
 
-def _seed_global_rngs(seed: int) -> None:
-    # learned policies sample noise from torch's global generator: seed it per episode so the result
-    # of episode i does not depend on which worker ran which episodes before it
-    if "torch" in sys.modules:
-        sys.modules["torch"].manual_seed(seed)
+class _Video(Recorder):
+    """One MP4 of the episode: the camera images of every step, the step's primitive and stage, and
+    the policy's attention bars (room for them only when the policy reports attention)."""
+
+    def __init__(self, path: Path, policy: Policy, seed: int) -> None:
+        self.path, self.policy, self.seed = path, policy, seed
+        self.stage = names.STAGES[0]
+        self.writer: VideoWriter | None = None
+
+    def start(self, env: Any, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
+        slots = len(names.MODALITIES) if hasattr(self.policy, "last_attention") else 0
+        self.writer = VideoWriter(self.path, bar_slots=slots)
+        self.writer.add(camera_images(obs), f"seed {self.seed}  step 0  reset")
+        self.stage = str(info.get("stage", self.stage))
+
+    def after_step(self, step: Step) -> None:
+        assert self.writer is not None
+        self.stage = str(step.info.get("stage", self.stage))
+        text = f"seed {self.seed}  step {step.t}  {step.primitive or ''}  [{self.stage}]"
+        self.writer.add(camera_images(step.obs), text, _attention_weights(self.policy))
+
+    def finish(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
 
 
 def _attention_weights(policy: Policy) -> dict[str, float] | None:
     weights = getattr(policy, "last_attention", None)
-    if weights is None:
-        return None
     if isinstance(weights, Mapping):
         return {str(k): float(v) for k, v in weights.items()}
     return None
 
 
-class _InsertionApproach:
-    """How close an episode's insertion came: the stud tip's offset from the sleeve axis (mm), its height
-    over the rim and the leg's tilt at the last step before the tip first came within 3 mm of the rim
-    height near a sleeve (that step: before the thread snaps an engaged leg onto the axis), and
-    ``approaches``: how often the tip came down to the rim, i.e. 1 + the retries after lifting the stud
-    back above ``LIFTED_MM``. ``result`` stays None for an episode whose leg never got there (or an env
-    without ``info["stud"]``)."""
-
-    NEAR_RIM_MM = 3.0
-    NEAR_AXIS_MM = 30.0
-    LIFTED_MM = 6.0
-
-    def __init__(self) -> None:
-        self.result: dict[str, float] | None = None
-        self._prev: dict[str, float] | None = None
-        self._down = False
-
-    def update(self, stud: Mapping[str, float] | None, step: int) -> None:
-        near = stud is not None and stud["offset_mm"] < self.NEAR_AXIS_MM
-        if near and stud["above_rim_mm"] < self.NEAR_RIM_MM and not self._down:
-            self._down = True
-            if self.result is None:
-                before = self._prev if self._prev is not None else stud
-                self.result = {"step": step, **{k: round(float(v), 2) for k, v in before.items()}}
-                self.result["approaches"] = 0
-            self.result["approaches"] += 1
-        elif self._down and (not near or stud["above_rim_mm"] > self.LIFTED_MM):
-            self._down = False  # lifted off: a later descent is a retry
-        self._prev = dict(stud) if stud is not None else None
-
-
 def _run_episode(index: int) -> dict[str, Any]:
+    """Episode ``index`` of this process's job, as its per-episode record."""
     job: _Job = _WORKER["job"]
-    if _WORKER.get("policy") is None:  # once per worker
-        _WORKER["policy"] = _resolve(job.kind.make)(job.spec)
-    # A fresh env per episode (~0.1 s): PyBullet keeps contact caches and constraint ids across
-    # resets, so an env reused after other episodes does not replay a seed bit for bit, and the
-    # results would depend on which worker ran which episodes before.
-    old_env = _WORKER.pop("env", None)
-    if old_env is not None:
-        old_env.close()
-    env = _WORKER["env"] = _resolve(job.env_factory)(**job.env_kwargs)
+    if _WORKER.get("policy") is None:
+        _WORKER["policy"] = resolve(job.kind.make)(job.spec)
     policy: Policy = _WORKER["policy"]
     seed = job.seed + index
     t_start = time.perf_counter()
-
-    _seed_global_rngs(seed)
-    obs, info = env.reset(seed=seed)
-    _reset_policy(policy, seed)
-
-    writer = None
+    counts = _Bookkeeping()
+    recorders: list[Recorder] = [counts]
     if job.video_dir is not None:
-        from cmaskill.video import VideoWriter, camera_images
-
-        # room for attention bars only for policies that report attention
-        slots = len(names.MODALITIES) if hasattr(policy, "last_attention") else 0
-        writer = VideoWriter(Path(job.video_dir) / f"episode_{index:03d}_seed{seed}.mp4", bar_slots=slots)
-        writer.add(camera_images(obs), f"seed {seed}  step 0  reset")
-
-    visited: list[str] = []
-    primitive_steps: dict[str, int] = {}
-    approach = _InsertionApproach()
-    policy_s = 0.0
-    steps = 0
-    success = bool(info.get("success", False))
-    stage = str(info.get("stage", names.STAGES[0]))
-    error: str | None = None
-    try:
-        while steps < _HARD_STEP_CAP:
-            t0 = time.perf_counter()
-            action = policy.select_action(obs)
-            policy_s += time.perf_counter() - t0
-            primitive = getattr(policy, "primitive", None)
-            if primitive is not None:
-                primitive = str(primitive)
-                primitive_steps[primitive] = primitive_steps.get(primitive, 0) + 1
-                if not visited or visited[-1] != primitive:
-                    visited.append(primitive)
-            obs, _reward, terminated, truncated, info = env.step(action)
-            steps += 1
-            success = success or bool(info.get("success", False))
-            stage = str(info.get("stage", stage))
-            approach.update(info.get("stud"), steps)
-            if writer is not None:
-                text = f"seed {seed}  step {steps}  {primitive or ''}  [{stage}]"
-                writer.add(camera_images(obs), text, _attention_weights(policy))
-            if terminated or truncated:
-                break
-    except UserError:
-        raise  # bad input (e.g. a policy emitting NaN actions) must surface, not count as a failure
-    except Exception as exc:  # noqa: BLE001 - one simulator crash must not lose a long evaluation
-        # the episode counts as a failure at the stage it reached (the next one gets a fresh env)
-        error = f"{type(exc).__name__}: {exc}"
-    finally:
-        if writer is not None:
-            writer.close()
-
+        recorders.append(_Video(Path(job.video_dir) / f"episode_{index:03d}_seed{seed}.mp4", policy, seed))
+    with episode_env(job.env_kwargs, job.env_factory) as env:
+        # a simulator crash counts as a failure at the stage reached; the next episode gets a fresh env
+        result = run_episode(env, policy, seed, recorders, catch_errors=True)
     record: dict[str, Any] = {
         "index": index,
         "seed": seed,
-        "success": success,
-        "steps": steps,
-        "stage": stage,
-        "primitives_visited": visited,
-        "primitives_in_order": primitives_in_order(visited, getattr(policy, "skill_names", None)),
-        "primitive_steps": primitive_steps,
-        "screw_turns": float(info.get("screw_turns", 0.0)),
-        "insertion": approach.result,
-        "policy_ms_per_step": 1000.0 * policy_s / max(steps, 1),
+        "success": result.success,
+        "steps": result.steps,
+        "stage": result.stage,
+        "primitives_visited": counts.visited,
+        "primitives_in_order": primitives_in_order(counts.visited, getattr(policy, "skill_names", None)),
+        "primitive_steps": counts.primitive_steps,
+        "screw_turns": float(result.info.get("screw_turns", 0.0)),
+        "insertion": counts.approach.result,
+        "policy_ms_per_step": 1000.0 * result.policy_s / max(result.steps, 1),
         "wall_s": time.perf_counter() - t_start,
-        "error": error,
-        "final_obs_digest": _obs_digest(obs),
+        "error": result.error,
+        "final_obs_digest": _obs_digest(result.obs),
     }
     stats = getattr(policy, "episode_stats", None)
     if callable(stats):
@@ -462,30 +238,14 @@ def _obs_digest(obs: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()[:16]
 
 
-def _close_worker() -> None:
-    env = _WORKER.pop("env", None)
-    if env is not None:
-        env.close()
-    _WORKER.clear()
-
-
 # ---- evaluate ---------------------------------------------------------------------------------------
-
-
-def _mp_context() -> mp.context.BaseContext:
-    # never fork: PyBullet clients and torch threads do not survive a fork reliably
-    methods = mp.get_all_start_methods()
-    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
 
 
 def env_kwargs_for(
     spec: PolicySpec, randomness: str, env_overrides: Mapping[str, Any] | None = None
 ) -> dict[str, Any]:
     """Env constructor kwargs: what the policy kind needs, then ``randomness``, then the overrides."""
-    kwargs: dict[str, Any] = {}
-    kind = _policy_kind(spec)
-    if kind.env_kwargs is not None:
-        kwargs.update(_resolve(kind.env_kwargs)(spec))
+    kwargs = policy_env_kwargs(spec)
     kwargs["randomness"] = randomness
     kwargs.update(dict(env_overrides or {}))
     return kwargs
@@ -515,7 +275,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "policy_ms_per_step": float(np.mean([r["policy_ms_per_step"] for r in records])) if n else 0.0,
         "seeds": [r["seed"] for r in records],
         "errors": sum(1 for r in records if r.get("error")),
-        "insertion": _summarize_insertion(records),
+        "insertion": summarize_insertion(records),
     }
 
 
@@ -523,7 +283,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
 CATCH_RADIUS_MM = 3.0
 
 
-def _summarize_insertion(records: list[dict[str, Any]]) -> dict[str, Any]:
+def summarize_insertion(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Median approach offset of successes and failures, and the failures binned by how far off the
     sleeve axis their stud came down (``never_near``: the leg never got to the rim)."""
 
@@ -592,7 +352,7 @@ def evaluate(
         Path(video_dir).mkdir(parents=True, exist_ok=True)
     job = _Job(
         spec=policy_spec,
-        kind=_policy_kind(policy_spec),
+        kind=policy_kind(policy_spec),
         seed=seed,
         env_factory=env_factory,
         env_kwargs=env_kwargs,
@@ -601,44 +361,39 @@ def evaluate(
     )
     workers = min(workers, episodes)
 
-    from tqdm import tqdm
-
     bar = tqdm(total=episodes, unit="ep", disable=not progress, desc=f"rollout {policy_spec.kind}")
     records: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-
-    def _collect(record: dict[str, Any]) -> None:
-        records.append(record)
-        bar.update(1)
-        done_ok = sum(1 for r in records if r["success"])
-        bar.set_postfix(success=f"{done_ok}/{len(records)}")
-
+    saved = dict(_WORKER)
+    prev_threads: int | None = None
+    pool = make_pool(workers, _init_worker, (job,))
     try:
         if workers == 1:
-            saved = dict(_WORKER)
-            _init_worker(job, subprocess=False)
-            # In-process episodes get the same torch thread count as a worker would: with the default
-            # (all cores) a learned policy's small batch-1 inference was ~35x slower on a loaded machine.
-            torch = None
-            if threads_per_worker > 0 and (policy_spec.kind != "expert" or "torch" in sys.modules):
-                import torch
-            prev_threads = torch.get_num_threads() if torch is not None else 0
-            if torch is not None:
+            _WORKER.clear()
+            _WORKER["job"] = job
+            _WORKER["policy"] = resolve(job.kind.make)(policy_spec)
+            # In-process episodes get the thread count a worker would: with torch's default (all cores)
+            # a learned policy's batch-1 inference is many times slower on a loaded machine.
+            torch = sys.modules.get("torch")
+            if torch is not None and threads_per_worker > 0:
+                prev_threads = torch.get_num_threads()
                 torch.set_num_threads(threads_per_worker)
-            try:
-                for i in range(episodes):
-                    _collect(_run_episode(i))
-            finally:
-                if torch is not None:
-                    torch.set_num_threads(prev_threads)
-                _close_worker()
-                _WORKER.update(saved)
-        else:
-            with _mp_context().Pool(workers, initializer=_init_worker, initargs=(job,)) as pool:
-                for record in pool.imap_unordered(_run_episode, range(episodes), chunksize=1):
-                    _collect(record)
+        pending: deque[Any] = deque()
+        submitted = 0
+        while submitted < episodes or pending:
+            while submitted < episodes and len(pending) < 2 * workers:  # keep every worker busy
+                pending.append(pool.submit(_run_episode, submitted))
+                submitted += 1
+            records.append(pending.popleft().get())
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(1 for r in records if r['success'])}/{len(records)}")
     finally:
         bar.close()
+        pool.terminate()
+        if prev_threads is not None:
+            sys.modules["torch"].set_num_threads(prev_threads)
+        _WORKER.clear()
+        _WORKER.update(saved)
     wall = time.perf_counter() - t0
 
     records.sort(key=lambda r: r["index"])
@@ -747,14 +502,7 @@ def run_rollout(config: RolloutConfig) -> dict[str, Any]:
         progress=config.progress,
     )
     result["seed_overlap"] = overlap
-    if config.policy.kind == "checkpoint":
-        result["sampler"] = effective_sampler(config.policy.path, False, config.policy.options)
-    if config.policy.kind == "hierarchical":
-        from cmaskill.skills.hierarchical import split_options, switch_rule
-
-        sampler, switch = split_options(config.policy.options)
-        result["sampler"] = effective_sampler(config.policy.path, True, sampler)
-        result["switch"] = switch_rule(config.policy.path, override=switch).to_dict()  # the rule that ran
+    result.update(describe_policy_spec(config.policy))  # e.g. the sampler and switching rule that ran
     if config.json_path is not None:
         path = Path(config.json_path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -764,20 +512,7 @@ def run_rollout(config: RolloutConfig) -> dict[str, Any]:
 
 def _training_seed_overlap(config: RolloutConfig) -> list[int]:
     """Rollout seeds that were also training-demo seeds (empty when unknown or for the expert)."""
-    if config.policy.kind == "expert" or config.policy.path is None:
-        return []
-    from cmaskill.checkpoint_policy import training_seeds
-
-    path = Path(config.policy.path)
-    if config.policy.kind == "hierarchical":  # a skills run: its first skill's checkpoint knows the data
-        skill_dirs = sorted(path.glob("skill_*"))
-        if not skill_dirs:
-            return []
-        path = skill_dirs[0]
-    try:
-        seeds = training_seeds(path)
-    except UserError:
-        return []
+    seeds = policy_training_seeds(config.policy)
     if not seeds:
         return []
     return sorted(set(range(config.seed, config.seed + config.episodes)) & seeds)

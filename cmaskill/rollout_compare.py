@@ -25,9 +25,9 @@ from typing import Any
 
 from scipy.stats import binomtest
 
+from cmaskill.errors import UserError
 from cmaskill.rollout import CATCH_RADIUS_MM, summarize
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
 # per-episode fields that summarize() reads; a file without them is not a rollout result
 _RECORD_FIELDS = ("seed", "success", "steps", "stage", "policy_ms_per_step")

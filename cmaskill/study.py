@@ -85,7 +85,6 @@ class StudyConfig:
     workers: int | str = "auto"  # collect/rollout worker processes
     device: str = "auto"  # torch device for training
     randomness: str = "low"
-    source: str = "expert"  # collect's episode source ("fake" = random arrays, for tests of the plumbing)
 
     def __post_init__(self) -> None:
         if self.budget not in BUDGETS:
@@ -160,7 +159,6 @@ def _collect(s: Study) -> dict[str, Any]:
             workers=s.config.workers,
             image_size=b.image_size,
             resume=s.data.exists(),
-            source=s.config.source,
         )
     )
     if not summary["complete"]:

@@ -9,10 +9,12 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 import cv2
 import numpy as np
 
+from cmaskill.episodes import ExpertPolicy, Recorder, Step, episode_env, run_episode
 from cmaskill_sim import names
 
 # One colour per modality (RGB) so the bars read the same in every video.
@@ -101,14 +103,12 @@ class VideoWriter:
     def __init__(
         self, path: str | Path, fps: int = 10, scale: int = 3, bar_slots: int = len(names.MODALITIES)
     ) -> None:
-        import imageio.v2 as imageio  # imported here: only video users pay for it
-
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.scale = scale
         self.bar_slots = bar_slots
         self.frames = 0
-        self._writer = imageio.get_writer(
+        self._writer = _imageio().get_writer(
             str(self.path),
             fps=fps,
             codec="libx264",
@@ -150,6 +150,13 @@ def camera_images(obs: Mapping[str, np.ndarray]) -> list[np.ndarray]:
     return [np.asarray(obs[key]) for key in names.CAMERAS if key in obs]
 
 
+def _imageio() -> Any:
+    """``imageio.v2``, imported on first use (slow to import: only what writes images pays for it)."""
+    import imageio.v2 as imageio
+
+    return imageio
+
+
 # Moments of an expert episode worth a still: (file stem, test on the step's info; first match wins).
 _STILL_MOMENTS: tuple[tuple[str, str], ...] = (
     ("1_reset", "start"),
@@ -159,47 +166,43 @@ _STILL_MOMENTS: tuple[tuple[str, str], ...] = (
 )
 
 
+class _Stills(Recorder):
+    """Writes a still of each moment in ``_STILL_MOMENTS`` the first time the episode reaches its stage
+    (the furthest stage can jump two stages in one step: every still due is written), and stops the
+    episode once all are written."""
+
+    def __init__(self, out: Path, seed: int, scale: int) -> None:
+        self.out, self.seed, self.scale = out, seed, scale
+        self.pending = list(_STILL_MOMENTS)
+        self.written: list[Path] = []
+
+    def _due(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any], step: int, primitive: str) -> None:
+        while self.pending and names.STAGES.index(info["stage"]) >= names.STAGES.index(self.pending[0][1]):
+            stem, _ = self.pending.pop(0)
+            text = f"seed {self.seed}  step {step}  {primitive}  [{info['stage']}]"
+            path = self.out / f"{stem}.png"
+            _imageio().imwrite(path, compose_frame(camera_images(obs), text, scale=self.scale))
+            self.written.append(path)
+
+    def start(self, env: Any, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
+        self._due(obs, info, 0, "reset")
+
+    def before_action(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any], t: int) -> str | None:
+        return None if self.pending else "every still written"
+
+    def after_step(self, step: Step) -> None:
+        self._due(step.obs, step.info, step.t, step.primitive or "")
+
+
 def save_expert_stills(
     out_dir: str | Path, seed: int = 0, randomness: str = "low", image_size: int = 96, scale: int = 3
 ) -> list[Path]:
     """Run the scripted expert once and save front | wrist PNGs at reset, at the leg grasp, at the
     insertion (stud engaged in the sleeve) and at success, upscaled ``scale`` times with the step and
     primitive written below. Returns the written paths."""
-    import imageio.v2 as imageio
-
-    from cmaskill_sim.env import OneLegEnv
-    from cmaskill_sim.expert import ScriptedExpert
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    env = OneLegEnv(randomness=randomness, image_size=image_size, cameras=names.CAMERAS)
-    written: list[Path] = []
-    try:
-        obs, info = env.reset(seed=seed)
-        expert = ScriptedExpert(seed=seed)
-        expert.reset(obs)
-        pending = list(_STILL_MOMENTS)
-        step, primitive = 0, "reset"
-        while pending:
-            stem, stage = pending[0]
-            # the furthest stage can jump two stages in one step: a still is due once it is reached
-            if names.STAGES.index(info["stage"]) >= names.STAGES.index(stage):
-                text = f"seed {seed}  step {step}  {primitive}  [{info['stage']}]"
-                path = out / f"{stem}.png"
-                imageio.imwrite(path, compose_frame(camera_images(obs), text, scale=scale))
-                written.append(path)
-                pending.pop(0)
-                continue
-            if step >= env.config.max_steps:
-                break
-            action = expert.act(obs)
-            primitive = expert.primitive or ""
-            obs, _, terminated, truncated, info = env.step(action)
-            step += 1
-            if (terminated or truncated) and names.STAGES.index(info["stage"]) < names.STAGES.index(
-                pending[0][1]
-            ):
-                break
-    finally:
-        env.close()
-    return written
+    stills = _Stills(out, seed, scale)
+    with episode_env({"randomness": randomness, "image_size": image_size, "cameras": names.CAMERAS}) as env:
+        run_episode(env, ExpertPolicy(), seed, [stills])
+    return stills.written

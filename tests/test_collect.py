@@ -7,13 +7,14 @@ from pathlib import Path
 
 import h5py
 import pytest
+from fakes import FAKE_SOURCE
 
 from cli.main import run
 from cmaskill.data import schema
 from cmaskill.data import writer as writer_mod
 from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.data.info import diff_files
-from cmaskill_sim.errors import UserError
+from cmaskill.errors import UserError
 
 SIZE = 16
 
@@ -21,7 +22,7 @@ SIZE = 16
 def _cfg(out: Path, n: int = 4, **kw: object) -> CollectConfig:
     opts = {"fake_fail_every": 3}
     opts.update(kw.pop("env_options", {}))  # type: ignore[arg-type]
-    args: dict[str, object] = {"workers": 1, "source": "fake", "image_size": SIZE, **kw}
+    args: dict[str, object] = {"workers": 1, "image_size": SIZE, **kw}
     return CollectConfig(n=n, out=str(out), env_options=opts, **args)  # type: ignore[arg-type]
 
 
@@ -30,8 +31,8 @@ def _digest(path: Path) -> str:
 
 
 def test_worker_count_does_not_change_the_data(tmp_path: Path) -> None:
-    one = collect(_cfg(tmp_path / "w1.h5", n=5, workers=1), progress=False)
-    two = collect(_cfg(tmp_path / "w2.h5", n=5, workers=2), progress=False)
+    one = collect(_cfg(tmp_path / "w1.h5", n=5, workers=1), progress=False, source=FAKE_SOURCE)
+    two = collect(_cfg(tmp_path / "w2.h5", n=5, workers=2), progress=False, source=FAKE_SOURCE)
     assert (
         one["complete"] and two["complete"] and one["attempts"] == two["attempts"] == 8
     )  # seeds 0, 3, 6 fail
@@ -42,7 +43,7 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     whole = tmp_path / "whole.h5"
-    collect(_cfg(whole, n=6), progress=False)
+    collect(_cfg(whole, n=6), progress=False, source=FAKE_SOURCE)
 
     crashed = tmp_path / "crashed.h5"
     real_append = writer_mod.DemoWriter.append
@@ -58,20 +59,20 @@ def test_resume_after_a_crash_equals_an_uninterrupted_run(
 
     monkeypatch.setattr(writer_mod.DemoWriter, "append", crash_on_fourth)
     with pytest.raises(RuntimeError, match="simulated crash"):
-        collect(_cfg(crashed, n=6), progress=False)
+        collect(_cfg(crashed, n=6), progress=False, source=FAKE_SOURCE)
     monkeypatch.setattr(writer_mod.DemoWriter, "append", real_append)
     with h5py.File(crashed, "r") as f:
         assert len(f[schema.DATA]) == 3
-    summary = collect(_cfg(crashed, n=6, resume=True), progress=False)
+    summary = collect(_cfg(crashed, n=6, resume=True), progress=False, source=FAKE_SOURCE)
     assert summary["complete"] and summary["new_demos"] == 3
     assert diff_files(whole, crashed) == []
 
 
 def test_resume_of_a_complete_file_does_nothing(tmp_path: Path) -> None:
     out = tmp_path / "done.h5"
-    collect(_cfg(out, n=3), progress=False)
+    collect(_cfg(out, n=3), progress=False, source=FAKE_SOURCE)
     before = _digest(out)
-    s = collect(_cfg(out, n=3, resume=True), progress=False)
+    s = collect(_cfg(out, n=3, resume=True), progress=False, source=FAKE_SOURCE)
     assert s["complete"] and s["new_demos"] == 0 and s["new_attempts"] == 0
     with h5py.File(out, "r") as f:
         assert len(f[schema.DATA]) == 3
@@ -79,28 +80,32 @@ def test_resume_of_a_complete_file_does_nothing(tmp_path: Path) -> None:
 
 
 def test_resume_of_a_missing_file_starts_one(tmp_path: Path) -> None:
-    s = collect(_cfg(tmp_path / "new.h5", n=2, resume=True), progress=False)
+    s = collect(_cfg(tmp_path / "new.h5", n=2, resume=True), progress=False, source=FAKE_SOURCE)
     assert s["complete"] and s["demos"] == 2
 
 
 def test_attempt_budget_and_kept_failures(tmp_path: Path) -> None:
-    s = collect(_cfg(tmp_path / "b.h5", n=10, max_attempts=5), progress=False)
+    s = collect(_cfg(tmp_path / "b.h5", n=10, max_attempts=5), progress=False, source=FAKE_SOURCE)
     # seeds 0 and 3 fail: 3 successes from 5 attempts
     assert not s["complete"] and s["successful_demos"] == 3 and s["attempts"] == 5 and s["failures"] == 2
-    k = collect(_cfg(tmp_path / "k.h5", n=3, keep_failures=True), progress=False)
+    k = collect(_cfg(tmp_path / "k.h5", n=3, keep_failures=True), progress=False, source=FAKE_SOURCE)
     assert k["demos"] == 5 and k["successful_demos"] == 3 and k["failures"] == 2
 
 
 def test_overwrite_replaces_only_after_a_demo_is_committed(tmp_path: Path) -> None:
     out = tmp_path / "keep.h5"
-    collect(_cfg(out, n=2), progress=False)
+    collect(_cfg(out, n=2), progress=False, source=FAKE_SOURCE)
     before = _digest(out)
     # the source breaks at the first attempt: the old file must survive, no temp file left behind
     with pytest.raises(RuntimeError, match="seed 0"):
-        collect(_cfg(out, n=2, overwrite=True, env_options={"fake_raise_at": 0}), progress=False)
+        collect(
+            _cfg(out, n=2, overwrite=True, env_options={"fake_raise_at": 0}),
+            progress=False,
+            source=FAKE_SOURCE,
+        )
     assert _digest(out) == before
     assert not writer_mod.tmp_path_for(out).exists()
-    collect(_cfg(out, n=3, overwrite=True, seed=100), progress=False)
+    collect(_cfg(out, n=3, overwrite=True, seed=100), progress=False, source=FAKE_SOURCE)
     with h5py.File(out, "r") as f:
         assert len(f[schema.DATA]) == 3 and int(f["data/demo_0"].attrs[schema.DEMO_SEED]) == 100
 
@@ -114,7 +119,6 @@ def test_overwrite_replaces_only_after_a_demo_is_committed(tmp_path: Path) -> No
         ("randomness", "high", "randomness"),
         ("image_size", 4, "image_size"),
         ("cameras", ("top_rgb",), "cameras"),
-        ("source", "nope", "source"),
         ("insert_offset", 0.05, "insert_offset"),
         ("recovery", 1.5, "recovery"),
     ],
@@ -137,23 +141,23 @@ def test_resume_and_overwrite_together_are_refused(tmp_path: Path) -> None:
 
 def _existing(tmp_path: Path) -> tuple[Path, str]:
     out = tmp_path / "old.h5"
-    collect(_cfg(out, n=2), progress=False)
+    collect(_cfg(out, n=2), progress=False, source=FAKE_SOURCE)
     return out, _digest(out)
 
 
 def test_existing_file_needs_a_flag_and_stays_untouched(tmp_path: Path) -> None:
     out, before = _existing(tmp_path)
     with pytest.raises(UserError, match="--resume.*--overwrite"):
-        collect(_cfg(out, n=3), progress=False)
+        collect(_cfg(out, n=3), progress=False, source=FAKE_SOURCE)
     assert _digest(out) == before
 
 
 def test_resume_with_other_settings_is_refused_untouched(tmp_path: Path) -> None:
     out, before = _existing(tmp_path)
     with pytest.raises(UserError, match="image_size: file 16, now 32"):
-        collect(_cfg(out, n=3, resume=True, image_size=32), progress=False)
+        collect(_cfg(out, n=3, resume=True, image_size=32), progress=False, source=FAKE_SOURCE)
     with pytest.raises(UserError, match="seed"):
-        collect(_cfg(out, n=3, resume=True, seed=5), progress=False)
+        collect(_cfg(out, n=3, resume=True, seed=5), progress=False, source=FAKE_SOURCE)
     assert _digest(out) == before
 
 
@@ -161,7 +165,7 @@ def test_resume_of_a_non_hdf5_file_is_refused_untouched(tmp_path: Path) -> None:
     out = tmp_path / "notes.h5"
     out.write_text("my notes\n")
     with pytest.raises(UserError, match="not an HDF5"):
-        collect(_cfg(out, n=2, resume=True), progress=False)
+        collect(_cfg(out, n=2, resume=True), progress=False, source=FAKE_SOURCE)
     assert out.read_text() == "my notes\n"
 
 
@@ -171,7 +175,7 @@ def test_resume_of_a_foreign_hdf5_file_is_refused_untouched(tmp_path: Path) -> N
         f.create_group("stuff")
     before = _digest(out)
     with pytest.raises(UserError, match="'data' group"):
-        collect(_cfg(out, n=2, resume=True), progress=False)
+        collect(_cfg(out, n=2, resume=True), progress=False, source=FAKE_SOURCE)
     assert _digest(out) == before
 
 
@@ -179,14 +183,17 @@ def test_unwritable_or_odd_paths_are_user_errors(tmp_path: Path) -> None:
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
     with pytest.raises(UserError, match="cannot create the folder"):
-        collect(_cfg(blocker / "sub" / "x.h5"), progress=False)
+        collect(_cfg(blocker / "sub" / "x.h5"), progress=False, source=FAKE_SOURCE)
     with pytest.raises(UserError, match="is a directory"):
-        collect(_cfg(tmp_path), progress=False)
+        collect(_cfg(tmp_path), progress=False, source=FAKE_SOURCE)
 
 
-def test_cli_collect_and_its_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_collect_and_its_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("cli.data.EXPERT_SOURCE", FAKE_SOURCE)
     out = tmp_path / "cli.h5"
-    base = ["collect", "--out", str(out), "--source", "fake", "--image-size", str(SIZE), "--workers", "1"]
+    base = ["collect", "--out", str(out), "--image-size", str(SIZE), "--workers", "1"]
     assert run([*base, "--n", "2", "--no-progress"]) == 0
     assert "2/2 demos" in capsys.readouterr().out
     before = _digest(out)
@@ -207,20 +214,17 @@ def test_cli_collect_and_its_errors(tmp_path: Path, capsys: pytest.CaptureFixtur
 def test_resume_refuses_demos_from_changed_code(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import dataclasses
 
-    from cmaskill.data import collect as collect_mod
-
     out, before = _existing(tmp_path)
-    changed = dataclasses.replace(collect_mod.SOURCES["fake"], code_version=lambda: "fake-2")
-    monkeypatch.setitem(collect_mod.SOURCES, "fake", changed)
+    changed = dataclasses.replace(FAKE_SOURCE, code_version=lambda: "fake-2")
     with pytest.raises(UserError, match="code_version: file 'fake-1', now 'fake-2'"):
-        collect(_cfg(out, n=3, resume=True), progress=False)
+        collect(_cfg(out, n=3, resume=True), progress=False, source=changed)
     assert _digest(out) == before
 
 
 def test_sim_code_version_is_recorded(tmp_path: Path) -> None:
     import json
 
-    from cmaskill.data.collect import sim_code_version
+    from cmaskill.data.provenance import sim_code_version
 
     version = sim_code_version()
     assert len(version) == 16 and version == sim_code_version()
@@ -233,14 +237,14 @@ def test_sim_code_version_is_recorded(tmp_path: Path) -> None:
 
 def test_resume_repairs_totals_and_masks_left_behind_by_a_torn_commit(tmp_path: Path) -> None:
     ref = tmp_path / "ref.h5"
-    collect(_cfg(ref, n=4), progress=False)
+    collect(_cfg(ref, n=4), progress=False, source=FAKE_SOURCE)
     out = tmp_path / "torn.h5"
     out.write_bytes(ref.read_bytes())
     with h5py.File(out, "a") as f:  # as if killed after linking the last demo, before updating the rest
         f[schema.DATA].attrs[schema.TOTAL] = 1
         f[schema.DATA].attrs[schema.ATTEMPTS] = 2
         del f[schema.MASK][schema.VALID]
-    s = collect(_cfg(out, n=4, resume=True), progress=False)
+    s = collect(_cfg(out, n=4, resume=True), progress=False, source=FAKE_SOURCE)
     assert s["complete"] and s["new_attempts"] == 0
     assert diff_files(ref, out) == []
 
@@ -248,7 +252,9 @@ def test_resume_repairs_totals_and_masks_left_behind_by_a_torn_commit(tmp_path: 
 def test_a_worker_that_dies_stops_collect_instead_of_hanging(tmp_path: Path) -> None:
     out = tmp_path / "dead.h5"
     with pytest.raises(RuntimeError, match="worker process"):
-        collect(_cfg(out, n=6, workers=2, env_options={"fake_exit_at": 4}), progress=False)
+        collect(
+            _cfg(out, n=6, workers=2, env_options={"fake_exit_at": 4}), progress=False, source=FAKE_SOURCE
+        )
     # The file opens and keeps, in order, the successes committed before the worker died (seeds 0
     # and 3 fail; 1 and 2 succeed). An episode still running on the other worker when the pool broke
     # is lost with it, so attempt 2 may or may not have been committed.
@@ -264,8 +270,11 @@ def test_collect_with_workers_from_a_stdin_script(tmp_path: Path) -> None:
 
     out = tmp_path / "stdin.h5"
     script = (
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
         "from cmaskill.data.collect import CollectConfig, collect\n"
-        f"s = collect(CollectConfig(n=3, out={str(out)!r}, source='fake', workers=2, image_size=16), progress=False)\n"
+        "from fakes import FAKE_SOURCE\n"
+        f"s = collect(CollectConfig(n=3, out={str(out)!r}, workers=2, image_size=16), progress=False, "
+        "source=FAKE_SOURCE)\n"
         "print('demos', s['demos'])\n"
     )
     proc = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=120)

@@ -15,13 +15,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from fakes import FAKE_SOURCE, fake_episode
 
 from cmaskill.data import schema
 from cmaskill.data.collect import CollectConfig, collect
-from cmaskill.data.episode import fake_episode
 from cmaskill.data.info import describe, diff_files
 from cmaskill.data.writer import tmp_path_for
-from cmaskill_sim.errors import UserError
+from cmaskill.errors import UserError
 
 OPTIONS = {"fake_steps": 60, "fake_fail_every": 5}
 SIZE = 64
@@ -29,16 +29,16 @@ N = 40
 
 
 def _cfg(out: Path, n: int = N, **kw: object) -> CollectConfig:
-    return CollectConfig(
-        n=n, out=str(out), source="fake", workers=1, image_size=SIZE, env_options=dict(OPTIONS), **kw
-    )  # type: ignore[arg-type]
+    return CollectConfig(n=n, out=str(out), workers=1, image_size=SIZE, env_options=dict(OPTIONS), **kw)  # type: ignore[arg-type]
 
 
 CHILD = f"""
 import sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
 from cmaskill.data.collect import CollectConfig, collect
-collect(CollectConfig(n={N}, out=sys.argv[1], source="fake", workers=int(sys.argv[2]), image_size={SIZE},
-                      env_options={OPTIONS!r}), progress=False)
+from fakes import FAKE_SOURCE
+collect(CollectConfig(n={N}, out=sys.argv[1], workers=int(sys.argv[2]), image_size={SIZE},
+                      env_options={OPTIONS!r}), progress=False, source=FAKE_SOURCE)
 """
 
 
@@ -87,7 +87,7 @@ def _check_intact(out: Path) -> int:
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("ref") / "whole.h5"
-    assert collect(_cfg(out), progress=False)["complete"]
+    assert collect(_cfg(out), progress=False, source=FAKE_SOURCE)["complete"]
     return out
 
 
@@ -98,12 +98,12 @@ def test_sigkill_mid_run_then_resume_equals_uninterrupted(tmp_path: Path, refere
         with pytest.raises(UserError, match="open for writing in another process"):
             describe(out)
         with pytest.raises(UserError, match="open for writing in another process"):
-            collect(_cfg(out, resume=True), progress=False)
+            collect(_cfg(out, resume=True), progress=False, source=FAKE_SOURCE)
 
     assert _start_and_kill(out, delay=0.3, while_running=refused_while_open) == -signal.SIGKILL
     kept = _check_intact(out)
     assert 1 <= kept < N
-    summary = collect(_cfg(out, resume=True), progress=False)
+    summary = collect(_cfg(out, resume=True), progress=False, source=FAKE_SOURCE)
     assert summary["complete"] and summary["new_demos"] == N - kept
     assert diff_files(reference, out) == []
     assert not tmp_path_for(out).exists()
@@ -134,5 +134,5 @@ def test_sigkill_stress(tmp_path: Path, reference: Path) -> None:
         _start_and_kill(out, delay=rng.uniform(0.0, 1.0), workers=rng.choice([1, 2]))
         _check_intact(out)
         if trial % 5 == 0:
-            collect(_cfg(out, resume=True), progress=False)
+            collect(_cfg(out, resume=True), progress=False, source=FAKE_SOURCE)
             assert diff_files(reference, out) == []

@@ -9,15 +9,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from fakes import FAKE_SOURCE, fake_episode
 
 from cli.main import run
 from cmaskill.data import schema
 from cmaskill.data.collect import CollectConfig, collect
-from cmaskill.data.episode import fake_episode
 from cmaskill.data.info import describe, diff_files, format_description
 from cmaskill.data.writer import split_masks
+from cmaskill.errors import UserError
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
 SIZE = 24
 
@@ -25,13 +25,13 @@ SIZE = 24
 def _fake_cfg(out: Path, n: int = 5, **kw: object) -> CollectConfig:
     opts = {"fake_steps": None, "fake_fail_every": 4}
     opts.update(kw.pop("env_options", {}))  # type: ignore[arg-type]
-    return CollectConfig(n=n, out=str(out), source="fake", workers=1, image_size=SIZE, env_options=opts, **kw)  # type: ignore[arg-type]
+    return CollectConfig(n=n, out=str(out), workers=1, image_size=SIZE, env_options=opts, **kw)  # type: ignore[arg-type]
 
 
 @pytest.fixture(scope="module")
 def demo_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("layout") / "demos.h5"
-    summary = collect(_fake_cfg(out, n=5, keep_failures=True), progress=False)
+    summary = collect(_fake_cfg(out, n=5, keep_failures=True), progress=False, source=FAKE_SOURCE)
     assert summary["complete"]
     return out
 

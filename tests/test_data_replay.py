@@ -22,12 +22,14 @@ ENV_KW = {"image_size": 32, "max_steps": 14, "randomness": "low"}
 class _Wiggle:
     """A stand-in expert: circles the end effector near its start, closing the gripper half-way."""
 
-    def reset(self, obs: dict[str, np.ndarray]) -> None:
-        self.start = obs[names.PROPRIO].copy()
+    def reset(self) -> None:
+        self.start: np.ndarray | None = None
         self.t = 0
         self.primitive: str | None = None
 
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+    def select_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        if self.start is None:
+            self.start = obs[names.PROPRIO].copy()
         self.t += 1
         pos = self.start[:3] + 0.03 * np.array(
             [np.sin(self.t / 3), np.cos(self.t / 3) - 1, -0.5 * min(self.t, 6) / 6]

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cmaskill.rollout import PolicySpec, _InsertionApproach, evaluate, primitives_in_order
+from cmaskill.episodes import InsertionApproach, PolicySpec
+from cmaskill.rollout import evaluate, primitives_in_order
 from cmaskill_sim import names
 from cmaskill_sim.env import OneLegEnv
 from cmaskill_sim.expert import ScriptedExpert
@@ -21,7 +22,7 @@ def _episode(
         expert = ScriptedExpert(seed=seed, noise=noise, insert_offset=insert_offset, recovery=recovery)
         expert.reset(obs)
         labels, actions, insert_errors, deliberate = [], [], [], []
-        approach = _InsertionApproach()
+        approach = InsertionApproach()
         for _ in range(env.config.max_steps):
             action = expert.act(obs)
             assert action.shape == (names.ACTION_DIM,) and action.dtype == np.float32

@@ -10,9 +10,10 @@ import pytest
 
 from cli.main import run
 from cmaskill import rollout
-from cmaskill.rollout import PolicySpec, evaluate, register_policy_kind, wilson_interval
+from cmaskill.episodes import InsertionApproach, PolicySpec, register_policy_kind, unregister_policy_kind
+from cmaskill.errors import UserError
+from cmaskill.rollout import evaluate, wilson_interval
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
 # ---- fakes: tiny env and policy whose outcome depends on the episode seed -----------------------------
 
@@ -87,7 +88,7 @@ FAKE_ENV = "test_rollout:FakeEnv"
 def _fake_kind():
     register_policy_kind("fake", "test_rollout:make_fake_policy")
     yield
-    rollout._POLICY_KINDS.pop("fake", None)
+    unregister_policy_kind("fake")
 
 
 def _strip_timing(records: list[dict]) -> list[dict]:
@@ -258,7 +259,7 @@ def test_stud_near_sleeve_measures_offset_height_and_tilt() -> None:
 
 
 def test_insertion_approach_is_the_step_before_the_rim() -> None:
-    approach = rollout._InsertionApproach()
+    approach = InsertionApproach()
     trace = [
         None,  # legs lying
         {"offset_mm": 40.0, "above_rim_mm": 1.0, "tilt_deg": 1.0},  # low, but far from any sleeve
@@ -275,14 +276,14 @@ def test_insertion_approach_is_the_step_before_the_rim() -> None:
         "tilt_deg": 2.0,
         "approaches": 1,
     }
-    never = rollout._InsertionApproach()
+    never = InsertionApproach()
     for step, stud in enumerate(trace[:3], start=1):
         never.update(stud, step)
     assert never.result is None
 
 
 def test_insertion_approaches_count_the_retries() -> None:
-    approach = rollout._InsertionApproach()
+    approach = InsertionApproach()
     heights = [20.0, 2.0, 1.0, 4.0, 2.0, 8.0, 12.0, 2.5, -3.0, -6.0]  # down, a wobble, lifted, down again
     for step, h in enumerate(heights, start=1):
         approach.update({"offset_mm": 5.0, "above_rim_mm": h, "tilt_deg": 0.0}, step)
@@ -293,7 +294,7 @@ def test_insertion_approaches_count_the_retries() -> None:
         {"success": True, "insertion": {"offset_mm": 1.0, "approaches": 1}},
         {"success": False, "insertion": None},
     ]
-    summary = rollout._summarize_insertion(records)
+    summary = rollout.summarize_insertion(records)
     assert summary["retried"] == 2 and summary["retried_success"] == 1
 
 
@@ -309,7 +310,7 @@ def test_insertion_summary_bins_the_failures() -> None:
         rec(False, 5.0),
         rec(False, 12),
     ]
-    summary = rollout._summarize_insertion(records)
+    summary = rollout.summarize_insertion(records)
     assert summary["median_offset_mm_success"] == 1.5
     assert summary["median_offset_mm_failure"] == 5.0  # the never-near failure has no offset
     assert summary["failures_by_offset"] == {"never_near": 1, "under_3mm": 1, "3_to_10mm": 1, "over_10mm": 1}

@@ -56,7 +56,7 @@ def test_tiny_checkpoint_rolls_out(tiny_run: Path) -> None:
 
 
 def test_sampler_options_are_honoured_at_load(tiny_run: Path) -> None:
-    from cmaskill.rollout import make_policy
+    from cmaskill.episodes import make_policy
 
     spec = PolicySpec(kind="checkpoint", path=str(tiny_run), options={"n_action_steps": 3})
     policy = make_policy(spec)

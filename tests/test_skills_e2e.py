@@ -259,8 +259,9 @@ def test_tiny_hierarchical_rollout(skills_run) -> None:
 
 
 def test_sampler_settings_reach_every_skill_policy(skills_run) -> None:
+    from cmaskill.episodes import make_policy
     from cmaskill.errors import UserError
-    from cmaskill.rollout import make_policy, policy_spec_from_arg
+    from cmaskill.rollout import policy_spec_from_arg
 
     root, _, _, _ = skills_run
     spec = policy_spec_from_arg(str(root / "skills"), hierarchical=True, sampler={"n_action_steps": 2})
@@ -271,8 +272,9 @@ def test_sampler_settings_reach_every_skill_policy(skills_run) -> None:
 
 
 def test_switch_rule_override_reaches_the_switcher(skills_run) -> None:
+    from cmaskill.episodes import make_policy
     from cmaskill.errors import UserError
-    from cmaskill.rollout import make_policy, policy_spec_from_arg
+    from cmaskill.rollout import policy_spec_from_arg
 
     root, _, manifest, _ = skills_run
     run = str(root / "skills")

@@ -11,11 +11,13 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from fakes import FAKE_SOURCE
 
-from cmaskill.data import schema, takeover
+from cmaskill.data import schema
 from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.data.dataset import WindowDataset
 from cmaskill.errors import UserError
+from cmaskill.improve import takeover
 from cmaskill_sim import names
 from cmaskill_sim.expert import ScriptedExpert
 
@@ -44,11 +46,10 @@ def _collect(tmp_path: Path, monkeypatch, recovery: float, **kw):
     run = tmp_path / "run"
     run.mkdir(exist_ok=True)
     out = tmp_path / f"takeover_{recovery}.h5"
-    cfg = CollectConfig(
-        n=1, out=str(out), seed=4, cameras=(), workers=1, max_attempts=1, takeover={"policy": str(run), **kw}
-    )
-    assert cfg.source == "takeover" and cfg.resolved_max_attempts() == 1
-    return out, collect(cfg, progress=False)
+    cfg = CollectConfig(n=1, out=str(out), seed=4, cameras=(), workers=1, max_attempts=1)
+    source = takeover.takeover_source(takeover.TakeoverSettings(policy=str(run), **kw))
+    assert source.name == "takeover" and cfg.resolved_max_attempts(source) == 1
+    return out, collect(cfg, progress=False, source=source)
 
 
 def test_takeover_after_a_miss_records_the_expert_recovery(tmp_path: Path, monkeypatch) -> None:
@@ -119,14 +120,16 @@ def test_takeover_skips_an_insertion_that_was_not_a_miss(tmp_path: Path, monkeyp
         ({"policy": ".", "above_rim_mm": "high"}, "above_rim_mm"),
     ],
 )
-def test_bad_takeover_settings_are_one_line(tmp_path: Path, kw, match) -> None:
+def test_bad_takeover_settings_are_one_line(kw, match) -> None:
     with pytest.raises(UserError, match=match):
-        CollectConfig(n=1, out=str(tmp_path / "x.h5"), takeover=kw)
+        takeover.TakeoverSettings.from_dict(kw)
 
 
 def test_takeover_refuses_the_expert_mistake_options(tmp_path: Path) -> None:
+    source = takeover.takeover_source(takeover.TakeoverSettings(policy="."))
     with pytest.raises(UserError, match="drop --recovery"):
-        CollectConfig(n=1, out=str(tmp_path / "x.h5"), takeover={"policy": "."}, recovery=0.5)
+        collect(CollectConfig(n=1, out=str(tmp_path / "x.h5"), recovery=0.5), source=source)
+    assert not (tmp_path / "x.h5").exists()
 
 
 def test_merge_keeps_the_first_files_validation_demos(tmp_path: Path, capsys) -> None:
@@ -136,7 +139,7 @@ def test_merge_keeps_the_first_files_validation_demos(tmp_path: Path, capsys) ->
 
     a, b = tmp_path / "a.h5", tmp_path / "b.h5"
     for path, n, seed in ((a, 10, 0), (b, 3, 100)):
-        collect(CollectConfig(n=n, out=str(path), seed=seed, source="fake", workers=1), progress=False)
+        collect(CollectConfig(n=n, out=str(path), seed=seed, workers=1), progress=False, source=FAKE_SOURCE)
     out = tmp_path / "ab.h5"
     assert run(["merge", str(a), str(b), "--out", str(out)]) == 0
     assert "13 demos (3 added to mask/train" in capsys.readouterr().out
@@ -153,7 +156,7 @@ def test_merge_keeps_the_first_files_validation_demos(tmp_path: Path, capsys) ->
     assert describe(out)["demos"] == 13
     # the merged file is not one collect run's: --resume refuses it, and nothing is overwritten
     with pytest.raises(UserError, match="other settings"):
-        collect(CollectConfig(n=20, out=str(out), source="fake", workers=1, resume=True), progress=False)
+        collect(CollectConfig(n=20, out=str(out), workers=1, resume=True), progress=False, source=FAKE_SOURCE)
     assert run(["merge", str(a), str(b), "--out", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
     assert run(["merge", str(a), "--out", str(tmp_path / "c.h5")]) == 2

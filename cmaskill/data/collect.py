@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import signal
-import sys
 import threading
 import time
 from collections import deque
@@ -22,55 +20,29 @@ from typing import Any
 
 import h5py
 import numpy as np
+from tqdm import tqdm
 
 from cmaskill.data import schema
-from cmaskill.data.episode import Episode, fake_episode
+from cmaskill.data.episode import Episode, EpisodeRecorder
+from cmaskill.data.files import open_demo_file
+from cmaskill.data.provenance import sim_code_version, sim_env_settings, software_versions
 from cmaskill.data.writer import DemoWriter
+from cmaskill.episodes import ExpertPolicy, Policy, check_expert, episode_env, make_pool, run_episode
+from cmaskill.errors import UserError
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
 
-def record_episode(env: Any, policy: Any, seed: int) -> Episode:
-    """Run ``policy`` (``reset(obs)``, ``act(obs) -> (10,)``, attribute ``primitive``) in ``env`` from
-    ``env.reset(seed=seed)`` until termination or truncation, recording every step.
-
-    For each step t: obs t, state t (``env.get_state()`` before the action), the policy's primitive
-    label, then action t -> reward t, done t (1 when the episode terminated at t).
-    """
-    obs, info = env.reset(seed=seed)
-    policy.reset(obs)
-    frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
-    actions, rewards, dones, states, labels, deliberate = [], [], [], [], [], []
-    prim_index = {p: i for i, p in enumerate(names.PRIMITIVES)}
-    done = False
-    while not done:
-        for key, value in obs.items():
-            frames[key].append(np.asarray(value))
-        states.append(np.asarray(env.get_state(), dtype=np.float64))
-        action = np.asarray(policy.act(obs), dtype=np.float32)
-        labels.append(prim_index.get(getattr(policy, "primitive", None), -1))
-        deliberate.append(bool(getattr(policy, "deliberate", False)))
-        obs, reward, terminated, truncated, info = env.step(action)
-        done = bool(terminated or truncated)
-        actions.append(action)
-        rewards.append(float(reward))
-        dones.append(int(terminated))
+def record_episode(env: Any, policy: Policy, seed: int) -> Episode:
+    """Run ``policy`` in ``env`` from ``env.reset(seed=seed)`` until termination or truncation, recording
+    every step (see ``EpisodeRecorder``); the episode's info keeps the final stage and screw turns, and
+    the policy's ``episode_stats()`` (the expert's attempts, screw cycles, deliberate misses)."""
+    recorder = EpisodeRecorder()
+    info = run_episode(env, policy, seed, [recorder]).info
     kept = {k: info[k] for k in ("stage", "stage_index", "screw_turns") if k in info}
     stats = getattr(policy, "episode_stats", None)
-    if callable(stats):  # the expert's counts (attempts, screw cycles, deliberate insertion misses)
+    if callable(stats):
         kept["expert"] = stats()
-    return Episode(
-        obs={k: np.stack(v) for k, v in frames.items()},
-        actions=np.stack(actions).astype(np.float32),
-        rewards=np.asarray(rewards, dtype=np.float32),
-        dones=np.asarray(dones, dtype=np.uint8),
-        states=np.stack(states),
-        primitive=np.asarray(labels, dtype=np.int64),
-        success=bool(info.get("success", False)),
-        seed=seed,
-        info=kept,
-        deliberate=np.asarray(deliberate, dtype=np.uint8) if any(deliberate) else None,
-    )
+    return recorder.episode(bool(info.get("success", False)), seed, kept)
 
 
 def render_from_states(env: Any, states: np.ndarray, cameras: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -105,115 +77,48 @@ def run_expert_episode(
     """
     if images not in IMAGE_MODES:
         raise ValueError(f"images must be one of {IMAGE_MODES}, got {images!r}")
-    # imported here: only workers that run the simulator pay for it (and the fake source needs neither)
-    from cmaskill_sim import env as sim_env
-    from cmaskill_sim import expert as sim_expert
-
     cpu0 = time.process_time()
     cameras = tuple(env_kwargs.get("cameras", names.CAMERAS))
     later = images != "live"
-    env = sim_env.OneLegEnv(**(dict(env_kwargs, cameras=()) if later else env_kwargs))
-    try:
-        episode = record_episode(env, sim_expert.ScriptedExpert(seed=seed, **expert_kwargs), seed)
+    with episode_env(dict(env_kwargs, cameras=()) if later else env_kwargs) as env:
+        episode = record_episode(env, ExpertPolicy(**expert_kwargs), seed)
         if later and cameras and (episode.success or images == "after"):
             episode.obs = {**render_from_states(env, episode.states, cameras), **episode.obs}
-        episode.cpu_s = time.process_time() - cpu0
-        return episode
-    finally:
-        env.close()
+    episode.cpu_s = time.process_time() - cpu0
+    return episode
 
 
-def _expert_env_settings(env_kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Every sim setting (defaults included) for env_args, from the env's own config."""
-    from cmaskill_sim.env import EnvConfig
-
-    return EnvConfig(**env_kwargs).to_dict()
-
-
-def sim_code_version() -> str:
-    """A short hash of the simulator's code and assets (cmaskill_sim/*.py, assets/urdf/**).
-
-    Recorded in every file: demos replay exactly only under the code that made them, and --resume
-    refuses to mix demos from two versions.
-    """
-    import hashlib
-
-    import cmaskill_sim
-    from cmaskill_sim.paths import asset_dir
-
-    digest = hashlib.sha256()
-    roots = [(Path(cmaskill_sim.__file__).parent, "*.py"), (asset_dir() / "urdf", "**/*")]
-    for root, pattern in roots:
-        for path in sorted(p for p in root.glob(pattern) if p.is_file()):
-            digest.update(path.relative_to(root).as_posix().encode())
-            digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
-
-
-def _fake_code_version() -> str:
-    return "fake-1"
-
-
-def software_versions() -> dict[str, str]:
-    """Versions recorded in env_args (informational)."""
-    import pybullet
-
-    import cmaskill
-
-    return {
-        "cmaskill": cmaskill.__version__,
-        "pybullet_api": str(pybullet.getAPIVersion()),
-        "numpy": np.__version__,
-        "h5py": h5py.__version__,
-    }
-
-
-def _check_expert(expert_kwargs: dict[str, Any]) -> None:
-    """Build one expert in this process so bad settings fail here, before any worker starts."""
-    from cmaskill_sim.expert import ScriptedExpert
-
-    try:
-        ScriptedExpert(seed=0, **expert_kwargs)
-    except (TypeError, ValueError) as exc:
-        raise UserError(f"bad expert settings {expert_kwargs}: {exc}") from None
-
-
-def _no_check(expert_kwargs: dict[str, Any]) -> None:
-    return None
+def check_expert_source(cfg: CollectConfig, expert_kwargs: dict[str, Any]) -> None:
+    """The expert source's check: bad expert settings fail here, before any worker starts."""
+    check_expert(expert_kwargs)
 
 
 @dataclass(frozen=True)
 class EpisodeSource:
-    """Where episodes come from: ``run(seed, env_kwargs, expert_kwargs, images)`` (module-level,
-    picklable), ``env_settings(env_kwargs)`` (the full env config recorded in env_args, raising
-    UserError for bad settings), ``code_version()`` (identifies the code that makes the episodes) and
-    ``check(expert_kwargs)`` (UserError for bad expert settings)."""
+    """Where a collection's episodes come from.
 
+    name: recorded in the file's settings ("expert"; "takeover": cmaskill.improve.takeover).
+    run: ``run(seed, env_kwargs, expert_kwargs, images) -> Episode``, module-level (it is sent to worker
+        processes); ``expert_kwargs`` holds the config's expert settings and the source's own.
+    env_settings: ``f(env_kwargs)``, the full env config recorded in env_args (UserError for bad settings).
+    code_version: ``f()``, identifies the code that makes the episodes (a resumed file must match it).
+    check: ``f(cfg, expert_kwargs)``, UserError for settings the source cannot run, before any work.
+    expert_kwargs: the source's own settings, recorded with the config's expert settings.
+    live_images: the episodes need camera images while they run (a policy that looks at them).
+    attempts_per_demo: attempts budgeted per wanted demo when ``max_attempts`` is not given.
+    """
+
+    name: str
     run: Callable[..., Episode]
-    env_settings: Callable[[dict[str, Any]], dict[str, Any]]
-    code_version: Callable[[], str]
-    check: Callable[[dict[str, Any]], None] = _no_check
+    env_settings: Callable[[dict[str, Any]], dict[str, Any]] = sim_env_settings
+    code_version: Callable[[], str] = sim_code_version
+    check: Callable[[CollectConfig, dict[str, Any]], None] = check_expert_source
+    expert_kwargs: dict[str, Any] = field(default_factory=dict)
+    live_images: bool = False
+    attempts_per_demo: int = 2
 
 
-def _run_takeover_episode(*args: Any) -> Episode:
-    from cmaskill.data.takeover import run_takeover_episode
-
-    return run_takeover_episode(*args)
-
-
-def _check_takeover(expert_kwargs: dict[str, Any]) -> None:
-    from cmaskill.data.takeover import check_takeover
-
-    check_takeover(expert_kwargs)
-
-
-# "fake" makes random arrays with the real shapes: tests, benchmarks and smoke runs without the sim.
-# "takeover": a learned policy until its missed insertion, then the expert (cmaskill.data.takeover).
-SOURCES: dict[str, EpisodeSource] = {
-    "expert": EpisodeSource(run_expert_episode, _expert_env_settings, sim_code_version, _check_expert),
-    "fake": EpisodeSource(fake_episode, dict, _fake_code_version),
-    "takeover": EpisodeSource(_run_takeover_episode, _expert_env_settings, sim_code_version, _check_takeover),
-}
+EXPERT_SOURCE = EpisodeSource("expert", run_expert_episode)
 
 
 @dataclass
@@ -232,16 +137,12 @@ class CollectConfig:
     noise: float | None = None  # expert action noise; None = the expert's default
     insert_offset: float | None = None  # expert's carry-end error radius (m); None = the expert's default
     recovery: float | None = None  # share of episodes with a missed first insertion and a retry
-    # expert relabelling of a learned policy's missed insertions: TakeoverSettings fields ({"policy":
-    # RUN, ...}); sets the source to "takeover" (cmaskill.data.takeover)
-    takeover: dict[str, Any] | None = None
     keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
     live_images: bool = False  # render cameras during the run (default: afterwards from the states)
     max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
     resume: bool = False
     overwrite: bool = False
-    source: str = "expert"  # key of SOURCES
-    env_options: dict[str, Any] = field(default_factory=dict)  # extra env kwargs (or fake_* knobs)
+    env_options: dict[str, Any] = field(default_factory=dict)  # extra env kwargs
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
@@ -278,25 +179,10 @@ class CollectConfig:
             raise UserError(
                 f"recovery must be a share in [0, 1], got {self.recovery!r} (e.g. --recovery 0.5)"
             )
-        if self.takeover is not None:
-            from cmaskill.data.takeover import TakeoverSettings
-
-            try:
-                self.takeover = TakeoverSettings(**self.takeover).to_dict()  # UserError on a bad value
-            except TypeError as exc:
-                raise UserError(f"bad takeover settings {self.takeover}: {exc}") from None
-            if self.recovery or self.insert_offset or self.keep_failures:
-                raise UserError(
-                    "--takeover demos start at the policy's own miss: drop --recovery, --insert-offset "
-                    "and --keep-failures"
-                )
-            self.source = "takeover"
         if self.max_attempts is not None and self.max_attempts < 1:
             raise UserError(f"max_attempts must be >= 1, got {self.max_attempts!r}")
         if self.resume and self.overwrite:
             raise UserError("choose one of --resume and --overwrite, not both")
-        if self.source not in SOURCES:
-            raise UserError(f"source must be one of {', '.join(SOURCES)}, got {self.source!r}")
         if not str(self.out):
             raise UserError("out must be a file path, got ''")
 
@@ -325,19 +211,18 @@ class CollectConfig:
             kw["insert_offset"] = float(self.insert_offset)
         if self.recovery is not None:
             kw["recovery"] = float(self.recovery)
-        if self.takeover is not None:
-            kw["takeover"] = dict(self.takeover)
         return kw
 
-    def settings(self) -> dict[str, Any]:
-        """Everything that determines the demos (JSON-able); a resumed run must match it exactly."""
+    def settings(self, source: EpisodeSource = EXPERT_SOURCE) -> dict[str, Any]:
+        """Everything that determines the demos of ``source`` (JSON-able); a resumed run must match it
+        exactly."""
         env = self.env_kwargs()
         env["cameras"] = list(env["cameras"])
         return {
             "seed": self.seed,
-            "source": self.source,
+            "source": source.name,
             "env_kwargs": env,
-            "expert_kwargs": self.expert_kwargs(),
+            "expert_kwargs": {**self.expert_kwargs(), **source.expert_kwargs},
             "keep_failures": self.keep_failures,
             "live_images": self.live_images,
             "format_version": schema.FORMAT_VERSION,
@@ -346,11 +231,10 @@ class CollectConfig:
     def resolved_workers(self) -> int:
         return (os.cpu_count() or 1) if self.workers == "auto" else int(self.workers)  # type: ignore[arg-type]
 
-    def resolved_max_attempts(self) -> int:
+    def resolved_max_attempts(self, source: EpisodeSource = EXPERT_SOURCE) -> int:
         if self.max_attempts is not None:
             return self.max_attempts
-        # a takeover attempt yields a demo only when the policy misses (a third to a half of them)
-        return (5 if self.takeover is not None else 2) * self.n + 20
+        return source.attempts_per_demo * self.n + 20
 
 
 def _json_norm(obj: Any) -> Any:
@@ -382,8 +266,6 @@ def _check_out_path(cfg: CollectConfig) -> Path:
 def _open_resume(out: Path, wanted: dict[str, Any]) -> DemoWriter:
     if not h5py.is_hdf5(out):
         raise UserError(f"{out} is not an HDF5 file; cannot --resume it (use --overwrite to replace it)")
-    from cmaskill.data.dataset import open_demo_file
-
     # compare settings read-only first, so a refused resume never opens the file for writing
     with open_demo_file(out) as f:
         raw = f[schema.DATA].attrs.get(schema.COLLECT_SETTINGS)
@@ -411,17 +293,6 @@ def _diff(stored: dict[str, Any], wanted: dict[str, Any], prefix: str = "") -> s
         elif a != b:
             parts.append(f"{prefix}{key}: file {a!r}, now {b!r}")
     return "; ".join(parts)
-
-
-def _worker_init() -> None:
-    # Ctrl-C goes to the whole process group: only the parent handles it and stops the pool.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:  # Linux: die with the parent, so a SIGKILLed collect leaves no orphan simulators running
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
-    except (OSError, AttributeError):
-        pass
 
 
 class _DeferSignals:
@@ -452,23 +323,6 @@ def _sigterm_as_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
-class _InProcess:
-    """A stand-in for a pool with one worker: runs the episode when its result is asked for."""
-
-    class _Lazy:
-        def __init__(self, fn: Callable[..., Episode], args: tuple[Any, ...]) -> None:
-            self._fn, self._args = fn, args
-
-        def get(self) -> Episode:
-            return self._fn(*self._args)
-
-    def apply_async(self, fn: Callable[..., Episode], args: tuple[Any, ...]) -> _InProcess._Lazy:
-        return _InProcess._Lazy(fn, args)
-
-    def terminate(self) -> None:
-        pass
-
-
 _DEAD_WORKER = (
     "a collect worker process died (see its error above; a script that calls collect with workers > 1 "
     "needs an `if __name__ == '__main__':` guard); finished demos are kept - fix the cause, then rerun "
@@ -476,86 +330,19 @@ _DEAD_WORKER = (
 )
 
 
-class _WorkerPool:
-    """Spawn-context worker processes that notice a dead worker instead of hanging.
-
-    Built on ``concurrent.futures.ProcessPoolExecutor``: a worker that dies (a segfault in the
-    simulator, a failed start) breaks the pool, and every pending result raises at once. (A
-    ``multiprocessing.Pool`` silently replaces such a worker, waits forever for its task, and its
-    ``terminate()`` can deadlock on the queue lock the dead worker held.)
-    """
-
-    class _Result:
-        def __init__(self, future: Any) -> None:
-            self._future = future
-
-        def get(self) -> Episode:
-            from concurrent.futures.process import BrokenProcessPool
-
-            try:
-                return self._future.result()
-            except BrokenProcessPool:
-                raise RuntimeError(_DEAD_WORKER) from None
-
-    def __init__(self, workers: int) -> None:
-        from concurrent.futures import ProcessPoolExecutor
-
-        main = sys.modules.get("__main__")
-        main_file = getattr(main, "__file__", None)
-        # spawn re-runs the parent's main file in each worker; a main read from stdin ("<stdin>") has no
-        # file, so hide it while the workers start (they only need importable module-level functions)
-        self._hide = isinstance(main_file, str) and not os.path.isfile(main_file)
-        self._main, self._main_file = main, main_file
-        self._pool = ProcessPoolExecutor(
-            workers, mp_context=mp.get_context("spawn"), initializer=_worker_init
-        )
-
-    def apply_async(self, fn: Callable[..., Episode], args: tuple[Any, ...]) -> _WorkerPool._Result:
-        # the executor starts its workers lazily, at submit: hide a file-less main then
-        if self._hide:
-            del self._main.__file__  # type: ignore[union-attr]
-        from concurrent.futures.process import BrokenProcessPool
-
-        try:
-            return _WorkerPool._Result(self._pool.submit(fn, *args))
-        except BrokenProcessPool:
-            raise RuntimeError(_DEAD_WORKER) from None
-        finally:
-            if self._hide:
-                self._main.__file__ = self._main_file  # type: ignore[union-attr]
-
-    def terminate(self) -> None:
-        # kill the workers (an interrupted or failed run does not wait for episodes in flight); the
-        # executor's internals are read before shutdown(), which drops them
-        processes = list(getattr(self._pool, "_processes", {}).values())
-        result_queue = getattr(self._pool, "_result_queue", None)
-        self._pool.shutdown(wait=False, cancel_futures=True)
-        for proc in processes:
-            if proc.is_alive():
-                proc.kill()
-        for proc in processes:
-            proc.join(timeout=5)
-        # A worker killed while sending an episode leaves half a message in the result pipe, and the
-        # executor's manager thread (joined at interpreter exit) would wait in recv() for the rest
-        # forever. With the workers gone, ours is the pipe's last write end: closing it ends that read
-        # with EOF, which the manager treats as a broken pool and exits.
-        if result_queue is not None:
-            result_queue._writer.close()
-
-
-def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
-    """Collect ``cfg.n`` successful demos into ``cfg.out`` (see module doc); returns a JSON-able summary.
+def collect(
+    cfg: CollectConfig, progress: bool = True, source: EpisodeSource = EXPERT_SOURCE
+) -> dict[str, Any]:
+    """Collect ``cfg.n`` successful demos of ``source`` into ``cfg.out`` (see module doc); returns a
+    JSON-able summary.
 
     Raises UserError for bad settings or paths before doing any work. Ctrl-C stops cleanly: committed
     demos are kept and the summary says ``interrupted``.
     """
-    from tqdm import tqdm
-
-    source = SOURCES[cfg.source]
     env_settings = _json_norm(source.env_settings(cfg.env_kwargs()))  # UserError on bad env settings
-    source.check(cfg.expert_kwargs())
+    source.check(cfg, {**cfg.expert_kwargs(), **source.expert_kwargs})
     out = _check_out_path(cfg)
-    settings = _json_norm({**cfg.settings(), "code_version": source.code_version()})
+    settings = _json_norm({**cfg.settings(source), "code_version": source.code_version()})
     if cfg.resume and out.exists():
         writer = _open_resume(out, settings)
     else:
@@ -569,10 +356,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
         writer = DemoWriter.create(out, _json_norm(env_args), settings)
 
     workers = cfg.resolved_workers()
-    max_attempts = cfg.resolved_max_attempts()
+    max_attempts = cfg.resolved_max_attempts(source)
     start_successes, start_attempts = writer.num_success, writer.attempts
     t0 = time.perf_counter()
-    pool: _InProcess | _WorkerPool = _InProcess() if workers == 1 else _WorkerPool(workers)
+    pool = make_pool(workers, dead_worker=_DEAD_WORKER)
     bar = tqdm(
         total=cfg.n,
         initial=min(writer.num_success, cfg.n),
@@ -586,10 +373,10 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
     main_thread = threading.current_thread() is threading.main_thread()
     old_term = signal.signal(signal.SIGTERM, _sigterm_as_interrupt) if main_thread else None
     try:
-        env_kwargs, expert_kwargs = cfg.env_kwargs(), cfg.expert_kwargs()
-        images = "live" if cfg.live_images else ("after" if cfg.keep_failures else "after_success")
-        if cfg.source == "takeover":
-            images = "live"  # the policy looks at the cameras
+        env_kwargs, expert_kwargs = cfg.env_kwargs(), {**cfg.expert_kwargs(), **source.expert_kwargs}
+        images = "after" if cfg.keep_failures else "after_success"
+        if cfg.live_images or source.live_images:
+            images = "live"
         next_attempt = writer.attempts
         pending: deque[tuple[int, Any]] = deque()
         while writer.num_success < cfg.n:
@@ -597,7 +384,7 @@ def collect(cfg: CollectConfig, progress: bool = True) -> dict[str, Any]:
             while len(pending) < 2 * workers and next_attempt < max_attempts:
                 seed = cfg.seed + next_attempt
                 pending.append(
-                    (next_attempt, pool.apply_async(source.run, (seed, env_kwargs, expert_kwargs, images)))
+                    (next_attempt, pool.submit(source.run, seed, env_kwargs, expert_kwargs, images))
                 )
                 next_attempt += 1
             if not pending:

@@ -7,7 +7,6 @@ the policy executes the chunk from index To-1, the action taken at step t).
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -18,53 +17,11 @@ import torch
 from torch.utils.data import Dataset
 
 from cmaskill.data import schema
+from cmaskill.data.files import json_attr, mask_demos, open_demo_file
+from cmaskill.errors import UserError
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
 ACTION_KEY = "action"
-
-
-def open_demo_file(path: str | os.PathLike[str]) -> h5py.File:
-    """Open a robomimic-layout file read-only (UserError if missing, not HDF5, or without ``data``).
-
-    A file that a running ``collect`` holds open for writing is refused (HDF5 file lock): a reader
-    without SWMR could see a half-written commit. Locking is best-effort, so file systems without
-    locks still work.
-    """
-    p = os.fspath(path)
-    if not os.path.exists(p):
-        raise UserError(f"{p} does not exist; give the path of an HDF5 demo file (see cmaskill collect)")
-    if os.path.isdir(p) or not h5py.is_hdf5(p):
-        raise UserError(f"{p} is not an HDF5 file; give a demo file written by cmaskill collect or robomimic")
-    try:
-        f = h5py.File(p, "r", locking="best-effort")
-    except BlockingIOError:
-        raise UserError(
-            f"{p} is open for writing in another process (a running cmaskill collect?); wait for it to "
-            "finish or read a copy"
-        ) from None
-    except OSError as exc:
-        raise UserError(f"cannot read {p} ({exc})") from None
-    if schema.DATA not in f or not isinstance(f[schema.DATA], h5py.Group):
-        f.close()
-        raise UserError(f"{p} has no '{schema.DATA}' group; not a robomimic-layout demo file")
-    return f
-
-
-def mask_demos(f: h5py.File, mask: str | None) -> list[str]:
-    """Demo names of ``mask`` (``None``: every demo), in robomimic order."""
-    all_demos = schema.sorted_demo_names(f[schema.DATA].keys())
-    if mask is None:
-        return all_demos
-    masks = f.get(schema.MASK)
-    if masks is None or mask not in masks:
-        have = ", ".join(masks.keys()) if masks is not None else "none"
-        raise UserError(f"mask {mask!r} not in {f.filename} (masks: {have}); pass one of them or mask=None")
-    listed = [m.decode() if isinstance(m, bytes) else str(m) for m in masks[mask][()]]
-    missing = [d for d in listed if d not in f[schema.DATA]]
-    if missing:
-        raise UserError(f"mask {mask!r} of {f.filename} names missing demos: {', '.join(missing[:5])}")
-    return schema.sorted_demo_names(listed)
 
 
 # decoded images up to this size are held in memory by default (WindowDataset.images_in_memory)
@@ -127,10 +84,10 @@ class WindowDataset(Dataset):
             self.demo_keys: list[str] = mask_demos(f, mask)
             if not self.demo_keys:
                 raise UserError(f"mask {mask!r} of {self.path} holds no demos")
-            self.env_args: dict[str, Any] = _json_attr(data.attrs.get(schema.ENV_ARGS, "{}"))
+            self.env_args: dict[str, Any] = json_attr(data.attrs.get(schema.ENV_ARGS, "{}"))
             names_attr = data.attrs.get(schema.PRIMITIVE_NAMES)
             self.primitive_names: list[str] = (
-                _json_attr(names_attr) if names_attr is not None else list(names.PRIMITIVES)
+                json_attr(names_attr) if names_attr is not None else list(names.PRIMITIVES)
             )
             first = data[self.demo_keys[0]]
             for m in self.modalities:
@@ -312,12 +269,3 @@ class WindowDataset(Dataset):
     def demo_labels(self, demo_index: int) -> np.ndarray:
         """(N,) int64 labels (external or primitive) of one selected demo."""
         return self._label[demo_index]
-
-
-def _json_attr(value: Any) -> Any:
-    if isinstance(value, bytes):
-        value = value.decode()
-    try:
-        return json.loads(value)
-    except (TypeError, ValueError):
-        return value

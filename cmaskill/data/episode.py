@@ -1,18 +1,14 @@
-"""One recorded episode (what a worker returns and the writer stores) and a fake episode source.
-
-The fake source makes tiny random arrays with the real shapes and dtypes, deterministic in the seed, so
-the data layer can be tested and benchmarked without the simulator.
-"""
+"""One recorded episode (what a worker returns and the writer stores) and the recorder that makes it."""
 
 from __future__ import annotations
 
-import os
-import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from cmaskill.episodes import Recorder, Step
 from cmaskill_sim import names
 
 
@@ -71,54 +67,57 @@ class Episode:
                 )
 
 
-def fake_episode(
-    seed: int, env_kwargs: dict[str, Any], expert_kwargs: dict[str, Any], images: str = "live"
-) -> Episode:
-    """A deterministic random episode with the real shapes (no simulator).
+class EpisodeRecorder(Recorder):
+    """Records every step of an episode for an ``Episode``: for step t the observation t, the state t
+    (``env.get_state()`` before the action), the policy's primitive label and ``deliberate`` flag, then
+    action t -> reward t, done t (1 when the episode terminated at t)."""
 
-    env_kwargs: ``image_size``, ``cameras``, optional ``fake_steps`` (default 20-40 by seed),
-    ``fake_fail_every`` (every k-th seed fails), ``fake_delay`` (seconds of sleep, to mimic work),
-    ``fake_raise_at`` (this seed raises RuntimeError), ``fake_exit_at`` (this seed kills its process). ``images`` is accepted for
-    the source signature and ignored (images are always made).
-    """
-    if env_kwargs.get("fake_raise_at") is not None and seed == int(env_kwargs["fake_raise_at"]):
-        raise RuntimeError(f"fake episode source: seed {seed} fails on purpose")
-    if env_kwargs.get("fake_exit_at") is not None and seed == int(env_kwargs["fake_exit_at"]):
-        os._exit(3)  # a worker dying hard, as a simulator segfault would
-    rng = np.random.default_rng(seed)
-    n = int(env_kwargs.get("fake_steps") or rng.integers(20, 41))
-    size = int(env_kwargs.get("image_size", 96))
-    obs: dict[str, np.ndarray] = {}
-    for cam in env_kwargs.get("cameras", names.CAMERAS):
-        # smooth-ish images (a gradient plus noise) so compression behaves a bit like renders
-        base = np.linspace(0, 200, size, dtype=np.float32)[None, :, None, None]
-        noise = rng.integers(0, 40, size=(n, size, size, 3))
-        obs[cam] = np.clip(base + noise, 0, 255).astype(np.uint8)
-    obs[names.PROPRIO] = rng.standard_normal((n, names.PROPRIO_DIM)).astype(np.float32)
-    if env_kwargs.get("tactile", True):
-        obs[names.TACTILE] = rng.random((n, names.TACTILE_DIM)).astype(np.float32)
-    obs[names.PARTS_POSES] = rng.standard_normal((n, names.PARTS_POSES_DIM)).astype(np.float32)
-    # labels: non-decreasing through the six primitives, like the expert's phases
-    cuts = np.sort(rng.integers(0, n, size=len(names.PRIMITIVES) - 1))
-    primitive = np.searchsorted(cuts, np.arange(n), side="right").astype(np.int64)
-    fail_every = int(env_kwargs.get("fake_fail_every") or 0)
-    success = not (fail_every and seed % fail_every == 0)
-    rewards = np.zeros(n, dtype=np.float32)
-    dones = np.zeros(n, dtype=np.uint8)
-    if success:
-        rewards[-1] = 1.0
-        dones[-1] = 1
-    delay = float(env_kwargs.get("fake_delay") or 0.0)
-    if delay:
-        time.sleep(delay)
-    return Episode(
-        obs=obs,
-        actions=rng.standard_normal((n, names.ACTION_DIM)).astype(np.float32),
-        rewards=rewards,
-        dones=dones,
-        states=rng.standard_normal((n, 12)),
-        primitive=primitive,
-        success=success,
-        seed=seed,
-        info={"noise": expert_kwargs.get("noise")},
-    )
+    def start(self, env: Any, obs: Mapping[str, np.ndarray], info: Mapping[str, Any]) -> None:
+        self.env = env
+        self.frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+        self.states: list[np.ndarray] = []
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.dones: list[int] = []
+        self.labels: list[int] = []
+        self.deliberate: list[bool] = []
+
+    def before_action(self, obs: Mapping[str, np.ndarray], info: Mapping[str, Any], t: int) -> None:
+        for key, value in obs.items():
+            self.frames[key].append(np.asarray(value))
+        self.states.append(np.asarray(self.env.get_state(), dtype=np.float64))
+
+    def after_step(self, step: Step) -> None:
+        self.actions.append(np.asarray(step.action, dtype=np.float32))
+        self.labels.append(_PRIMITIVE_INDEX.get(step.primitive, -1))  # type: ignore[arg-type]
+        self.deliberate.append(step.deliberate)
+        self.rewards.append(float(step.reward))
+        self.dones.append(int(step.terminated))
+
+    def episode(
+        self,
+        success: bool,
+        seed: int,
+        info: dict[str, Any],
+        start: int = 0,
+        always_deliberate: bool = False,
+    ) -> Episode:
+        """The recorded steps from step ``start`` on as an Episode; ``deliberate`` is stored only when a
+        step is marked (or always, with ``always_deliberate``)."""
+        cut = slice(start, None)
+        deliberate = np.asarray(self.deliberate, dtype=np.uint8)[cut]
+        return Episode(
+            obs={k: np.stack(v)[cut] for k, v in self.frames.items()},
+            actions=np.stack(self.actions)[cut].astype(np.float32),
+            rewards=np.asarray(self.rewards, dtype=np.float32)[cut],
+            dones=np.asarray(self.dones, dtype=np.uint8)[cut],
+            states=np.stack(self.states)[cut],
+            primitive=np.asarray(self.labels, dtype=np.int64)[cut],
+            success=success,
+            seed=seed,
+            info=info,
+            deliberate=deliberate if always_deliberate or deliberate.any() else None,
+        )
+
+
+_PRIMITIVE_INDEX = {p: i for i, p in enumerate(names.PRIMITIVES)}

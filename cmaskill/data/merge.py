@@ -21,14 +21,14 @@ import h5py
 import numpy as np
 
 from cmaskill.data import schema
-from cmaskill.data.dataset import _json_attr, mask_demos
-from cmaskill_sim.errors import UserError
+from cmaskill.data.files import json_attr, mask_demos
+from cmaskill.errors import UserError
 
 MERGED_FROM = "merged_from"  # data attr: JSON list of {path, demos, first_demo}
 
 
 def _env_kwargs(f: h5py.File) -> dict[str, Any]:
-    env_args = _json_attr(f[schema.DATA].attrs.get(schema.ENV_ARGS, "{}"))
+    env_args = json_attr(f[schema.DATA].attrs.get(schema.ENV_ARGS, "{}"))
     return dict(env_args.get("env_kwargs") or {}) if isinstance(env_args, dict) else {}
 
 
@@ -71,7 +71,7 @@ def merge_demo_files(inputs: Sequence[str], out: str, overwrite: bool = False) -
             train = mask_demos(dst, schema.TRAIN) if schema.TRAIN in have else list(names_now)
             valid = mask_demos(dst, schema.VALID) if schema.VALID in have else []
             origin = [{"path": str(paths[0]), "demos": len(names_now), "first_demo": 0}]
-            settings = [_json_attr(data.attrs.get(schema.COLLECT_SETTINGS, "{}"))]
+            settings = [json_attr(data.attrs.get(schema.COLLECT_SETTINGS, "{}"))]
             k, total, added = len(names_now), int(data.attrs.get(schema.TOTAL, 0)), 0
             counts = {key: int(data.attrs.get(key, 0)) for key in (schema.ATTEMPTS, schema.FAILURES)}
             for p in paths[1:]:
@@ -83,7 +83,7 @@ def merge_demo_files(inputs: Sequence[str], out: str, overwrite: bool = False) -
                         if bool(sdata[d].attrs.get(schema.DEMO_SUCCESS, True))
                     ]
                     origin.append({"path": str(p), "demos": len(good), "first_demo": k})
-                    settings.append(_json_attr(sdata.attrs.get(schema.COLLECT_SETTINGS, "{}")))
+                    settings.append(json_attr(sdata.attrs.get(schema.COLLECT_SETTINGS, "{}")))
                     for key in counts:  # the episodes run to make all the demos
                         counts[key] += int(sdata.attrs.get(key, 0))
                     for d in good:

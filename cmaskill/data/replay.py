@@ -16,9 +16,12 @@ from typing import Any
 import numpy as np
 
 from cmaskill.data import schema
-from cmaskill.data.dataset import _json_attr, open_demo_file
+from cmaskill.data.files import json_attr, open_demo_file
+from cmaskill.data.provenance import env_kwargs_from_args, sim_code_version
+from cmaskill.episodes import Recorder, Step, episode_env, run_episode
+from cmaskill.errors import UserError
+from cmaskill.video import VideoWriter
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
 FRAME_SOURCES = ("render", "recorded")
 DRIFT_TOLERANCE_M = 1e-3  # report the first step whose position error exceeds 1 mm
@@ -56,15 +59,6 @@ class ReplayConfig:
         if isinstance(self.demo, int) or str(self.demo).isdigit():
             return schema.demo_name(int(self.demo))
         return str(self.demo)
-
-
-def env_kwargs_from_args(env_args: dict[str, Any]) -> dict[str, Any]:
-    """The kwargs to rebuild the env a file was collected with (from its env_args)."""
-    coll = env_args.get("collection", {}) if isinstance(env_args, dict) else {}
-    kw = dict(coll.get("env_kwargs") or env_args.get("env_kwargs") or {})
-    if "cameras" in kw:
-        kw["cameras"] = tuple(kw["cameras"])
-    return {k: v for k, v in kw.items() if not k.startswith("fake_")}
 
 
 def _positions(parts_poses: np.ndarray) -> np.ndarray:
@@ -112,7 +106,7 @@ def replay(cfg: ReplayConfig) -> dict[str, Any]:
                 )
         if cfg.frames == "recorded" and cfg.out is not None and not cams:
             raise UserError(f"{cfg.path}/{name} has no camera images; use --frames render")
-        env_args = _json_attr(data.attrs.get(schema.ENV_ARGS, "{}"))
+        env_args = json_attr(data.attrs.get(schema.ENV_ARGS, "{}"))
         actions = grp[schema.ACTIONS][()]
         states = grp[schema.STATES][()] if schema.STATES in grp else None
         prim = grp[schema.PRIMITIVE][()] if schema.PRIMITIVE in grp else None
@@ -125,40 +119,31 @@ def replay(cfg: ReplayConfig) -> dict[str, Any]:
         seed = int(grp.attrs[schema.DEMO_SEED]) if schema.DEMO_SEED in grp.attrs else None
         rec_success = bool(grp.attrs.get(schema.DEMO_SUCCESS, True))
         # a takeover demo (collect --takeover) starts mid-episode: only the replay from its first state applies
-        info = _json_attr(grp.attrs.get("info", "{}"))
+        info = json_attr(grp.attrs.get("info", "{}"))
         taken_over = isinstance(info, dict) and isinstance(info.get("takeover"), dict)
     n = int(actions.shape[0])
     report: dict[str, Any] = {"demo": name, "steps": n, "seed": seed, "config": asdict(cfg)}
     recorded_code = (
         (env_args.get("collection") or {}).get("code_version") if isinstance(env_args, dict) else None
     )
-    if cfg.frames == "render" or cfg.check_actions:
-        from cmaskill.data.collect import sim_code_version
-
-        # demos replay exactly only under the simulator code that recorded them
-        report["code_version_recorded"] = recorded_code
-        report["code_version_now"] = sim_code_version()
-        report["code_matches"] = recorded_code == report["code_version_now"]
-
-    env = None
-    if cfg.frames == "render" or cfg.check_actions:
-        from cmaskill_sim.env import OneLegEnv
-
-        env = OneLegEnv(**env_kwargs_from_args(env_args))
+    if cfg.frames == "recorded" and not cfg.check_actions:  # no simulator needed
+        if cfg.out is not None:
+            report.update(_write_video(cfg, None, states, prim, rec_frames, name, n))
+        return report
+    # demos replay exactly only under the simulator code that recorded them
+    report["code_version_recorded"] = recorded_code
+    report["code_version_now"] = sim_code_version()
+    report["code_matches"] = recorded_code == report["code_version_now"]
+    with episode_env(env_kwargs_from_args(env_args)) as env:
         env.reset(seed=seed)  # builds the scene; the states below overwrite it
-    try:
         if cfg.out is not None:
             report.update(_write_video(cfg, env, states, prim, rec_frames, name, n))
         if cfg.check_actions:
-            assert env is not None and states is not None
+            assert states is not None
             if seed is not None and not taken_over:
-                env.reset(seed=seed)
-                report["from_seed"] = _drift(env, actions, rec, rec_success)
+                report["from_seed"] = _drift(env, seed, actions, rec, rec_success)
             env.set_state(states[0])
-            report["from_state"] = _drift(env, actions, rec, rec_success)
-    finally:
-        if env is not None:
-            env.close()
+            report["from_state"] = _drift(env, None, actions, rec, rec_success)
     return report
 
 
@@ -171,8 +156,6 @@ def _write_video(
     name: str,
     n: int,
 ) -> dict[str, Any]:
-    from cmaskill.video import VideoWriter
-
     out: dict[str, Any] = {"video": os.fspath(cfg.out), "frames": n}
     restore_err = 0.0
     with VideoWriter(cfg.out, fps=cfg.fps, scale=cfg.scale, bar_slots=0) as video:  # type: ignore[arg-type]
@@ -193,25 +176,49 @@ def _write_video(
     return out
 
 
-def _drift(env: Any, actions: np.ndarray, rec: dict[str, np.ndarray], rec_success: bool) -> dict[str, Any]:
-    """Step every recorded action from the env's current state; compare with recorded obs t+1."""
-    n = len(actions)
-    ee_err, parts_err = np.zeros(n), np.zeros(n)
-    success, steps = False, 0
-    for t, action in enumerate(actions):
-        obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
-        steps = t + 1
-        success = success or bool(info.get("success", False))
-        if t + 1 < n:
-            ee_err[t], parts_err[t] = position_errors(obs, rec, t + 1)
-        if terminated or truncated:
-            break
-    over = np.flatnonzero(np.maximum(ee_err, parts_err) > DRIFT_TOLERANCE_M)
+class _RecordedActions:
+    """A policy that plays a demo's recorded actions back, open loop."""
+
+    def __init__(self, actions: np.ndarray) -> None:
+        self.actions = actions
+        self.t = 0
+
+    def reset(self) -> None:
+        self.t = 0
+
+    def select_action(self, obs: Any) -> np.ndarray:
+        action = np.asarray(self.actions[self.t], dtype=np.float32)
+        self.t += 1
+        return action
+
+
+class _Drift(Recorder):
+    """Position error of each replayed step against the recorded observation of the next step."""
+
+    def __init__(self, rec: dict[str, np.ndarray], n: int) -> None:
+        self.rec, self.n = rec, n
+        self.ee_err, self.parts_err = np.zeros(n), np.zeros(n)
+
+    def after_step(self, step: Step) -> str | None:
+        if step.t < self.n:
+            self.ee_err[step.t - 1], self.parts_err[step.t - 1] = position_errors(step.obs, self.rec, step.t)
+            return None
+        return "every recorded action replayed"
+
+
+def _drift(
+    env: Any, seed: int | None, actions: np.ndarray, rec: dict[str, np.ndarray], rec_success: bool
+) -> dict[str, Any]:
+    """Step every recorded action from ``reset(seed)`` (``seed`` None: from the env's current state) and
+    compare with the recorded obs t+1."""
+    drift = _Drift(rec, len(actions))
+    result = run_episode(env, _RecordedActions(actions), seed, [drift], max_steps=len(actions))
+    over = np.flatnonzero(np.maximum(drift.ee_err, drift.parts_err) > DRIFT_TOLERANCE_M)
     return {
-        "steps_replayed": steps,
-        "ee_pos_max_err_m": float(ee_err.max()),
-        "parts_pos_max_err_m": float(parts_err.max()),
+        "steps_replayed": result.steps,
+        "ee_pos_max_err_m": float(drift.ee_err.max()),
+        "parts_pos_max_err_m": float(drift.parts_err.max()),
         "first_step_over_1mm": int(over[0]) + 1 if over.size else None,
         "success_recorded": rec_success,
-        "success_replayed": success,
+        "success_replayed": result.success,
     }

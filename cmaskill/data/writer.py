@@ -29,8 +29,8 @@ import numpy as np
 
 from cmaskill.data import schema
 from cmaskill.data.episode import Episode
+from cmaskill.errors import UserError
 from cmaskill_sim import names
-from cmaskill_sim.errors import UserError
 
 IMAGE_COMPRESSION = "gzip"
 # measured on 96 px renders: level 3 writes ~2x faster than 6 (2900 vs 1400 frames/s) for ~20 % more

@@ -16,13 +16,23 @@ import json
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
+from cmaskill.checkpoint_policy import (
+    checkpoint_env_kwargs,
+    effective_sampler,
+    load_with_sampler,
+    spec_device,
+    training_seeds,
+)
 from cmaskill.errors import UserError
+from cmaskill.policy import DiffusionPolicy
 from cmaskill.skills.selector import SkillSelector
 from cmaskill.skills.switching import SkillSwitcher, SwitchRule
+from cmaskill_sim import names
 
 MANIFEST_FILE = "skills.json"
 MANIFEST_VERSION = 1
@@ -131,8 +141,6 @@ class HierarchicalPolicy:
         root = Path(directory)
         manifest = read_manifest(root)
         if policy_loader is None:
-            from cmaskill.policy import DiffusionPolicy
-
             policy_loader = DiffusionPolicy.load
         selector = SkillSelector.load(root / manifest["selector"])
         policies = []
@@ -204,8 +212,6 @@ def read_manifest(root: str | Path) -> dict:
 # ---- the evaluation runner's "hierarchical" kind ----------------------------------------------------
 def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
     """Runner factory (kind "hierarchical"): ``spec.path`` is a train-skills run dir."""
-    from cmaskill.checkpoint_policy import load_with_sampler, spec_device
-
     options, switch = split_options(getattr(spec, "options", None))
     return HierarchicalPolicy.load(
         spec.path, spec_device(spec), lambda p, d: load_with_sampler(p, d, options), switch=switch
@@ -214,8 +220,6 @@ def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
 
 def needed_modalities(manifest: Mapping[str, Any], root: str | Path) -> list[str]:
     """Every observation modality the skill policies and the selector of run ``root`` read."""
-    from cmaskill_sim import names
-
     used = {m for s in manifest["skills"] for m in s["modalities"]}
     used |= set((_selector_config(manifest, root) or {}).get("features", []))
     return [m for m in names.MODALITIES if m in used]
@@ -230,11 +234,6 @@ def _selector_config(manifest: Mapping[str, Any], root: str | Path) -> dict[str,
 def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
     """Env kwargs for a skills run: each skill checkpoint's (as for a flat rollout), merged: the
     union of the cameras the skills and the selector read, one image size, tactile when any reads it."""
-    from types import SimpleNamespace
-
-    from cmaskill.checkpoint_policy import checkpoint_env_kwargs
-    from cmaskill_sim import names
-
     root = Path(spec.path)
     manifest = read_manifest(root)
     merged: dict[str, Any] = {}
@@ -257,3 +256,39 @@ def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
     merged["cameras"] = tuple(m for m in names.CAMERAS if m in cameras)
     merged.pop("randomness", None)  # the rollout's --randomness decides
     return merged
+
+
+def _skill_dirs(root: str | Path) -> list[Path]:
+    return [Path(root) / skill["dir"] for skill in read_manifest(root)["skills"]]
+
+
+def check_hierarchical_spec(spec: Any) -> None:
+    """Runner hook (kind "hierarchical"): the spec's sampler settings fit every skill policy and its
+    switching-rule fields are valid (UserError)."""
+    sampler, switch = split_options(spec.options)
+    if sampler:
+        effective_sampler(_skill_dirs(spec.path), sampler)
+    if switch:
+        switch_rule(spec.path, override=switch)
+
+
+def describe_hierarchical_spec(spec: Any) -> dict[str, Any]:
+    """Runner hook (kind "hierarchical"): the sampler settings (one value per setting when all skills
+    agree, else the skills' list) and the switching rule that ran, for the result."""
+    sampler, switch = split_options(spec.options)
+    return {
+        "sampler": effective_sampler(_skill_dirs(spec.path), sampler),
+        "switch": switch_rule(spec.path, override=switch).to_dict(),
+    }
+
+
+def hierarchical_training_seeds(spec: Any) -> set[int] | None:
+    """Runner hook (kind "hierarchical"): the training demos' env seeds, which its first skill's
+    checkpoint knows (None when unknown)."""
+    skill_dirs = sorted(Path(spec.path).glob("skill_*"))
+    if not skill_dirs:
+        return None
+    try:
+        return training_seeds(skill_dirs[0])
+    except UserError:
+        return None
