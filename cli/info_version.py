@@ -12,7 +12,7 @@ def version() -> None:
     """Print the versions of cmaskill, torch, pybullet and numpy."""
     import numpy
     import pybullet
-    import torch
+    import torch  # slow to import: only this command pays for it
 
     import cmaskill
 

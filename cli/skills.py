@@ -3,9 +3,12 @@ whole-trajectory policy (library: cmaskill.skills.train_skills)."""
 
 from __future__ import annotations
 
+import json
+
 import typer
 
 from cli.app import app, split_list
+from cmaskill.errors import UserError
 
 
 @app.command("train-skills")
@@ -71,9 +74,8 @@ def train_skills_cmd(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Print progress."),
 ) -> None:
     """Train one diffusion policy per skill, the skill selector, and compare with --baseline."""
-    import json
-
-    from cmaskill.errors import UserError
+    # imported when the command runs: the skills modules load torch (seconds), which no other command
+    # should pay for at start-up; so these options are this command's own, not the configs' help
     from cmaskill.skills.selector import SelectorConfig
     from cmaskill.skills.switching import SwitchRule
     from cmaskill.skills.train_skills import (

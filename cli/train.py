@@ -63,6 +63,8 @@ def train_cmd(
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the multi-modal CMA diffusion policy (works under `torchrun --nproc_per_node N` too)."""
+    # imported when the command runs: training loads torch (seconds), which no other command should
+    # pay for at start-up; so these options are this command's own, not TrainConfig fields' help
     from cmaskill.train import TrainConfig, train
 
     cfg = TrainConfig(

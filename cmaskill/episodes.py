@@ -464,7 +464,7 @@ def run_episode(
 
 # ---- the env an episode runs in ---------------------------------------------------------------------
 
-# A fresh env per episode (~0.1 s): an env reused after other episodes must replay a seed bit for bit
+# A fresh env per episode: an env reused after other episodes must replay a seed bit for bit
 # after reset(seed) before this may become True (then one env per process and settings is kept).
 REUSE_ENV = False
 _ENVS: dict[str, Any] = {}

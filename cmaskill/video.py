@@ -151,8 +151,8 @@ def camera_images(obs: Mapping[str, np.ndarray]) -> list[np.ndarray]:
 
 
 def _imageio() -> Any:
-    """``imageio.v2``, imported on first use (slow to import: only what writes images pays for it)."""
-    import imageio.v2 as imageio
+    """``imageio.v2``, imported on first use."""
+    import imageio.v2 as imageio  # slow to import: only what writes images pays for it
 
     return imageio
 

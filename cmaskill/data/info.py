@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 
 from cmaskill.data import schema
-from cmaskill.data.dataset import open_demo_file
+from cmaskill.data.files import open_demo_file
 from cmaskill_sim import names
 
 

@@ -11,7 +11,7 @@ Why this is safe against SIGKILL at any moment:
   ``h5py.File(path, "r")`` and needs no h5clear.
 The one window left is a kill *during* that final flush (HDF5 has no journal); a commit torn after the
 link but before the totals/masks are written is repaired by :meth:`DemoWriter.append_to` (resume).
-Measured: 40+ SIGKILLs at random moments, every file opened with all finished demos intact.
+tests/test_collect_crash.py kills collect at random moments and checks every finished demo survives.
 A new file is built at ``<path>.tmp`` and moved onto ``path`` (atomic rename) only once it holds a
 committed demo, so an existing good file is never damaged by a run that fails early.
 """
@@ -33,8 +33,8 @@ from cmaskill.errors import UserError
 from cmaskill_sim import names
 
 IMAGE_COMPRESSION = "gzip"
-# measured on 96 px renders: level 3 writes ~2x faster than 6 (2900 vs 1400 frames/s) for ~20 % more
-# bytes (2.0 vs 1.65 kB per frame); reading speed is the same
+# level 3: much faster writes than gzip's default 6 for slightly larger files, at the same reading speed
+# (benchmarks/bench_data.py measures write speed and bytes per demo)
 IMAGE_COMPRESSION_LEVEL = 3
 
 

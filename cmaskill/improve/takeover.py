@@ -25,13 +25,13 @@ expert did not finish, counts as a failed attempt (nothing is written).
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from cmaskill.data.collect import CollectConfig, EpisodeSource
 from cmaskill.data.episode import Episode, EpisodeRecorder
@@ -156,8 +156,9 @@ _POLICIES: dict[str, Policy] = {}  # one loaded policy per worker process
 def _policy(settings: TakeoverSettings) -> Policy:
     key = str(Path(settings.policy).resolve())
     if key not in _POLICIES:
-        torch.set_num_threads(1)  # the workers already use the cores
         _POLICIES[key] = make_policy(settings.spec())
+        if "torch" in sys.modules:  # a learned policy loaded torch: the workers already use the cores
+            sys.modules["torch"].set_num_threads(1)
     return _POLICIES[key]
 
 

@@ -41,8 +41,7 @@ MethodFn = Callable[[list[np.ndarray], int, int], Labels]
 
 # Share of the total feature variance given to the normalised-time column in tw_kmeans.
 TIME_WEIGHT = 0.5
-# BLAS/OpenMP threads inside fit/select_k: the calls are small (k-means on <= 20k x 32), and on the
-# loaded 2-core machine one thread measured 4-14x faster than scikit-learn's default.
+# BLAS/OpenMP threads inside fit/select_k: the calls are small (see SegmentConfig.threads).
 SKLEARN_THREADS = 1
 # PCA dimensions kept by default: enough for 6-12 skills, and keeps every method fast on 20k frames.
 DEFAULT_PCA_DIM = 32
@@ -398,7 +397,7 @@ def select_k(
 
 
 def _select_k(x: list[np.ndarray], ks: Sequence[int], seed: int) -> dict[str, object]:
-    from sklearn.metrics import silhouette_score
+    from sklearn.metrics import silhouette_score  # slow to import: only model selection needs it
 
     flat = np.concatenate(x)
     n, d = flat.shape

@@ -58,7 +58,7 @@ class SegmentConfig:
     tsne_points: int = 1500  # frames subsampled for t-SNE (0 = no t-SNE); its cost grows ~linearly
     tsne_iter: int = 500  # t-SNE iterations (>= 250, of which the first 250 are early exaggeration)
     # BLAS/OpenMP threads for scikit-learn/numpy. 1 by default: every call here is small (k-means on
-    # <= 20k x 32), and on a loaded 2-core machine one thread measured 4-14x faster than the default.
+    # <= 20k x 32), where more threads only add synchronisation cost on a loaded machine.
     threads: int | None = 1
 
     def __post_init__(self) -> None:
@@ -105,7 +105,7 @@ def _composite(row: dict[str, object]) -> float:
 
 def segment(config: SegmentConfig) -> SegmentResults:
     """Run every chosen method on every chosen feature set; write labels, tables and figures."""
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits  # comes with scikit-learn, imported with it
 
     with threadpool_limits(config.threads):
         return _segment(config)
@@ -365,7 +365,7 @@ def _plt():  # noqa: ANN202 - matplotlib module
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the headless backend
 
     return plt
 
@@ -379,7 +379,7 @@ def plot_tsne(
 ) -> Path:
     """t-SNE of (PCA-reduced) embeddings of a random subsample of frames, coloured by expert label
     and by found segment. Returns the PNG path."""
-    from sklearn.manifold import TSNE
+    from sklearn.manifold import TSNE  # slow to import: only the t-SNE figure needs it
 
     plt = _plt()
     flat = np.concatenate(x)

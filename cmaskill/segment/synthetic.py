@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from cmaskill.segment.io import AttentionWriter
+from cmaskill_sim import names
+
 
 def make_demos(
     n_demos: int = 20,
@@ -59,9 +62,6 @@ def write_attention_file(
     open/closed sub-state, as regrasping does); attention rows drawn around a per-primitive pattern;
     proprio with the gripper width closed during grasping phases and alternating within Screw.
     ``emb_dim`` is the flattened embedding size L*D. Returns ``path``."""
-    from cmaskill.segment.io import AttentionWriter
-    from cmaskill_sim import names
-
     rng = np.random.default_rng(seed)
     k = len(names.PRIMITIVES)
     n_tok = len(modalities) * obs_steps

@@ -83,7 +83,7 @@ def matched_exposure(
     share, n_p its frame count; ``cmaskill.train.balanced_window_weights``), so a skill's share is the
     sum of those weights over its frames; balance 0 gives plain frame shares.
     """
-    from cmaskill.train import balanced_window_weights
+    from cmaskill.train import balanced_window_weights  # torch: only the matched budget pays for it
 
     prim = np.concatenate([np.asarray(p, dtype=np.int64).reshape(-1) for p in primitives])
     lab = np.concatenate([np.asarray(x, dtype=np.int64).reshape(-1) for x in labels])

@@ -27,6 +27,7 @@ sides were trained to imitate.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from collections import defaultdict
 from collections.abc import Sequence
@@ -35,8 +36,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.stats import t as student_t
+from torch.utils.data import DataLoader, Subset
 
+from cmaskill.data.dataset import WindowDataset
 from cmaskill.errors import UserError
+from cmaskill.policy import DiffusionPolicy, read_policy_config, resolve_policy_dir
 from cmaskill.skills.labels import SkillLabels, mask, open_demo_file
 from cmaskill_sim import names
 
@@ -45,8 +50,6 @@ BATCH = 64
 
 def _groups(data: str, lab: SkillLabels) -> tuple[list[tuple[int, int]], list[str]]:
     """(expert primitive, skill label) pairs present in the validation demos, and primitive names."""
-    import json
-
     with open_demo_file(data) as f:
         valid = mask(f, "valid")
         raw = f["data"].attrs.get("primitive_names")
@@ -62,8 +65,6 @@ def _groups(data: str, lab: SkillLabels) -> tuple[list[tuple[int, int]], list[st
 
 def _spaced_batches(ds, at_most: int) -> list[dict]:
     """At most ``at_most`` evenly spaced windows of ``ds``, in order, as batches of ``BATCH``."""
-    from torch.utils.data import DataLoader, Subset
-
     idx = sorted(set(np.linspace(0, len(ds) - 1, min(at_most, len(ds))).round().astype(int).tolist()))
     return list(DataLoader(Subset(ds, idx), batch_size=BATCH, shuffle=False, num_workers=0))
 
@@ -97,8 +98,6 @@ def label_losses(
     ``mask_name``: at most ``per_label`` evenly spaced windows per label, ``draws`` seeded noise draws
     each (the ``loss`` budget of ``train-skills``). ``end_margin`` leaves out the last windows of every
     demo as ``train --end-windows drop`` does. NaN for a label with no windows."""
-    from cmaskill.data.dataset import WindowDataset
-
     cfg = policy.config
     out = []
     for lbl in range(lab.k):
@@ -124,8 +123,6 @@ def paired_difference(skill: np.ndarray, base: np.ndarray, demo: np.ndarray) -> 
     """Mean of skill - baseline over windows, with a 95 % interval that treats the validation demos
     as the independent units (windows of one demo overlap and are correlated): cluster-robust
     standard error, Student t with (demos - 1) degrees of freedom. NaN bounds with fewer than 2 demos."""
-    from scipy.stats import t as student_t
-
     d = np.asarray(skill, float) - np.asarray(base, float)
     n, mean = len(d), float(d.mean())
     ids = np.unique(demo)
@@ -159,7 +156,7 @@ def score_policies(
     the windows whose first k actions include a deliberate-mistake step (WindowDataset's option).
     """
     if dataset_factory is None:
-        from cmaskill.data.dataset import WindowDataset as dataset_factory
+        dataset_factory = WindowDataset
 
     cfgs = [baseline.config, *[p.config for p in skill_policies]]
     if len({(c.obs_steps, c.horizon) for c in cfgs}) != 1:
@@ -318,10 +315,10 @@ def plot_curves(
     the same total as the baseline); each skill on its own validation frames, the baseline on all.
     Skills started from an ``init_steps``-step run (``--init-from``) begin at that x.
     Right: the final per-primitive losses on identical windows and noise (``result``)."""
-    import matplotlib
+    import matplotlib  # heavy, and only the figure needs it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the headless backend
 
     total = baseline_steps or init_steps + int(sum(skill_steps))
     fig, axes = plt.subplots(1, 2 if result else 1, figsize=(12 if result else 7, 4.5), squeeze=False)
@@ -376,11 +373,11 @@ def plot_curves(
     return path
 
 
-def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: bool = True) -> dict[str, Any]:
-    """Load the baseline and the trained skill policies, score them, write tables and the figure."""
-    from cmaskill.policy import DiffusionPolicy, read_policy_config, resolve_policy_dir
-    from cmaskill.skills.train_skills import init_run_steps
-
+def compare_with_baseline(
+    cfg, plans, lab: SkillLabels, out: Path, progress: bool = True, init_steps: int = 0
+) -> dict[str, Any]:
+    """Load the baseline and the trained skill policies, score them, write tables and the figure
+    (``init_steps``: the steps of the run the skills started from, 0 for none)."""
     baseline = DiffusionPolicy.load(cfg.baseline, "cpu")
     skills = [DiffusionPolicy.load(out / p.dir, "cpu") for p in plans]
     result = score_policies(
@@ -408,7 +405,7 @@ def compare_with_baseline(cfg, plans, lab: SkillLabels, out: Path, progress: boo
         int(meta.get("steps_trained") or 0) or None,
         out,
         result,
-        init_steps=init_run_steps(cfg),
+        init_steps=init_steps,
     )
     if progress:
         print((out / "comparison.md").read_text())

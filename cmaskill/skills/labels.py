@@ -15,7 +15,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from cmaskill.data import files, schema
 from cmaskill.errors import UserError
+from cmaskill.segment.io import check_same_dataset, labels_info, load_labels
 from cmaskill_sim import names
 
 EXPERT = "expert"
@@ -23,15 +25,11 @@ EXPERT = "expert"
 
 def open_demo_file(path: str | Path) -> h5py.File:
     """Open a demo file read-only (the data package's checks: exists, HDF5, has ``data``)."""
-    from cmaskill.data.dataset import open_demo_file as _open
-
-    return _open(path)
+    return files.open_demo_file(path)
 
 
 def demo_names(f: h5py.File) -> list[str]:
     """Demo group names sorted by their integer suffix (demo_2 before demo_10)."""
-    from cmaskill.data import schema
-
     return schema.sorted_demo_names(k for k in f["data"] if k.startswith(schema.DEMO_PREFIX))
 
 
@@ -43,9 +41,7 @@ def mask(f: h5py.File, which: str) -> list[str]:
     """Demo names in ``mask/<which>`` (all demos when the file has no such mask)."""
     if "mask" not in f or which not in f["mask"]:
         return demo_names(f)
-    from cmaskill.data.dataset import mask_demos
-
-    return mask_demos(f, which)
+    return files.mask_demos(f, which)
 
 
 def read_arrays(f: h5py.File, demo: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
@@ -91,8 +87,6 @@ def expert_labels(f: h5py.File) -> SkillLabels:
 
 def _read_segment_file(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     """Labels and attrs through the segmentation package's reader (it validates its own format)."""
-    from cmaskill.segment.io import labels_info, load_labels
-
     raw = {d: np.asarray(v).astype(np.int64) for d, v in load_labels(str(path)).items()}
     return raw, labels_info(str(path))
 
@@ -127,8 +121,6 @@ def segment_labels(path: str | Path, f: h5py.File) -> SkillLabels:
         raise UserError(f"labels in {p} hold ids {lo}..{hi}, outside 0..{k - 1} (k={k})")
     fingerprint = attrs.get("source_fingerprint")
     if fingerprint:  # demos and lengths agree; the fingerprint also covers the env args
-        from cmaskill.segment.io import check_same_dataset
-
         check_same_dataset(str(fingerprint), f.filename, f"segment-label file {p}")
     names_attr = attrs.get("label_names")
     skill_names = (

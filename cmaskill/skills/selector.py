@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cmaskill.errors import UserError
@@ -209,8 +210,6 @@ class SkillSelector:
 
     # ---- persistence -----------------------------------------------------------------------------
     def save(self, directory: str | Path) -> None:
-        from safetensors.torch import save_file
-
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         tensors = {f"model.{k}": v.detach().contiguous() for k, v in self.model.state_dict().items()}
@@ -228,8 +227,6 @@ class SkillSelector:
 
     @classmethod
     def load(cls, directory: str | Path) -> SkillSelector:
-        from safetensors.torch import load_file
-
         d = Path(directory)
         if not (d / CONFIG_FILE).is_file() or not (d / WEIGHTS_FILE).is_file():
             raise UserError(f"{d} is not a skill selector directory (needs {CONFIG_FILE} and {WEIGHTS_FILE})")

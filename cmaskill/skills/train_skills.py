@@ -529,7 +529,9 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
     if cfg.baseline:
         from cmaskill.skills.compare import compare_with_baseline
 
-        comparison = compare_with_baseline(cfg, plans, lab, out, progress=progress)
+        comparison = compare_with_baseline(
+            cfg, plans, lab, out, progress=progress, init_steps=init_run_steps(cfg)
+        )
 
     manifest = {
         "format": MANIFEST_VERSION,
