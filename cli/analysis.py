@@ -4,28 +4,25 @@ from __future__ import annotations
 
 import typer
 
-from cli.app import app
+from cli.app import app, option
+from cmaskill.attention import AttendConfig, run_attend
 
 
 @app.command()
 def attend(
-    policy: str = typer.Option(..., help="Trained policy: a `cmaskill train --out` run dir or its policy/."),
-    data: str = typer.Option(..., help="Demo file (HDF5) whose demos are run through the policy's CMA."),
-    demos: str = typer.Option("all", help="all, valid, train, or demo indices like 0,3,7."),
-    out: str = typer.Option("attention.h5", help="Attention file to write."),
-    figures: str = typer.Option(
-        None, help="Folder for figures and tables (default: <out folder>/attention_report)."
-    ),
-    batch_size: int = typer.Option(64, help="Observation windows per forward pass."),
-    device: str = typer.Option("cpu", help="Torch device: cpu or cuda."),
-    seed: int = typer.Option(0, help="Seed of the classifier's subsampling and label shuffling."),
-    untrained_control: bool = typer.Option(
-        True, "--untrained-control/--no-untrained-control", help="Also score an untrained copy's attention."
+    policy: str = option(AttendConfig, "policy"),
+    data: str = option(AttendConfig, "data"),
+    demos: str = option(AttendConfig, "demos"),
+    out: str = option(AttendConfig, "out"),
+    figures: str = option(AttendConfig, "figures"),
+    batch_size: int = option(AttendConfig, "batch_size"),
+    device: str = option(AttendConfig, "device"),
+    seed: int = option(AttendConfig, "seed"),
+    untrained_control: bool = option(
+        AttendConfig, "untrained_control", "--untrained-control/--no-untrained-control"
     ),
 ) -> None:
     """Store per-step CMA attention, modality importance and embeddings; summarise by primitive."""
-    from cmaskill.attention import AttendConfig, run_attend
-
     res = run_attend(
         AttendConfig(
             policy=policy,
@@ -75,6 +72,8 @@ def segment(
     seed: int = typer.Option(0, help="Seed of k-means, PCA and t-SNE."),
 ) -> None:
     """Segment demos into skills without labels; score against the expert's primitives."""
+    # imported when the command runs: scikit-learn is slow to import, and every command would pay
+    # for it at start-up (the options above are this command's own, not SegmentConfig's)
     from cmaskill.segment.run import SegmentConfig
     from cmaskill.segment.run import segment as run_segment
 

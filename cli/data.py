@@ -6,63 +6,37 @@ import json
 
 import typer
 
-from cli.app import app, split_list
+from cli.app import app, argument, option, split_list
 from cmaskill.data.collect import EXPERT_SOURCE, CollectConfig
 from cmaskill.data.collect import collect as run_collect
+from cmaskill.data.info import describe, format_description
+from cmaskill.data.merge import merge_demo_files
+from cmaskill.data.replay import ReplayConfig
+from cmaskill.data.replay import replay as run_replay
 from cmaskill.errors import UserError
-from cmaskill_sim import names
+from cmaskill.improve.takeover import TakeoverSettings, takeover_source
 
 
 @app.command()
 def collect(
-    n: int = typer.Option(50, "--n", help="Successful demos to collect."),
-    out: str = typer.Option("data/one_leg.h5", "--out", help="HDF5 file to write."),
-    seed: int = typer.Option(0, help="Attempt j uses seed + j."),
-    randomness: str = typer.Option(
-        "low", help="Initial-pose randomness: " + ", ".join(names.RANDOMNESS_LEVELS) + "."
-    ),
-    workers: str = typer.Option(
-        "auto", help="Worker processes: 'auto' (CPU count) or an integer; 1 = no pool."
-    ),
-    image_size: int = typer.Option(96, help="Camera image side in pixels."),
-    cameras: str = typer.Option(",".join(names.CAMERAS), help="Comma-separated cameras to record."),
-    noise: float | None = typer.Option(
-        None, help="Expert position noise in m (std, 0..0.01; default: the expert's own)."
-    ),
-    insert_offset: float | None = typer.Option(
-        None,
-        help="The expert ends its carry up to this far (m, 0..0.01) off the sleeve axis and corrects it "
-        "while inserting, so the demos show the correction (default: the expert's own).",
-    ),
-    recovery: float | None = typer.Option(
-        None,
-        help="Share of episodes (0..1) whose first insertion the expert misses on purpose (stud 4-8 mm off "
-        "the axis, down onto the sleeve wall), then lifts, re-aligns and inserts: demos that show a "
-        "recovery (default: the expert's own, none).",
-    ),
-    takeover: str | None = typer.Option(
-        None,
-        help="Expert relabelling of a learned policy's own misses: the run (a `cmaskill train` or "
-        "`train-skills` run) drives each episode until its first insertion; when that misses the sleeve "
-        "axis, the expert takes over from there (lift, re-align, insert, screw) and the demo is the "
-        "policy's last steps (marked, never imitated with `train --deliberate skip`) plus the expert's.",
-    ),
-    takeover_min_offset: float = typer.Option(
-        2.0, help="With --takeover: a first insertion at least this far off the axis (mm) is a miss."
-    ),
-    takeover_above: float | None = typer.Option(
-        None,
-        help="With --takeover: take over before contact, as soon as the stud tip is below this height "
-        "over the rim (mm, e.g. 15) while at least --takeover-min-offset off the axis; the expert "
-        "re-aligns from there (default: at the miss on the sleeve wall, then lift).",
-    ),
-    keep_failures: bool = typer.Option(False, help="Also store failed episodes (in mask/failed)."),
-    live_images: bool = typer.Option(
-        False, help="Render cameras during the run (default: re-render successes from states)."
-    ),
-    max_attempts: int | None = typer.Option(None, help="Give up after this many attempts (default 2n+20)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted file up to --n."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing file."),
+    n: int = option(CollectConfig, "n", "--n"),
+    out: str = option(CollectConfig, "out", "--out"),
+    seed: int = option(CollectConfig, "seed"),
+    randomness: str = option(CollectConfig, "randomness"),
+    workers: str = option(CollectConfig, "workers"),
+    image_size: int = option(CollectConfig, "image_size"),
+    cameras: str = option(CollectConfig, "cameras", to_cli=",".join),
+    noise: float | None = option(CollectConfig, "noise"),
+    insert_offset: float | None = option(CollectConfig, "insert_offset"),
+    recovery: float | None = option(CollectConfig, "recovery"),
+    takeover: str | None = option(TakeoverSettings, "policy", "--takeover", default=None),
+    takeover_min_offset: float = option(TakeoverSettings, "min_offset_mm", "--takeover-min-offset"),
+    takeover_above: float | None = option(TakeoverSettings, "above_rim_mm", "--takeover-above"),
+    keep_failures: bool = option(CollectConfig, "keep_failures"),
+    live_images: bool = option(CollectConfig, "live_images"),
+    max_attempts: int | None = option(CollectConfig, "max_attempts"),
+    resume: bool = option(CollectConfig, "resume", "--resume"),
+    overwrite: bool = option(CollectConfig, "overwrite", "--overwrite"),
     progress: bool = typer.Option(True, help="Show a progress bar."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
@@ -73,9 +47,6 @@ def collect(
         )
     source = EXPERT_SOURCE
     if takeover is not None:
-        # imported only for --takeover: it loads a learned policy (torch, seconds at start-up)
-        from cmaskill.improve.takeover import TakeoverSettings, takeover_source
-
         source = takeover_source(
             TakeoverSettings(policy=takeover, min_offset_mm=takeover_min_offset, above_rim_mm=takeover_above)
         )
@@ -128,8 +99,6 @@ def merge(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --out."),
 ) -> None:
     """One training file from several demo files: the first as it is, the others' demos added to train."""
-    from cmaskill.data.merge import merge_demo_files
-
     s = merge_demo_files(inputs, out, overwrite=overwrite)
     typer.echo(
         f"{s['path']}: {s['demos']} demos ({s['added']} added to mask/train; the {s['valid']} validation "
@@ -143,30 +112,21 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of text."),
 ) -> None:
     """Show what a demo file holds: demos, samples, keys, primitives, masks, env args."""
-    from cmaskill.data.info import describe, format_description
-
     desc = describe(file)
     typer.echo(json.dumps(desc, indent=2) if as_json else format_description(desc))
 
 
 @app.command()
 def replay(
-    file: str = typer.Argument(..., help="HDF5 demo file."),
-    demo: str = typer.Option("0", help="Demo index or name (3 or demo_3)."),
-    out: str = typer.Option("demo.mp4", help="MP4 to write."),
-    frames: str = typer.Option(
-        "render", help="render: restore each state and render it; recorded: stored images."
-    ),
-    check_actions: bool = typer.Option(
-        True, help="Also replay the actions open loop (from reset(seed) and from state 0) and report drift."
-    ),
-    fps: int = typer.Option(names.CONTROL_HZ, help="Video frame rate."),
+    file: str = argument(ReplayConfig, "path"),
+    demo: str = option(ReplayConfig, "demo", to_cli=str),
+    out: str = option(ReplayConfig, "out"),
+    frames: str = option(ReplayConfig, "frames"),
+    check_actions: bool = option(ReplayConfig, "check_actions"),
+    fps: int = option(ReplayConfig, "fps"),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
     """Render a recorded demo to MP4 and report how far replaying its actions drifts."""
-    from cmaskill.data.replay import ReplayConfig
-    from cmaskill.data.replay import replay as run_replay
-
     report = run_replay(
         ReplayConfig(path=file, demo=demo, out=out, frames=frames, check_actions=check_actions, fps=fps)
     )

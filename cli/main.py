@@ -23,7 +23,8 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
-def _load_commands() -> None:
+def load_commands() -> None:
+    """Import every command module, so each registers its commands on `cli.app.app`."""
     for name in COMMAND_MODULES:
         importlib.import_module(name)
 
@@ -34,7 +35,7 @@ def run(argv: list[str] | None = None) -> int:
     Click handles usage errors itself (exit 2 with a usage line); a UserError raised by the library
     becomes ``error: <message>`` on stderr and exit 2, with no traceback.
     """
-    _load_commands()
+    load_commands()
     try:
         app(args=argv, prog_name="cmaskill")
     except UserError as exc:

@@ -3,92 +3,75 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 
-from cli.app import app
+from cli.app import app, option
+from cmaskill.errors import UserError
+from cmaskill.rollout import PolicyArgs, RolloutConfig, format_summary, run_rollout
+
+
+def _json_or_none(value: dict) -> str | None:
+    return json.dumps(value) if value else None
+
+
+def _json_object(text: str | None, flag: str) -> dict | None:
+    """The JSON object an option holds (None when not given); UserError for anything else."""
+    if not text:
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{flag} is not valid JSON ({exc}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise UserError(f"{flag} must be a JSON object, got {text!r}")
+    return value
 
 
 @app.command()
 def rollout(
-    policy: str = typer.Option("expert", help="'expert', or a trained run / checkpoint path."),
-    episodes: int = typer.Option(50, help="Number of episodes; episode i uses env seed SEED + i."),
-    seed: int = typer.Option(
-        None,
-        help="Env seed of the first episode (default: 0 for the expert; for a learned policy "
-        "100000, far above the collect seeds, so its episodes are unseen configurations).",
-    ),
-    randomness: str = typer.Option("low", help="Initial-state randomness: low or med."),
-    workers: int = typer.Option(1, help="Worker processes (results do not depend on it)."),
-    no_cameras: bool = typer.Option(False, "--no-cameras", help="Camera-free env (fast; no video)."),
-    image_size: int = typer.Option(None, help="Camera image side in pixels (default: the env's)."),
-    video: str = typer.Option(None, help="Write one MP4 per episode into this folder."),
-    json_path: str = typer.Option(None, "--json", help="Write the full JSON result to this file."),
-    hierarchical: bool = typer.Option(False, "--hierarchical", help="Run a skills run hierarchically."),
-    device: str = typer.Option("cpu", help="Torch device for learned policies: cpu, cuda or auto."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
-    inference_steps: int = typer.Option(
-        None, help="DDIM denoising steps per plan for learned policies (default: the checkpoint's)."
-    ),
-    action_steps: int = typer.Option(
-        None, help="Actions executed per plan before re-planning (default: the checkpoint's)."
-    ),
-    plan_samples: int = typer.Option(
-        None,
-        help="Chunks sampled per plan for learned policies; the medoid of the executed actions is "
-        "run (default: the checkpoint's: 8 for `cpu`-preset runs since session 12, else 1).",
-    ),
-    env_options: str = typer.Option(
-        None, help='Extra env settings as a JSON object, e.g. \'{"physics": "fast"}\' (EnvConfig fields).'
-    ),
-    switch_rule: str = typer.Option(
-        None,
-        help="--hierarchical: switching-rule fields replacing the run's own, as a JSON object, e.g. "
-        '\'{"regress_window": 10, "regress_after": 6}\' (SwitchRule fields).',
-    ),
+    policy: str = option(PolicyArgs, "policy"),
+    episodes: int = option(RolloutConfig, "episodes"),
+    seed: int = option(RolloutConfig, "seed"),
+    randomness: str = option(RolloutConfig, "randomness"),
+    workers: int = option(RolloutConfig, "workers"),
+    cameras: bool = option(RolloutConfig, "cameras", "--cameras/--no-cameras"),
+    image_size: int = option(RolloutConfig, "image_size"),
+    video: str = option(RolloutConfig, "video_dir", "--video"),
+    json_path: str = option(RolloutConfig, "json_path", "--json"),
+    hierarchical: bool = option(PolicyArgs, "hierarchical", "--hierarchical"),
+    device: str = option(PolicyArgs, "device"),
+    progress: bool = option(RolloutConfig, "progress", "--progress/--no-progress"),
+    inference_steps: int = option(PolicyArgs, "inference_steps"),
+    action_steps: int = option(PolicyArgs, "action_steps"),
+    plan_samples: int = option(PolicyArgs, "plan_samples"),
+    env_options: str = option(RolloutConfig, "env_options", to_cli=_json_or_none),
+    switch_rule: str = option(PolicyArgs, "switch_rule"),
 ) -> None:
     """Run episodes, print a summary table, optionally write JSON and videos."""
-    from cmaskill.errors import UserError
-    from cmaskill.rollout import (
-        UNSEEN_SEED_BASE,
-        RolloutConfig,
-        format_summary,
-        policy_spec_from_arg,
-        run_rollout,
-    )
-
-    try:
-        options = json.loads(env_options) if env_options else {}
-    except json.JSONDecodeError as exc:
-        raise UserError(f"--env-options is not valid JSON ({exc}): {env_options!r}") from exc
-    try:
-        switch = json.loads(switch_rule) if switch_rule else None
-    except json.JSONDecodeError as exc:
-        raise UserError(f"--switch-rule is not valid JSON ({exc}): {switch_rule!r}") from None
-    if switch is not None and not isinstance(switch, dict):
-        raise UserError(f"--switch-rule must be a JSON object, got {switch_rule!r}")
-    sampler = {
-        "num_inference_steps": inference_steps,
-        "n_action_steps": action_steps,
-        "plan_samples": plan_samples,
-    }
-    spec = policy_spec_from_arg(
-        policy, hierarchical=hierarchical, device=device, sampler=sampler, switch=switch
-    )
-    if seed is None:
-        seed = 0 if spec.kind == "expert" else UNSEEN_SEED_BASE
+    switch = _json_object(switch_rule, "--switch-rule")
+    spec = PolicyArgs(
+        policy=policy,
+        hierarchical=hierarchical,
+        device=device,
+        inference_steps=inference_steps,
+        action_steps=action_steps,
+        plan_samples=plan_samples,
+        switch_rule=switch,
+    ).spec()
     config = RolloutConfig(
         policy=spec,
         episodes=episodes,
         seed=seed,
         randomness=randomness,
         workers=workers,
-        cameras=not no_cameras,
+        cameras=cameras,
         image_size=image_size,
         video_dir=video,
         json_path=json_path,
         progress=progress,
-        env_options=options,
+        env_options=_json_object(env_options, "--env-options") or {},
     )
     result = run_rollout(config)
     typer.echo(format_summary(result))
@@ -118,7 +101,7 @@ def compare(
 ) -> None:
     """Compare policies evaluated on the same seeds: success with 95 % CIs, furthest stages, and a
     paired exact McNemar test of each against the first."""
-    from cmaskill.errors import UserError
+    # imported when the command runs: scipy.stats is slow to import (every command would pay for it)
     from cmaskill.rollout_compare import compare as compare_groups
     from cmaskill.rollout_compare import format_comparison, load_group
 
@@ -141,8 +124,6 @@ def compare(
     result = compare_groups(groups, common_seeds=common_seeds)
     typer.echo(format_comparison(result))
     if json_path:
-        from pathlib import Path
-
         out = Path(json_path)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".tmp")

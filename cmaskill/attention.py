@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 
 from cmaskill.errors import UserError
+from cmaskill.options import helped
 from cmaskill.segment import io
 from cmaskill_sim import names
 
@@ -49,18 +50,22 @@ IMPORTANCE_DERIVATION = (
 class AttendConfig:
     """Settings of one ``cmaskill attend`` run (JSON-able)."""
 
-    policy: str  # a policy checkpoint dir (`cmaskill train --out` dir or its policy/)
-    data: str  # demo file (HDF5) from `cmaskill collect`
-    demos: str = "all"  # all | valid | train | comma list of demo indices or names (0,3,7)
-    out: str = "attention.h5"
-    figures: str | None = None  # folder for figures and tables (default: <out folder>/attention_report)
-    batch_size: int = 64  # windows per policy.attention call
+    policy: str = helped(help="Trained policy: a `cmaskill train --out` run dir or its policy/.")
+    data: str = helped(help="Demo file (HDF5) whose demos are run through the policy's CMA.")
+    demos: str = helped("all", help="all, valid, train, or demo indices like 0,3,7.")
+    out: str = helped("attention.h5", help="Attention file to write.")
+    figures: str | None = helped(
+        None, help="Folder for figures and tables (default: <out folder>/attention_report)."
+    )
+    batch_size: int = helped(64, help="Observation windows per forward pass.")
     max_heatmaps: int = 6  # per-demo heatmap figures written (the first demos)
     cv_folds: int = 5  # GroupKFold folds (by demo) for the primitive-from-attention accuracy
     cv_max_frames: int = 8000  # frames subsampled for the classifier (keeps it to seconds)
-    seed: int = 0
-    device: str = "cpu"
-    untrained_control: bool = True  # also score an untrained copy's attention (a second pass, ~2x time)
+    seed: int = helped(0, help="Seed of the classifier's subsampling and label shuffling.")
+    device: str = helped("cpu", help="Torch device: cpu or cuda.")
+    untrained_control: bool = helped(
+        True, help="Also score an untrained copy's attention (a second pass over the demos)."
+    )
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "cv_folds", "cv_max_frames"):
@@ -133,7 +138,7 @@ def iter_windows(dataset: Any, demo: str, batch_size: int) -> Iterator[dict[str,
     dataset: a ``WindowDataset`` opened with ``mask=None`` (window t holds obs steps t-To+1..t,
     clamped at 0: the repeat-padding the policy's own observation queue uses at episode start).
     """
-    from torch.utils.data import DataLoader, Subset
+    from torch.utils.data import DataLoader, Subset  # torch: loaded only when attention is computed
 
     i = dataset.demo_keys.index(demo)
     idx = np.flatnonzero(dataset.steps[:, 0] == i)  # items of demo i, t ascending
@@ -164,7 +169,7 @@ def untrained_copy(policy: Any, seed: int = 0) -> Any:
     normaliser, frozen pretrained trunk and buffers) with every trainable weight freshly initialised.
     If an untrained CMA's attention predicts the primitive as well, the pattern comes from the inputs
     alone, not from what the policy learned."""
-    import copy
+    import copy  # (with torch below: loaded only when attention is computed)
 
     import torch
 
@@ -210,7 +215,7 @@ def importance(
 
 def load_policy(path: str | Path, device: str = "cpu") -> Any:
     """Load a trained DiffusionPolicy from a checkpoint dir (UserError if it is not one)."""
-    from cmaskill.policy import DiffusionPolicy
+    from cmaskill.policy import DiffusionPolicy  # torch: loaded only when attention is computed
 
     return DiffusionPolicy.load(path, device=device)
 
@@ -285,7 +290,7 @@ def attend(
         writer = io.AttentionWriter(out, meta)
         per_demo: dict[str, dict[str, np.ndarray]] = {}
         try:
-            from cmaskill.data.dataset import WindowDataset
+            from cmaskill.data.dataset import WindowDataset  # torch: loaded only when attention is computed
 
             dataset = WindowDataset(data_path, modalities, mask=None, obs_steps=obs_steps, horizon=obs_steps)
             for demo in chosen:
@@ -404,6 +409,7 @@ def classify_primitives(
     index): (N,). Reports accuracy from the matrix and from modality importance, the chance level
     (majority share) and the matrix pipeline trained on shuffled labels (permuted across frames).
     """
+    # scikit-learn: slow to import, only the classifier needs it
     from sklearn.linear_model import LogisticRegression
     from sklearn.model_selection import GroupKFold, cross_val_score
     from sklearn.pipeline import make_pipeline
@@ -428,7 +434,7 @@ def classify_primitives(
         model = make_pipeline(StandardScaler(), LogisticRegression(max_iter=300))
         return float(np.mean(cross_val_score(model, x, labels, groups=g, cv=cv)))
 
-    from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits  # comes with scikit-learn, imported with it
 
     with threadpool_limits(1):  # small fits: one thread is faster than OpenMP/BLAS start-up on 2 cores
         result["accuracy_attention"] = round(score(x_att, y), 4)
@@ -448,7 +454,7 @@ def _plt():  # noqa: ANN202 - matplotlib module
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the headless backend
 
     return plt
 

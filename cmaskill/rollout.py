@@ -43,6 +43,7 @@ from cmaskill.episodes import (
     run_episode,
 )
 from cmaskill.errors import UserError
+from cmaskill.options import helped
 from cmaskill.video import VideoWriter, camera_images
 from cmaskill_sim import names
 
@@ -427,32 +428,76 @@ def _jsonable(value: Any) -> Any:
 
 
 @dataclass
+class PolicyArgs:
+    """The policy a ``cmaskill rollout`` runs, as given on the command line (``spec()`` builds it)."""
+
+    policy: str = helped("expert", help="'expert', or a trained run / checkpoint path.")
+    hierarchical: bool = helped(False, help="Run a skills run hierarchically.")
+    device: str = helped("cpu", help="Torch device for learned policies: cpu, cuda or auto.")
+    inference_steps: int | None = helped(
+        None, help="DDIM denoising steps per plan for learned policies (default: the checkpoint's)."
+    )
+    action_steps: int | None = helped(
+        None, help="Actions executed per plan before re-planning (default: the checkpoint's)."
+    )
+    plan_samples: int | None = helped(
+        None,
+        help="Chunks sampled per plan for learned policies; the medoid of the executed actions is run "
+        "(default: the checkpoint's).",
+    )
+    switch_rule: dict[str, Any] | None = helped(
+        None,
+        help="--hierarchical: switching-rule fields replacing the run's own, as a JSON object, e.g. "
+        '\'{"regress_window": 10, "regress_after": 6}\' (SwitchRule fields).',
+    )
+
+    def spec(self) -> PolicySpec:
+        """The spec (checked: UserError for a value that does not fit the policy)."""
+        sampler = {
+            "num_inference_steps": self.inference_steps,
+            "n_action_steps": self.action_steps,
+            "plan_samples": self.plan_samples,
+        }
+        return policy_spec_from_arg(
+            self.policy, self.hierarchical, self.device, sampler=sampler, switch=self.switch_rule
+        )
+
+
+@dataclass
 class RolloutConfig:
     """Settings of one ``cmaskill rollout`` run (JSON-able; validated on construction).
 
-    policy: the policy to run. episodes, seed: episode i uses env seed seed + i. randomness: "low"/"med".
-    workers: processes. cameras: False = camera-free env (fast; no video). image_size: camera side in
-    pixels (None = env default). video_dir: write MP4s there. json_path: write the result there.
-    env_options: extra env constructor kwargs (e.g. {"physics": "fast"}; cameras/image_size win).
+    policy: the policy to run. episodes, seed: episode i uses env seed seed + i. The other fields: see
+    their help.
     """
 
     policy: PolicySpec = field(default_factory=PolicySpec)
-    episodes: int = 10
-    seed: int = 0
-    randomness: str = "low"
-    workers: int = 1
-    cameras: bool = True
-    image_size: int | None = None
-    video_dir: str | None = None
-    json_path: str | None = None
-    progress: bool = True
-    env_options: dict[str, Any] = field(default_factory=dict)
+    episodes: int = helped(50, help="Number of episodes; episode i uses env seed SEED + i.")
+    seed: int | None = helped(
+        None,
+        help="Env seed of the first episode (default: 0 for the expert; for a learned policy "
+        f"{UNSEEN_SEED_BASE}, far above the collect seeds, so its episodes are unseen configurations).",
+    )
+    randomness: str = helped("low", help="Initial-state randomness: low or med.")
+    workers: int = helped(1, help="Worker processes (results do not depend on it).")
+    cameras: bool = helped(True, help="Render the cameras (--no-cameras: a camera-free env, fast; no video).")
+    image_size: int | None = helped(None, help="Camera image side in pixels (default: the env's).")
+    video_dir: str | None = helped(None, help="Write one MP4 per episode into this folder.")
+    json_path: str | None = helped(None, help="Write the full JSON result to this file.")
+    progress: bool = helped(True, help="Show a progress bar.")
+    env_options: dict[str, Any] = helped(
+        help='Extra env settings as a JSON object, e.g. \'{"physics": "fast"}\' (EnvConfig fields; '
+        "--no-cameras and --image-size win).",
+        default_factory=dict,
+    )
 
     def __post_init__(self) -> None:
         if not isinstance(self.env_options, dict) or not all(isinstance(k, str) for k in self.env_options):
             raise UserError(f"env_options must be a JSON object of env settings, got {self.env_options!r}")
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise UserError(f"episodes must be a positive integer, got {self.episodes!r}")
+        if self.seed is None:  # learned policies: unseen configurations, far above the collect seeds
+            self.seed = 0 if self.policy.kind == "expert" else UNSEEN_SEED_BASE
         if not isinstance(self.seed, int) or self.seed < 0:
             raise UserError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.randomness not in names.RANDOMNESS_LEVELS:

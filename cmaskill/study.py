@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import html
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -22,7 +23,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy
+import pybullet
+
+import cmaskill
+from cmaskill.attention import AttendConfig, run_attend
+from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.errors import UserError
+from cmaskill.options import helped
+from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, RolloutConfig, run_rollout
 from cmaskill_sim import names
 
 STATE_FILE = "study.json"
@@ -78,13 +87,13 @@ BUDGETS: dict[str, StudyBudget] = {
 class StudyConfig:
     """Settings of one `cmaskill reproduce` run."""
 
-    budget: str = "cpu"  # a key of BUDGETS
-    out: str = "study"
-    resume: bool = False
-    seed: int = 0  # collect seed; rollouts use unseen seeds above the collect range
-    workers: int | str = "auto"  # collect/rollout worker processes
-    device: str = "auto"  # torch device for training
-    randomness: str = "low"
+    budget: str = helped("cpu", help="smoke (minutes), cpu (default, hours on a laptop) or paper (GPU).")
+    out: str = helped("study", help="Study folder: data, runs, analysis, figures, report.md/.html.")
+    resume: bool = helped(False, help="Continue a study in OUT, skipping finished stages.")
+    seed: int = helped(0, help="Collect seed (rollouts use unseen seeds from 100000 + SEED).")
+    workers: int | str = helped("auto", help="Collect/rollout worker processes ('auto' = CPU count).")
+    device: str = helped("auto", help="Torch device for training: auto, cpu or cuda.")
+    randomness: str = helped("low", help="Initial-state randomness: low or med.")
 
     def __post_init__(self) -> None:
         if self.budget not in BUDGETS:
@@ -99,8 +108,6 @@ class StudyConfig:
         return BUDGETS[self.budget]
 
     def resolved_workers(self) -> int:
-        import os
-
         return (os.cpu_count() or 1) if self.workers == "auto" else int(self.workers)
 
 
@@ -146,8 +153,6 @@ class Study:
 
 # ---- stages ---------------------------------------------------------------------------------------
 def _collect(s: Study) -> dict[str, Any]:
-    from cmaskill.data.collect import CollectConfig, collect
-
     b = s.config.sizes
     s.data.parent.mkdir(parents=True, exist_ok=True)
     summary = collect(
@@ -169,7 +174,7 @@ def _collect(s: Study) -> dict[str, Any]:
 
 
 def _train_config(s: Study, out: Path, **kw: Any) -> Any:
-    from cmaskill.train import TrainConfig
+    from cmaskill.train import TrainConfig  # torch: loaded only when a training stage runs
 
     b = s.config.sizes
     return TrainConfig(
@@ -188,14 +193,12 @@ def _train_config(s: Study, out: Path, **kw: Any) -> Any:
 
 
 def _train(s: Study) -> dict[str, Any]:
-    from cmaskill.train import train
+    from cmaskill.train import train  # torch: loaded only when a training stage runs
 
     return train(_train_config(s, s.baseline)).to_dict()
 
 
 def _attend(s: Study) -> dict[str, Any]:
-    from cmaskill.attention import AttendConfig, run_attend
-
     res = run_attend(
         AttendConfig(
             policy=str(s.baseline),
@@ -209,7 +212,7 @@ def _attend(s: Study) -> dict[str, Any]:
 
 
 def _segment(s: Study) -> dict[str, Any]:
-    from cmaskill.segment.run import SegmentConfig, segment
+    from cmaskill.segment.run import SegmentConfig, segment  # scikit-learn: slow to import
 
     b = s.config.sizes
     res = segment(
@@ -228,6 +231,7 @@ def _segment(s: Study) -> dict[str, Any]:
 
 def _train_skills(labels: str) -> Callable[[Study], dict[str, Any]]:
     def stage(s: Study) -> dict[str, Any]:
+        # torch: loaded only when a training stage runs
         from cmaskill.skills.selector import SelectorConfig
         from cmaskill.skills.train_skills import TrainSkillsConfig, train_skills
 
@@ -257,8 +261,6 @@ def _train_skills(labels: str) -> Callable[[Study], dict[str, Any]]:
 
 def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
     def stage(s: Study) -> dict[str, Any]:
-        from cmaskill.rollout import PolicySpec, RolloutConfig, run_rollout
-
         b = s.config.sizes
         if name == "flat":
             spec = PolicySpec(kind="checkpoint", path=str(s.baseline))
@@ -296,11 +298,7 @@ STAGES: tuple[tuple[str, Callable[[Study], dict[str, Any]]], ...] = (
 
 
 def _versions() -> dict[str, str]:
-    import numpy
-    import pybullet
-    import torch
-
-    import cmaskill
+    import torch  # slow to import: the report records its version, most stages load it anyway
 
     commit = "unknown"
     try:
@@ -323,19 +321,19 @@ def _versions() -> dict[str, str]:
         "torch": torch.__version__,
         "numpy": numpy.__version__,
         "pybullet_api": str(pybullet.getAPIVersion()),
-        "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
     }
 
 
 def _finished_output_present(study: Study, name: str) -> bool:
     """Whether train or train-skills already has a complete output (collect tells by its summary)."""
     if name == "train":
-        from cmaskill.train import finished_run
+        from cmaskill.train import finished_run  # torch: loaded only when a training stage runs
 
         steps = int(_train_config(study, study.baseline).resolved("steps"))
         return finished_run(study.baseline, steps) is not None
     if name.startswith("train_skills_"):
-        from cmaskill.skills.hierarchical import read_manifest
+        from cmaskill.skills.hierarchical import read_manifest  # torch (via the checkpoint loader)
 
         try:
             read_manifest(study.skills(name.removeprefix("train_skills_")))  # raises unless complete
@@ -409,8 +407,6 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
 
 
 def _unseen_seed(config: StudyConfig) -> int:
-    from cmaskill.rollout import UNSEEN_SEED_BASE
-
     return UNSEEN_SEED_BASE + config.seed
 
 

@@ -29,6 +29,7 @@ from cmaskill.data.provenance import sim_code_version, sim_env_settings, softwar
 from cmaskill.data.writer import DemoWriter
 from cmaskill.episodes import ExpertPolicy, Policy, check_expert, episode_env, make_pool, run_episode
 from cmaskill.errors import UserError
+from cmaskill.options import helped
 from cmaskill_sim import names
 
 
@@ -73,7 +74,7 @@ def run_expert_episode(
     ``images``: "live" renders the cameras at every step; "after" runs with no cameras (the expert never
     looks at images) and renders the images afterwards from the recorded states; "after_success" does
     that only for a successful episode (a failed one comes back without camera images). Rendering after
-    is about 2x faster and gives the same images.
+    is faster (the episode runs without cameras) and gives the same images.
     """
     if images not in IMAGE_MODES:
         raise ValueError(f"images must be one of {IMAGE_MODES}, got {images!r}")
@@ -125,23 +126,42 @@ EXPERT_SOURCE = EpisodeSource("expert", run_expert_episode)
 class CollectConfig:
     """Settings of one collection run (JSON-able; ``settings()`` is what must match on --resume)."""
 
-    n: int = 50  # successful demos wanted
-    out: str = "data/one_leg.h5"
-    seed: int = 0  # attempt j uses seed + j (env reset and expert)
-    randomness: str = "low"  # one of names.RANDOMNESS_LEVELS
-    workers: int | str = "auto"  # "auto" = CPU count; 1 = run in this process
-    image_size: int = 96
-    cameras: tuple[str, ...] = names.CAMERAS
+    n: int = helped(50, help="Successful demos to collect.")
+    out: str = helped("data/one_leg.h5", help="HDF5 file to write.")
+    seed: int = helped(0, help="Attempt j uses seed + j (env reset and expert).")
+    randomness: str = helped(
+        "low", help="Initial-pose randomness: " + ", ".join(names.RANDOMNESS_LEVELS) + "."
+    )
+    workers: int | str = helped(
+        "auto", help="Worker processes: 'auto' (CPU count) or an integer; 1 = no pool."
+    )
+    image_size: int = helped(96, help="Camera image side in pixels.")
+    cameras: tuple[str, ...] = helped(names.CAMERAS, help="Comma-separated cameras to record.")
     tactile: bool = True
     max_steps: int = names.MAX_EPISODE_STEPS
-    noise: float | None = None  # expert action noise; None = the expert's default
-    insert_offset: float | None = None  # expert's carry-end error radius (m); None = the expert's default
-    recovery: float | None = None  # share of episodes with a missed first insertion and a retry
-    keep_failures: bool = False  # also store failed episodes (listed in mask/failed)
-    live_images: bool = False  # render cameras during the run (default: afterwards from the states)
-    max_attempts: int | None = None  # give up after this many attempts; None = 2 n + 20
-    resume: bool = False
-    overwrite: bool = False
+    noise: float | None = helped(
+        None, help="Expert position noise in m (std, 0..0.01; default: the expert's own)."
+    )
+    insert_offset: float | None = helped(
+        None,
+        help="The expert ends its carry up to this far (m, 0..0.01) off the sleeve axis and corrects it "
+        "while inserting, so the demos show the correction (default: the expert's own).",
+    )
+    recovery: float | None = helped(
+        None,
+        help="Share of episodes (0..1) whose first insertion the expert misses on purpose (stud 4-8 mm "
+        "off the axis, down onto the sleeve wall), then lifts, re-aligns and inserts: demos that show a "
+        "recovery (default: the expert's own, none).",
+    )
+    keep_failures: bool = helped(False, help="Also store failed episodes (in mask/failed).")
+    live_images: bool = helped(
+        False, help="Render cameras during the run (default: re-render successes from states)."
+    )
+    max_attempts: int | None = helped(
+        None, help="Give up after this many attempts (default 2n+20; 5n+20 with --takeover)."
+    )
+    resume: bool = helped(False, help="Continue an interrupted file up to --n.")
+    overwrite: bool = helped(False, help="Replace an existing file.")
     env_options: dict[str, Any] = field(default_factory=dict)  # extra env kwargs
 
     def __post_init__(self) -> None:

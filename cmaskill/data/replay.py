@@ -20,6 +20,7 @@ from cmaskill.data.files import json_attr, open_demo_file
 from cmaskill.data.provenance import env_kwargs_from_args, sim_code_version
 from cmaskill.episodes import Recorder, Step, episode_env, run_episode
 from cmaskill.errors import UserError
+from cmaskill.options import helped
 from cmaskill.video import VideoWriter
 from cmaskill_sim import names
 
@@ -29,20 +30,18 @@ DRIFT_TOLERANCE_M = 1e-3  # report the first step whose position error exceeds 1
 
 @dataclass
 class ReplayConfig:
-    """What to replay.
+    """What to replay (``out`` None: no video; ``scale``: nearest-neighbour upscaling of the frames)."""
 
-    path: demo file; demo: index or name (3, "3" or "demo_3"); out: MP4 path (None: no video);
-    frames: "render" (restore each recorded state and render it) or "recorded" (the stored camera images,
-    no simulator); check_actions: also replay the actions open loop and measure drift;
-    fps: video frame rate; scale: nearest-neighbour upscaling of the frames in the video.
-    """
-
-    path: str
-    demo: int | str = 0
-    out: str | None = "demo.mp4"
-    fps: int = names.CONTROL_HZ
-    frames: str = "render"
-    check_actions: bool = True
+    path: str = helped(help="HDF5 demo file.")
+    demo: int | str = helped(0, help="Demo index or name (3 or demo_3).")
+    out: str | None = helped("demo.mp4", help="MP4 to write.")
+    fps: int = helped(names.CONTROL_HZ, help="Video frame rate.")
+    frames: str = helped(
+        "render", help="render: restore each state and render it; recorded: stored images (no simulator)."
+    )
+    check_actions: bool = helped(
+        True, help="Also replay the actions open loop (from reset(seed) and from state 0) and report drift."
+    )
     scale: int = 2
 
     def __post_init__(self) -> None:
