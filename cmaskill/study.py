@@ -29,7 +29,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy
+import pybullet
+
+import cmaskill
+from cmaskill.attention import AttendConfig, run_attend
+from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.errors import UserError
+from cmaskill.options import helped
+from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, RolloutConfig, run_rollout
 from cmaskill_sim import names
 
 STATE_FILE = "study.json"
@@ -96,14 +104,13 @@ HIERARCHIES: dict[str, tuple[str, str]] = {
 class StudyConfig:
     """Settings of one `cmaskill reproduce` run."""
 
-    budget: str = "cpu"  # a key of BUDGETS
-    out: str = "study"
-    resume: bool = False
-    seed: int = 0  # collect and training seed; rollouts use unseen seeds above the collect range
-    workers: int | str = "auto"  # collect/rollout worker processes
-    device: str = "auto"  # torch device for training
-    randomness: str = "low"
-    source: str = "expert"  # collect's episode source ("fake" = random arrays, for tests of the plumbing)
+    budget: str = helped("cpu", help="smoke (minutes), cpu (default, hours on a laptop) or paper (GPU).")
+    out: str = helped("study", help="Study folder: data, runs, analysis, figures, report.md/.html.")
+    resume: bool = helped(False, help="Continue a study in OUT, skipping finished stages.")
+    seed: int = helped(0, help="Collect seed (rollouts use unseen seeds from 100000 + SEED).")
+    workers: int | str = helped("auto", help="Collect/rollout worker processes ('auto' = CPU count).")
+    device: str = helped("auto", help="Torch device for training: auto, cpu or cuda.")
+    randomness: str = helped("low", help="Initial-state randomness: low or med.")
 
     def __post_init__(self) -> None:
         if self.budget not in BUDGETS:
@@ -160,7 +167,7 @@ class Study:
         return self.root / "figures"
 
     def base_steps(self) -> int:
-        from cmaskill.train import preset_steps
+        from cmaskill.train import preset_steps  # torch: loaded only when a training stage runs
 
         b = self.config.sizes
         return b.base_steps if b.base_steps is not None else preset_steps(b.preset)
@@ -187,8 +194,6 @@ def is_skipped(stage: dict[str, Any] | None) -> bool:
 
 # ---- stages ---------------------------------------------------------------------------------------
 def _collect(s: Study) -> dict[str, Any]:
-    from cmaskill.data.collect import CollectConfig, collect
-
     b = s.config.sizes
     s.data.parent.mkdir(parents=True, exist_ok=True)
     summary = collect(
@@ -200,7 +205,6 @@ def _collect(s: Study) -> dict[str, Any]:
             workers=s.config.workers,
             image_size=b.image_size,
             resume=s.data.exists(),
-            source=s.config.source,
         )
     )
     if not summary["complete"]:
@@ -211,7 +215,7 @@ def _collect(s: Study) -> dict[str, Any]:
 
 
 def _train_config(s: Study, out: Path, steps: int) -> Any:
-    from cmaskill.train import TrainConfig
+    from cmaskill.train import TrainConfig  # torch: loaded only when a training stage runs
 
     b = s.config.sizes
     return TrainConfig(
@@ -230,7 +234,7 @@ def _train_config(s: Study, out: Path, steps: int) -> Any:
 
 
 def _train_base(s: Study) -> dict[str, Any]:
-    from cmaskill.train import train
+    from cmaskill.train import train  # torch: loaded only when a training stage runs
 
     return train(_train_config(s, s.base, s.base_steps())).to_dict()
 
@@ -238,7 +242,7 @@ def _train_base(s: Study) -> dict[str, Any]:
 def _train_flat(s: Study) -> dict[str, Any]:
     """The flat arm: the base run trained on to the total budget (its checkpoint copied, then resumed,
     so the learning-rate schedule is stretched to the total as `train --steps TOTAL --resume` does)."""
-    from cmaskill.train import train
+    from cmaskill.train import train  # torch: loaded only when a training stage runs
 
     if not s.flat.exists():
         tmp = s.flat.with_name(s.flat.name + ".tmp")
@@ -251,8 +255,6 @@ def _train_flat(s: Study) -> dict[str, Any]:
 
 
 def _attend(s: Study) -> dict[str, Any]:
-    from cmaskill.attention import AttendConfig, run_attend
-
     res = run_attend(
         AttendConfig(
             policy=str(s.base),
@@ -266,7 +268,7 @@ def _attend(s: Study) -> dict[str, Any]:
 
 
 def _segment(s: Study) -> dict[str, Any]:
-    from cmaskill.segment.run import SegmentConfig, segment
+    from cmaskill.segment.run import SegmentConfig, segment  # scikit-learn: slow to import
 
     b = s.config.sizes
     res = segment(
@@ -284,7 +286,7 @@ def _segment(s: Study) -> dict[str, Any]:
 
 
 def _skills_config(s: Study, variant: str) -> Any:
-    from cmaskill.skills.selector import SelectorConfig
+    from cmaskill.skills.selector import SelectorConfig  # torch: loaded only when a training stage runs
     from cmaskill.skills.train_skills import TrainSkillsConfig
 
     b = s.config.sizes
@@ -311,7 +313,7 @@ def _skills_config(s: Study, variant: str) -> Any:
 
 def attention_selection(s: Study) -> list[dict[str, Any]]:
     """What the attention selection rule keeps per expert-label skill (no training)."""
-    from cmaskill.skills.train_skills import plan_skills
+    from cmaskill.skills.train_skills import plan_skills  # torch: loaded only when a training stage runs
 
     plans, _, _ = plan_skills(_skills_config(s, "attention"))
     return [{"skill": p.name, "modalities": p.modalities} for p in plans]
@@ -319,7 +321,7 @@ def attention_selection(s: Study) -> list[dict[str, Any]]:
 
 def _train_skills(variant: str) -> Callable[[Study], dict[str, Any]]:
     def stage(s: Study) -> dict[str, Any]:
-        from cmaskill.skills.train_skills import train_skills
+        from cmaskill.skills.train_skills import train_skills  # torch: loaded only when a training stage runs
 
         if variant == "attention":
             selection = attention_selection(s)
@@ -336,8 +338,6 @@ def _train_skills(variant: str) -> Callable[[Study], dict[str, Any]]:
 
 def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
     def stage(s: Study) -> dict[str, Any]:
-        from cmaskill.rollout import PolicySpec, RolloutConfig, run_rollout
-
         b = s.config.sizes
         if name == "flat":
             spec = PolicySpec(kind="checkpoint", path=str(s.flat))
@@ -378,11 +378,7 @@ STAGES: tuple[tuple[str, Callable[[Study], dict[str, Any]]], ...] = (
 
 
 def _versions() -> dict[str, str]:
-    import numpy
-    import pybullet
-    import torch
-
-    import cmaskill
+    import torch  # slow to import: the report records its version, most stages load it anyway
 
     commit = "unknown"
     try:
@@ -421,14 +417,14 @@ def _cpu_name() -> str:
 
 def _finished_output_present(study: Study, name: str) -> bool:
     """Whether a training stage already has a complete output (collect tells by its summary)."""
-    from cmaskill.train import finished_run
+    from cmaskill.train import finished_run  # torch: loaded only when a training stage runs
 
     if name == "train_base":
         return finished_run(study.base, study.base_steps()) is not None
     if name == "train_flat":
         return finished_run(study.flat, study.total_steps()) is not None
     if name.startswith("train_skills_"):
-        from cmaskill.skills.hierarchical import read_manifest
+        from cmaskill.skills.hierarchical import read_manifest  # torch (via the checkpoint loader)
 
         try:
             read_manifest(study.skills(name.removeprefix("train_skills_")))  # raises unless complete
@@ -523,8 +519,6 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
 
 
 def _unseen_seed(config: StudyConfig) -> int:
-    from cmaskill.rollout import UNSEEN_SEED_BASE
-
     return UNSEEN_SEED_BASE + config.seed
 
 
@@ -606,7 +600,7 @@ def _rollouts(study: Study) -> list[tuple[str, dict[str, Any]]]:
 
 def paired_with_flat(study: Study) -> dict[str, dict[str, Any]]:
     """Each hierarchy's rollout paired seed by seed with the flat policy's (exact McNemar test)."""
-    from cmaskill.rollout_compare import load_group, paired
+    from cmaskill.rollout_compare import load_group, paired  # scipy: needed only for the report
 
     names_ = [n for n, _ in _rollouts(study)]
     if "flat" not in names_:
