@@ -1,7 +1,7 @@
 """Benchmark: `cmaskill segment` defaults (every method x feature set, k selection 2..12, Screw split,
 t-SNE) on 50 synthetic demos of ~400 steps with a 1024-d CMA embedding (2 steps x 4 modalities x 128).
 
-Target (issue 6): <= 60 s after `attend`. Run: ``python benchmarks/bench_segment.py [--demos 50]``.
+Target: <= 60 s after `attend`. Run: ``python benchmarks/bench_segment.py [--demos 50]``.
 Prints one JSON line: wall seconds for writing the file (not timed against the target) and for segment.
 """
 
