@@ -203,7 +203,7 @@ class ExpertPolicy:
     """The scripted expert behind the policy protocol: a fresh, seeded ``ScriptedExpert`` per episode.
 
     The expert needs the first observation to plan, so it is (re)built at the first ``select_action``
-    after ``reset``. ``expert_kwargs`` are ``ScriptedExpert`` settings (noise, insert_offset, recovery).
+    after ``reset``. ``expert_kwargs`` are ``ScriptedExpert`` settings (noise, recovery).
     """
 
     def __init__(self, **expert_kwargs: Any) -> None:

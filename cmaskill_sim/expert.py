@@ -20,9 +20,6 @@ Inputs are only ``obs[parts_poses]``, ``obs[proprio]`` (and the part geometry th
 actions are absolute end-effector targets (position 3 | rot6d 6 | gripper width 1, metres). Each
 episode varies approach offsets, heights, speeds and the twist angle from the expert's own seeded RNG;
 ``noise`` adds Gaussian noise (std in m) to the commanded positions of free-space moves.
-``insert_offset`` (m) ends the carry up to that far (random direction and radius) from the sleeve axis, so
-the demos show the insert servo's lateral corrections: without it the carry lands within a millimetre and
-the insert phase of every demo is a straight descent, which teaches a learned policy no correction.
 ``recovery`` (probability per episode) makes the episode's first insertion a deliberate miss: the stud
 comes down 4-8 mm off the sleeve axis until it stands on the sleeve's wall, then the expert lifts it
 about a centimetre, re-aligns over the axis and inserts (all labelled ``insert``), so the demos show a recovery from a missed
@@ -174,19 +171,15 @@ class ScriptedExpert:
         seed: int = 0,
         noise: float = 0.0,
         config: ExpertConfig | None = None,
-        insert_offset: float = 0.0,
         recovery: float = 0.0,
     ) -> None:
         if not (isinstance(noise, (int, float)) and 0.0 <= noise <= 0.01):
             raise ValueError(f"noise must be a float in [0, 0.01] m, got {noise!r}")
-        if not (isinstance(insert_offset, (int, float)) and 0.0 <= insert_offset <= 0.01):
-            raise ValueError(f"insert_offset must be a float in [0, 0.01] m, got {insert_offset!r}")
         if not (isinstance(recovery, (int, float)) and 0.0 <= recovery <= 1.0):
             raise ValueError(f"recovery must be a probability in [0, 1], got {recovery!r}")
         self.seed = int(seed)
         self.recovery = float(recovery)
         self.noise = float(noise)
-        self.insert_offset = float(insert_offset)
         self.base_config = config or ExpertConfig()
         self.rng = np.random.default_rng(self.seed)
         self.primitive: str | None = None
@@ -214,10 +207,6 @@ class ScriptedExpert:
         }
         self.cfg = self._vary(self.base_config)
         self.hold_yaw = self.rng.uniform(-math.radians(8), math.radians(8))
-        # its own stream, so an expert without the offset makes exactly the demos it made before
-        off_rng = np.random.default_rng([self.seed, 1])
-        angle, radius = off_rng.uniform(0.0, 2 * math.pi), self.insert_offset * math.sqrt(off_rng.uniform())
-        self.carry_offset = radius * np.array([math.cos(angle), math.sin(angle), 0.0])
         # the deliberate miss has a stream of its own too (drawn even when off, so it never shifts)
         miss_rng = np.random.default_rng([self.seed, 2])
         miss_on, angle, radius = (
@@ -531,7 +520,7 @@ class ScriptedExpert:
         # tip up at ~60 % of the usual turn rate: faster, the leg can squeeze out of the jaws
         # (seen with the env's "fast" physics profile)
         yield from self._goto(mid, rot_hold, settle=0, noisy=True, ang_speed=0.6 * self.cfg.ang_speed)
-        yield from self._goto(leg_goal - rot_hold @ d_local + self.carry_offset, rot_hold, settle=6)
+        yield from self._goto(leg_goal - rot_hold @ d_local, rot_hold, settle=6)
 
     def _insert(self, resume_h: float | None = None) -> Script:
         """insert: align the stud over the sleeve from the measured leg pose, lower, release, back out.

@@ -119,7 +119,6 @@ def test_overwrite_replaces_only_after_a_demo_is_committed(tmp_path: Path) -> No
         ("randomness", "high", "randomness"),
         ("image_size", 4, "image_size"),
         ("cameras", ("top_rgb",), "cameras"),
-        ("insert_offset", 0.05, "insert_offset"),
         ("recovery", 1.5, "recovery"),
     ],
 )
@@ -129,8 +128,8 @@ def test_bad_settings_are_user_errors(tmp_path: Path, field: str, value: object,
 
 
 def test_expert_settings_are_passed_and_recorded(tmp_path: Path) -> None:
-    cfg = _cfg(tmp_path / "x.h5", noise=0.002, insert_offset=0.006, recovery=0.5)
-    assert cfg.expert_kwargs() == {"noise": 0.002, "insert_offset": 0.006, "recovery": 0.5}
+    cfg = _cfg(tmp_path / "x.h5", noise=0.002, recovery=0.25)
+    assert cfg.expert_kwargs() == {"noise": 0.002, "recovery": 0.25}
     assert cfg.settings()["expert_kwargs"] == cfg.expert_kwargs()  # so --resume cannot mix them
 
 
@@ -280,3 +279,18 @@ def test_collect_with_workers_from_a_stdin_script(tmp_path: Path) -> None:
     proc = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "demos 3" in proc.stdout
+
+
+def test_expert_demos_show_a_recovery_by_default_and_takeover_demos_do_not(tmp_path: Path) -> None:
+    """The recipe's demos: without --recovery half the expert's episodes miss once and retry; takeover
+    demos start at the policy's own miss, so their expert makes none on purpose."""
+    import dataclasses
+
+    from cmaskill.data.collect import EXPERT_SOURCE, RECOVERY_SHARE
+
+    cfg = CollectConfig(out=str(tmp_path / "x.h5"))
+    assert RECOVERY_SHARE == 0.5 and cfg.expert_kwargs(EXPERT_SOURCE) == {"recovery": 0.5}
+    assert cfg.settings()["expert_kwargs"] == {"recovery": 0.5}
+    takeover_like = dataclasses.replace(EXPERT_SOURCE, name="takeover", recovery=0.0)  # as takeover_source
+    assert "recovery" not in cfg.expert_kwargs(takeover_like)
+    assert CollectConfig(out=str(tmp_path / "y.h5"), recovery=0.0).expert_kwargs() == {"recovery": 0.0}

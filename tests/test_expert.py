@@ -13,13 +13,11 @@ from cmaskill_sim.env import OneLegEnv
 from cmaskill_sim.expert import ScriptedExpert
 
 
-def _episode(
-    seed: int, randomness: str = "low", noise: float = 0.0, insert_offset: float = 0.0, recovery: float = 0.0
-) -> dict:
+def _episode(seed: int, randomness: str = "low", noise: float = 0.0, recovery: float = 0.0) -> dict:
     env = OneLegEnv(randomness=randomness, cameras=(), tactile=False)
     try:
         obs, info = env.reset(seed=seed)
-        expert = ScriptedExpert(seed=seed, noise=noise, insert_offset=insert_offset, recovery=recovery)
+        expert = ScriptedExpert(seed=seed, noise=noise, recovery=recovery)
         expert.reset(obs)
         labels, actions, insert_errors, deliberate = [], [], [], []
         approach = InsertionApproach()
@@ -103,23 +101,8 @@ def test_expert_is_deterministic_and_seeds_differ() -> None:
 def test_expert_rejects_bad_noise() -> None:
     with pytest.raises(ValueError, match="noise"):
         ScriptedExpert(seed=0, noise=-1.0)
-    with pytest.raises(ValueError, match="insert_offset"):
-        ScriptedExpert(seed=0, insert_offset=0.05)
     with pytest.raises(ValueError, match="recovery"):
         ScriptedExpert(seed=0, recovery=1.5)
-
-
-def test_insert_offset_demos_show_the_correction() -> None:
-    plain, offset = _episode(3), _episode(3, insert_offset=0.006)
-    _check_success(offset)
-    # the carry lands on the axis without the offset, millimetres off it with, and the insert servo
-    # brings the stud back over the axis within a few steps
-    assert plain["insert_errors"][0] < 0.001
-    assert 0.002 < offset["insert_errors"][0] < 0.008
-    assert max(offset["insert_errors"][3:]) < 0.001
-    # the offset comes from its own random stream: everything before the carry's last move is the same
-    n = plain["labels"].index("grip_move_leg") + 5
-    np.testing.assert_array_equal(plain["actions"][:n], offset["actions"][:n])
 
 
 def test_recovery_demo_misses_lifts_and_retries() -> None:

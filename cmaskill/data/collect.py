@@ -147,11 +147,6 @@ class CollectConfig:
     noise: float | None = helped(
         None, help="Expert position noise in m (std, 0..0.01; default: the expert's own)."
     )
-    insert_offset: float | None = helped(
-        None,
-        help="The expert ends its carry up to this far (m, 0..0.01) off the sleeve axis and corrects it "
-        "while inserting, so the demos show the correction (default: the expert's own).",
-    )
     recovery: float | None = helped(
         None,
         help="Share of episodes (0..1) whose first insertion the expert misses on purpose (stud 4-8 mm "
@@ -196,10 +191,6 @@ class CollectConfig:
             raise UserError(f"max_steps must be in [1, 100000], got {self.max_steps!r}")
         if self.noise is not None and self.noise < 0:
             raise UserError(f"noise must be >= 0, got {self.noise!r}")
-        if self.insert_offset is not None and not 0 <= self.insert_offset <= 0.01:
-            raise UserError(
-                f"insert_offset must be in [0, 0.01] m, got {self.insert_offset!r} (e.g. --insert-offset 0.006)"
-            )
         if self.recovery is not None and not 0 <= self.recovery <= 1:
             raise UserError(
                 f"recovery must be a share in [0, 1], got {self.recovery!r} (e.g. --recovery 0.5)"
@@ -233,8 +224,6 @@ class CollectConfig:
         kw: dict[str, Any] = {}
         if self.noise is not None:
             kw["noise"] = float(self.noise)
-        if self.insert_offset is not None:
-            kw["insert_offset"] = float(self.insert_offset)
         recovery = source.recovery if self.recovery is None else self.recovery
         if self.recovery is not None or recovery:
             kw["recovery"] = float(recovery)

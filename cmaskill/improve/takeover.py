@@ -139,10 +139,9 @@ def takeover_source(settings: TakeoverSettings) -> EpisodeSource:
 def check_takeover(cfg: CollectConfig, expert_kwargs: dict[str, Any]) -> None:
     """The source's check (in the parent process): no expert-mistake options, valid settings, a
     loadable policy, a valid expert."""
-    if cfg.recovery or cfg.insert_offset or cfg.keep_failures:
+    if cfg.recovery or cfg.keep_failures:
         raise UserError(
-            "--takeover demos start at the policy's own miss: drop --recovery, --insert-offset and "
-            "--keep-failures"
+            "--takeover demos start at the policy's own miss: drop --recovery and --keep-failures"
         )
     _policy(
         TakeoverSettings.from_dict(expert_kwargs[KEY])
