@@ -2,12 +2,14 @@
 
 ``train(TrainConfig(...)) -> TrainResult``. The run dir (``cfg.out``) receives:
 ``config.json`` (training + policy config, preset, data facts; written first), ``checkpoint/``
-(policy + optimiser state, replaced atomically every ``checkpoint_every`` steps; ``--resume`` reads it),
+(replaced atomically every ``checkpoint_every`` steps; ``--resume`` reads it: ``policy/``,
+``optimizer.safetensors`` + ``optimizer.json``, ``train_state.json`` (step, data order position, log,
+numpy's and python's generator states per rank) and ``rng_state.safetensors`` (torch's generator
+states per rank), so that a resumed run continues the same run bit for bit on the same machine),
 ``metrics.csv`` (step, train loss, lr, the training steps/s since the previous row; on eval rows also
 validation loss on ``mask/valid`` at fixed noise seeds and the action MSE of sampled chunks),
 ``loss.png``, and at the very end ``policy/`` (the final policy, ``DiffusionPolicy.load(out)``) and
-the ``done.json`` marker. A run dir without
-``done.json`` is incomplete.
+the ``done.json`` marker. A run dir without ``done.json`` is incomplete.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import json
 import math
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -27,10 +30,14 @@ import h5py
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
+from tqdm import tqdm
 
 from cmaskill.data import schema
+from cmaskill.data.dataset import WindowDataset, open_demo_file
 from cmaskill.errors import UserError
+from cmaskill.models.encoders import R3MFeatureExtractor, load_r3m_state_dict, state_dict_hash
+from cmaskill.models.r3m_cache import build_feature_cache, cache_path, load_feature_cache
 from cmaskill.policy import (
     SAMPLER_FIELDS,
     DiffusionPolicy,
@@ -38,15 +45,19 @@ from cmaskill.policy import (
     read_policy_config,
     state_dict_for_modalities,
 )
+from cmaskill.resume import BatchStream, EpochSampler, ItemSeeded, capture_rng, restore_rng, seed_rng
 from cmaskill_sim import names
 
 DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
 DONE_FILE = "done.json"
+TRAIN_STATE_FILE = "train_state.json"  # in checkpoint/: step, data position, log, numpy/python RNG
+RNG_FILE = "rng_state.safetensors"  # in checkpoint/: torch's generator states, "rank<r>.<name>"
 # validation batches have a fixed size (not the training batch size) so noise draws match across runs
 VAL_BATCH = 32
 METRIC_FIELDS: tuple[str, ...] = ("step", "train_loss", "lr", "val_loss", "action_mse", "steps_per_s")
 
-# Presets: "paper" = the paper's sizes; "cpu" = small enough to train here in well under an hour.
+# Presets: "paper" = the paper's sizes; "cpu" = a budget a 2-core CPU trains in an hour or so.
+# Measured wall times and success rates of each value: docs/results/README.md.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "policy": {"down_dims": (256, 512, 1024), "image_encoder": "r3m"},
@@ -58,20 +69,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         "primitive_balance": 0.0,  # windows shuffled uniformly, as Diffusion Policy
     },
     "cpu": {
-        # plan_samples 8: each plan is the medoid of 8 draws; the 13 750-step half-scale run assembled
-        # 93/200 against 69/200 with one draw on the same seeds (session 12, paired p = 0.014)
+        # plan_samples 8: each executed plan is the medoid of 8 sampled chunks (fewer erratic plans)
         "policy": {"down_dims": (64, 128, 256), "conv_width": 16, "crop_ratio": 0.9, "plan_samples": 8},
-        # 5e-4: on 2 demos, 240 steps reached validation loss 0.39 against 0.74 at 1e-4 (short budget)
-        "lr": 5e-4,
-        # 22k steps (~85 passes over 50 demos' windows): 51 min on a 2-core Xeon, 74-89 min on 2-core
-        # AMD EPYCs; 55 % success over 200 seeds with plan_samples 8 (session 13). 6k steps (6 %
-        # success) left validation loss still falling.
-        "steps": 22_000,
+        "lr": 5e-4,  # above the paper's 1e-4: the short budget needs the faster start
+        "steps": 22_000,  # about 85 passes over 50 demos' windows
         "batch_size": 32,
         "eval_every": 1_000,
         "checkpoint_every": 1_000,
-        # screwing is 60 % of the expert's frames but no policy failure happens there; the misses are
-        # in the carry and insertion (19 % of frames). Square-root balancing gives those 28 %.
+        # the policy's misses are in the carry and the insertion, not in the screwing that fills most
+        # frames: square-root balancing (0.5) draws the rarer primitives more often
         "primitive_balance": 0.5,
     },
 }
@@ -262,8 +268,6 @@ class TrainResult:
 # ---- data helpers ---------------------------------------------------------------------------------
 def file_modalities(path: str | Path) -> tuple[list[str], dict[str, Any]]:
     """(policy modalities stored in a demo file, env_args); UserError for a missing/non-demo file."""
-    from cmaskill.data.dataset import open_demo_file
-
     path = Path(path)
     if not path.is_file():
         raise UserError(f"--data {path}: file not found (make one with `cmaskill collect`)")
@@ -360,8 +364,6 @@ def end_window_margin(end_windows: str, n_action_steps: int) -> int:
 
 
 def _default_dataset_factory(**kwargs: Any) -> Dataset:
-    from cmaskill.data.dataset import WindowDataset
-
     return WindowDataset(**kwargs)
 
 
@@ -452,15 +454,22 @@ def _load_optimizer(opt: torch.optim.Optimizer, directory: Path) -> None:
 
 
 def _write_checkpoint(
-    out: Path, policy: DiffusionPolicy, opt: torch.optim.Optimizer, step: int, meta: Mapping[str, Any]
+    out: Path,
+    policy: DiffusionPolicy,
+    opt: torch.optim.Optimizer,
+    meta: Mapping[str, Any],
+    state: Mapping[str, Any],
+    rng: Mapping[str, torch.Tensor],
 ) -> None:
-    """Write ``checkpoint/`` atomically: build ``checkpoint.tmp/`` then swap it in."""
+    """Write ``checkpoint/`` atomically: build ``checkpoint.tmp/`` then swap it in. ``state`` (JSON) and
+    ``rng`` (tensors) are what ``_TrainState`` reads back."""
     tmp, final, old = out / "checkpoint.tmp", out / "checkpoint", out / "checkpoint.old"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    policy.save(tmp / "policy", metadata={**meta, "steps_trained": step})
+    policy.save(tmp / "policy", metadata={**meta, "steps_trained": state["step"]})
     _save_optimizer(opt, tmp)
-    (tmp / "train_state.json").write_text(json.dumps({"step": step}))
+    save_file(dict(rng), str(tmp / RNG_FILE))
+    (tmp / TRAIN_STATE_FILE).write_text(json.dumps(state))
     if final.exists():
         shutil.rmtree(old, ignore_errors=True)
         final.rename(old)
@@ -470,7 +479,7 @@ def _write_checkpoint(
 
 def _find_checkpoint(out: Path) -> Path | None:
     for name in ("checkpoint", "checkpoint.old"):  # .old survives a crash between the two renames
-        if (out / name / "train_state.json").is_file():
+        if (out / name / TRAIN_STATE_FILE).is_file():
             return out / name
     return None
 
@@ -494,7 +503,7 @@ def _write_metrics(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
 
 def plot_losses(metrics_csv: str | Path, png: str | Path, title: str = "") -> None:
     """Train loss (and validation loss where evaluated) against step, log scale."""
-    import matplotlib
+    import matplotlib  # heavy, and only needed for this figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -526,16 +535,7 @@ def _pick_device(device: str, local_rank: int) -> torch.device:
     return torch.device("cuda", local_rank)
 
 
-def _infinite(loader: DataLoader, sampler: Any, start_epoch: int):  # noqa: ANN202 - generator
-    epoch = start_epoch
-    while True:
-        if hasattr(sampler, "set_epoch"):
-            sampler.set_epoch(epoch)
-        yield from loader
-        epoch += 1
-
-
-# ---- the training run -----------------------------------------------------------------------------
+# ---- weights from another run ---------------------------------------------------------------------
 
 
 def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | None:
@@ -562,6 +562,24 @@ def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | 
     return "modalities"
 
 
+def _check_weights_fit(
+    doc: Mapping[str, Any], policy: DiffusionPolicy, source: str, fixes: tuple[str, str], subset_ok: bool
+) -> str | None:
+    """``_network_mismatch``, with a UserError naming ``source`` (``--resume: the checkpoint in X`` or
+    ``--init-from X``) and the fix (``fixes`` = for other modalities, for another network) when the
+    saved weights do not fit ``policy``."""
+    mismatch = _network_mismatch(doc, policy)
+    if mismatch == "modalities" or (mismatch == "subset" and not subset_ok):
+        raise UserError(
+            f"{source} was trained on modalities {doc['policy'].get('modalities')} with shapes "
+            f"{doc['shape_meta']}, but this run has {list(policy.config.modalities)} with {policy.shape_meta}; "
+            f"{fixes[0]}"
+        )
+    if mismatch == "config":
+        raise UserError(f"{source} has another policy config (network sizes, horizon, encoder); {fixes[1]}")
+    return mismatch
+
+
 def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.device | str = "cpu") -> int:
     """Copy a finished run's weights into ``policy`` (``--init-from``): network, normaliser, and its EMA
     weights as the starting point of both the trained and the EMA copy (the EMA net is the policy that
@@ -569,18 +587,11 @@ def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.d
     subset of the source's modalities (the others' weights are dropped: ``state_dict_for_modalities``).
     Returns the steps the source was trained for (0 when it does not say)."""
     doc = read_policy_config(init_from)
-    mismatch = _network_mismatch(doc, policy)
-    if mismatch == "modalities":
-        raise UserError(
-            f"--init-from {init_from} was trained on modalities {doc['policy'].get('modalities')} with shapes "
-            f"{doc['shape_meta']}, but this run has {list(policy.config.modalities)} with {policy.shape_meta}; "
-            "initialise from a run with the same modalities (or a superset, same network) or drop --init-from"
-        )
-    if mismatch == "config":
-        raise UserError(
-            f"--init-from {init_from} has another policy config (network sizes, horizon, encoder); "
-            "use the same --preset/options as that run or drop --init-from"
-        )
+    fixes = (
+        "initialise from a run with the same modalities (or a superset, same network) or drop --init-from",
+        "use the same --preset/options as that run or drop --init-from",
+    )
+    mismatch = _check_weights_fit(doc, policy, f"--init-from {init_from}", fixes, subset_ok=True)
     source = DiffusionPolicy.load(init_from, device)
     weights = (
         state_dict_for_modalities(source, policy.config.modalities)
@@ -602,54 +613,108 @@ def finished_run(out: str | Path, steps: int) -> dict[str, Any] | None:
     return done if int(done.get("steps", -1)) >= steps else None
 
 
-def train(
-    cfg: TrainConfig,
-    progress: bool = True,
-    dataset_factory: Callable[..., Dataset] | None = None,
-    labels: Mapping[str, np.ndarray] | None = None,
-) -> TrainResult:
-    """Train a DiffusionPolicy as ``cfg`` says (see the module docstring for what is written).
+# ---- the steps of a training run ------------------------------------------------------------------
 
-    ``dataset_factory(**WindowDataset kwargs)`` replaces WindowDataset (tests); ``labels`` passes
-    in-memory segment labels instead of ``cfg.labels``. Under ``torchrun`` every rank calls this;
-    only rank 0 writes.
-    """
-    t_start = time.time()
-    make_dataset = dataset_factory or _default_dataset_factory
-    if cfg.threads is not None:
-        # measured here: with other jobs on the 2 cores, 2 OpenMP threads ran tiny ops ~10-60x slower
-        torch.set_num_threads(cfg.threads)
 
-    # -- 1. setup: processes, device, seeds, run dir -------------------------------------------------
+@dataclass(frozen=True)
+class _Processes:
+    """This process's place in the run: one process, or one rank of a ``torchrun`` job."""
+
+    world_size: int
+    rank: int
+    device: torch.device
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def _start_processes(device: str) -> _Processes:
+    """Rank and device from torchrun's environment variables (one process without them); joins the
+    process group."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    device = _pick_device(cfg.device, local_rank)
-    distributed = world_size > 1
-    if distributed and not torch.distributed.is_initialized():
-        backend = "nccl" if device.type == "cuda" else "gloo"
-        torch.distributed.init_process_group(backend=backend)
-    if device.type == "cuda":
-        torch.cuda.set_device(device)
-    is_main = rank == 0
-    steps = int(cfg.resolved("steps"))
-    batch_size = int(cfg.resolved("batch_size"))
-    eval_every = int(cfg.resolved("eval_every"))
-    ckpt_every = int(cfg.resolved("checkpoint_every"))
-    out = Path(cfg.out)
-    ckpt = _find_checkpoint(out) if cfg.resume else None
+    dev = _pick_device(device, int(os.environ.get("LOCAL_RANK", "0")))
+    if world_size > 1 and not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if dev.type == "cuda" else "gloo")
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)
+    return _Processes(world_size, rank, dev)
+
+
+@dataclass(frozen=True)
+class _Schedule:
+    """The run's numbers, the preset's where the config leaves them out."""
+
+    steps: int
+    batch_size: int
+    eval_every: int
+    checkpoint_every: int
+    lr: float
+    warmup: int
+    balance: float
+
+    @classmethod
+    def of(cls, cfg: TrainConfig) -> _Schedule:
+        steps = int(cfg.resolved("steps"))
+        return cls(
+            steps=steps,
+            batch_size=int(cfg.resolved("batch_size")),
+            eval_every=int(cfg.resolved("eval_every")),
+            checkpoint_every=int(cfg.resolved("checkpoint_every")),
+            lr=float(cfg.resolved("lr")),
+            warmup=min(cfg.warmup_steps, max(1, steps // 10)),  # 500 as Diffusion Policy, less for short runs
+            balance=float(cfg.resolved("primitive_balance")),
+        )
+
+    def evaluates(self, done_step: int) -> bool:
+        return done_step == self.steps or (self.eval_every > 0 and done_step % self.eval_every == 0)
+
+    def checkpoints(self, done_step: int) -> bool:
+        return done_step == self.steps or (
+            self.checkpoint_every > 0 and done_step % self.checkpoint_every == 0
+        )
+
+
+def _check_out_dir(cfg: TrainConfig, out: Path, procs: _Processes) -> None:
     # only rank 0 checks: the other ranks may look after rank 0 has started writing
-    if is_main and not cfg.resume and out.exists() and any(out.iterdir()):
+    if procs.is_main and not cfg.resume and out.exists() and any(out.iterdir()):
         raise UserError(
             f"--out {out} already holds a run; pass --resume to continue it or choose another --out"
         )
-    if cfg.resume and (done := finished_run(out, steps)) is not None:
-        return TrainResult(**{k: done[k] for k in TrainResult.__dataclass_fields__ if k in done})
-    torch.manual_seed(cfg.seed + rank)
-    np.random.seed(cfg.seed + rank)
 
-    # -- 2. data: check modalities, datasets, normaliser statistics, frozen features ----------------
-    policy_cfg = cfg.policy_config()
+
+@dataclass
+class _Data:
+    """The training and validation windows and what the policy is built from."""
+
+    train: Dataset
+    valid: Dataset | None
+    stats: dict[str, Any]  # normaliser statistics of the low-dim modalities and the actions
+    shape_meta: dict[str, list[int]]
+    meta: dict[str, Any]  # the policy's metadata: preset, data file, env args, training config
+    read_mods: list[str]  # modalities the datasets read from the file
+
+    def close(self) -> None:
+        """Release the HDF5 handles the datasets opened lazily."""
+        for ds in (self.train, self.valid):
+            close = getattr(getattr(ds, "base", ds), "close", None)
+            if callable(close):
+                close()
+
+
+def _load_data(
+    cfg: TrainConfig,
+    policy_cfg: PolicyConfig,
+    make_dataset: Callable[..., Dataset],
+    labels: Mapping[str, np.ndarray] | None,
+) -> _Data:
+    """Check the file has the modalities, build the training and validation windows, and read the
+    normaliser statistics off the training windows."""
     have, env_args = file_modalities(cfg.data)
     lacking = [m for m in policy_cfg.modalities if m not in have]
     if lacking:
@@ -657,13 +722,13 @@ def train(
             f"--modalities: {cfg.data} lacks {','.join(lacking)}; it has {','.join(have) or 'none'} (use --modalities {','.join(have)})"
         )
     if labels is None and cfg.labels is not None:
-        from cmaskill.segment.io import load_labels
+        from cmaskill.segment.io import load_labels  # a higher layer's file format, needed only here
 
         labels = load_labels(cfg.labels, cfg.data)
-    use_cache = policy_cfg.image_encoder == "r3m"
     cameras = [m for m in policy_cfg.modalities if m in names.IMAGE_MODALITIES]
     # with cached features the dataset need not decode images; it still needs one modality to read
-    read_mods = [m for m in policy_cfg.modalities if not (use_cache and m in cameras)] or [names.PROPRIO]
+    cached = policy_cfg.image_encoder == "r3m"
+    read_mods = [m for m in policy_cfg.modalities if not (cached and m in cameras)] or [names.PROPRIO]
     common = dict(
         path=cfg.data,
         modalities=read_mods,
@@ -692,255 +757,453 @@ def train(
         valid_ds = None
     stats = {m: train_ds.stats(m) for m in policy_cfg.modalities if m in names.LOW_DIM_MODALITIES}
     stats["action"] = train_ds.stats("action")
-    shape_meta = {m: list(train_ds.shape_meta[m]) for m in read_mods if m in train_ds.shape_meta}
     meta = {
         "preset": cfg.preset,
         "data": str(Path(cfg.data).resolve()),
         "env_args": dict(getattr(train_ds, "env_args", env_args) or env_args),
         "train_config": cfg.to_dict(),
     }
+    shape_meta = {m: list(train_ds.shape_meta[m]) for m in read_mods if m in train_ds.shape_meta}
+    return _Data(train_ds, valid_ds, stats, shape_meta, meta, read_mods)
 
-    # -- 3. model: policy, normaliser, frozen encoder, optimiser ------------------------------------
-    r3m_state = None
-    if use_cache:
-        from cmaskill.models.encoders import R3MFeatureExtractor, load_r3m_state_dict, state_dict_hash
-        from cmaskill.models.r3m_cache import build_feature_cache, load_feature_cache
 
-        if not cfg.r3m_weights:
-            raise UserError("--image-encoder r3m needs --r3m-weights PATH (the official R3M model.pt)")
-        r3m_state = load_r3m_state_dict(cfg.r3m_weights)
-        with h5py.File(cfg.data, "r", locking=False) as f:
-            first = schema.sorted_demo_names(f[schema.DATA].keys())[0]
-            for cam in cameras:
-                shape_meta[cam] = list(f[schema.DATA][first][schema.OBS][cam].shape[1:])
-        weights_hash = state_dict_hash(r3m_state)
-        meta["r3m_weights_sha256"] = weights_hash
-        cache_file = None
-        if is_main:  # rank 0 builds the cache; the others wait, then read it
-            extractor = R3MFeatureExtractor(policy_cfg.r3m_input_size)
-            extractor.convnet.load_state_dict(r3m_state)
-            extractor.to(device)
-            t0 = time.time()
-            cache_file, reused = build_feature_cache(
-                cfg.data, cameras, extractor, weights_hash, cfg.feature_cache_dir, progress=progress
-            )
-            meta["feature_cache"] = {
-                "path": str(cache_file),
-                "reused": reused,
-                "seconds": round(time.time() - t0, 3),
-            }
-            del extractor
-        if distributed:
-            torch.distributed.barrier()
-        if cache_file is None:
-            from cmaskill.models.r3m_cache import cache_path
+def _use_feature_cache(
+    cfg: TrainConfig, policy_cfg: PolicyConfig, data: _Data, procs: _Processes, progress: bool
+) -> dict[str, torch.Tensor]:
+    """R3M: rank 0 computes the frozen features of every camera frame once (or finds them cached), the
+    other ranks wait and read them; the datasets then serve features instead of images. Returns the
+    R3M trunk weights."""
+    if not cfg.r3m_weights:
+        raise UserError("--image-encoder r3m needs --r3m-weights PATH (the official R3M model.pt)")
+    cameras = [m for m in policy_cfg.modalities if m in names.IMAGE_MODALITIES]
+    r3m_state = load_r3m_state_dict(cfg.r3m_weights)
+    with h5py.File(cfg.data, "r", locking=False) as f:
+        first = schema.sorted_demo_names(f[schema.DATA].keys())[0]
+        for cam in cameras:
+            data.shape_meta[cam] = list(f[schema.DATA][first][schema.OBS][cam].shape[1:])
+    weights_hash = state_dict_hash(r3m_state)
+    data.meta["r3m_weights_sha256"] = weights_hash
+    cache_file = None
+    if procs.is_main:
+        extractor = R3MFeatureExtractor(policy_cfg.r3m_input_size)
+        extractor.convnet.load_state_dict(r3m_state)
+        extractor.to(procs.device)
+        t0 = time.time()
+        cache_file, reused = build_feature_cache(
+            cfg.data, cameras, extractor, weights_hash, cfg.feature_cache_dir, progress=progress
+        )
+        data.meta["feature_cache"] = {
+            "path": str(cache_file),
+            "reused": reused,
+            "seconds": round(time.time() - t0, 3),
+        }
+        del extractor
+    if procs.distributed:
+        torch.distributed.barrier()
+    if cache_file is None:
+        cache_file = cache_path(cfg.data, weights_hash, policy_cfg.r3m_input_size, cfg.feature_cache_dir)
+    features = load_feature_cache(cache_file, cameras)
+    drop = [m for m in data.read_mods if m not in policy_cfg.modalities]
+    data.train = CachedFeatureWindows(data.train, features, cameras, policy_cfg.obs_steps, drop)
+    if data.valid is not None:
+        data.valid = CachedFeatureWindows(data.valid, features, cameras, policy_cfg.obs_steps, drop)
+    return r3m_state
 
-            cache_file = cache_path(cfg.data, weights_hash, policy_cfg.r3m_input_size, cfg.feature_cache_dir)
-        features = load_feature_cache(cache_file, cameras)
-        drop = [m for m in read_mods if m not in policy_cfg.modalities]
-        train_ds = CachedFeatureWindows(train_ds, features, cameras, policy_cfg.obs_steps, drop)
-        if valid_ds is not None:
-            valid_ds = CachedFeatureWindows(valid_ds, features, cameras, policy_cfg.obs_steps, drop)
-    else:
-        shape_meta = {m: list(train_ds.shape_meta[m]) for m in policy_cfg.modalities}
 
+def _build_policy(
+    cfg: TrainConfig,
+    policy_cfg: PolicyConfig,
+    data: _Data,
+    r3m_state: Mapping[str, torch.Tensor] | None,
+    device: torch.device,
+) -> DiffusionPolicy:
     torch.manual_seed(cfg.seed)  # the same initial weights (and EMA copy) on every rank
-    policy = DiffusionPolicy(policy_cfg, shape_meta, meta)
-    policy.fit_normalizer(stats)
+    policy = DiffusionPolicy(policy_cfg, data.shape_meta, data.meta)
+    policy.fit_normalizer(data.stats)
     if r3m_state is not None:
         policy.load_r3m_weights(r3m_state)
-    policy.to(device)
+    return policy.to(device)
+
+
+def _make_optimizer(cfg: TrainConfig, policy: DiffusionPolicy, lr: float) -> torch.optim.Optimizer:
     trainable = [p for p in policy.net.parameters() if p.requires_grad]
-    base_lr = float(cfg.resolved("lr"))
-    # fused: one kernel over all tensors; on CPU 6.6 ms against 23 ms per step of the per-tensor loop
-    opt = torch.optim.AdamW(trainable, lr=base_lr, betas=cfg.betas, weight_decay=cfg.weight_decay, fused=True)
-    start_step = 0
-    if ckpt is not None:
-        saved = read_policy_config(ckpt / "policy")
-        mismatch = _network_mismatch(saved, policy)
-        if mismatch in ("modalities", "subset"):  # a checkpoint resumes only on its own modalities
-            raise UserError(
-                f"--resume: checkpoint in {out} was trained on modalities {saved['policy']['modalities']} with shapes "
-                f"{saved['shape_meta']}, but this data/config gives {list(policy_cfg.modalities)} with {policy.shape_meta}; use another --out"
-            )
-        if mismatch == "config":
-            raise UserError(
-                f"--resume: the checkpoint in {out} has another policy config; resume with the same --preset/options or use another --out"
-            )
-        loaded = DiffusionPolicy.load(ckpt / "policy", device)
-        policy.load_state_dict(loaded.state_dict())
-        _load_optimizer(opt, ckpt)
-        start_step = int(json.loads((ckpt / "train_state.json").read_text())["step"])
-        del loaded
-    if cfg.init_from and ckpt is None:  # a resume continues its own weights instead
-        meta["init_steps_trained"] = init_weights(policy, cfg.init_from, device)
-    torch.manual_seed(cfg.seed + rank + start_step)  # diffusion noise: different per rank and resume
-    net: torch.nn.Module = policy.net
-    if distributed:
-        net = torch.nn.parallel.DistributedDataParallel(
-            policy.net, device_ids=[device.index] if device.type == "cuda" else None
+    # fused: one kernel over all tensors instead of a loop over them
+    return torch.optim.AdamW(trainable, lr=lr, betas=cfg.betas, weight_decay=cfg.weight_decay, fused=True)
+
+
+@dataclass
+class _TrainState:
+    """What ``checkpoint/`` holds beside the weights and the optimiser (``train_state.json`` and
+    ``rng_state.safetensors``): the step, the training log since the last metrics row, and the data
+    order's position and every generator's state per rank. Checkpoints written before the last two
+    existed resume too, but not bit for bit (``exact`` False)."""
+
+    step: int
+    doc: dict[str, Any]
+    rng: dict[str, torch.Tensor]
+
+    @property
+    def exact(self) -> bool:
+        return "rng" in self.doc and bool(self.rng)
+
+    def rank_tensors(self, rank: int) -> dict[str, torch.Tensor]:
+        prefix = f"rank{rank}."
+        return {k[len(prefix) :]: v for k, v in self.rng.items() if k.startswith(prefix)}
+
+
+def _resume_from(
+    ckpt: Path,
+    out: Path,
+    policy: DiffusionPolicy,
+    opt: torch.optim.Optimizer,
+    meta: dict[str, Any],
+    procs: _Processes,
+) -> _TrainState:
+    """Load a checkpoint's weights and optimiser into ``policy`` and ``opt`` (and the steps of the run
+    it was initialised from into ``meta``); returns its train state."""
+    fixes = ("use another --out", "resume with the same --preset/options or use another --out")
+    _check_weights_fit(
+        read_policy_config(ckpt / "policy"),
+        policy,
+        f"--resume: the checkpoint in {out}",
+        fixes,
+        subset_ok=False,
+    )
+    loaded = DiffusionPolicy.load(ckpt / "policy", procs.device)
+    policy.load_state_dict(loaded.state_dict())
+    if "init_steps_trained" in loaded.metadata:
+        meta["init_steps_trained"] = loaded.metadata["init_steps_trained"]
+    _load_optimizer(opt, ckpt)
+    doc = json.loads((ckpt / TRAIN_STATE_FILE).read_text())
+    rng = load_file(str(ckpt / RNG_FILE)) if (ckpt / RNG_FILE).is_file() else {}
+    state = _TrainState(int(doc["step"]), doc, rng)
+    why = None
+    if not state.exact:
+        why = "holds no RNG state (written by an older version)"
+    elif (doc["world_size"], doc["device"]) != (procs.world_size, procs.device.type):
+        why = f"was written by {doc['world_size']} process(es) on {doc['device']}, this run has {procs.world_size} on {procs.device.type}"
+        state.rng = {}  # continue as from an older checkpoint
+    if why and procs.is_main:
+        print(
+            f"warning: {ckpt} {why}; the run continues from step {state.step}, but not bit for bit as it would have without the interruption",
+            file=sys.stderr,
         )
+    return state
 
-    # -- 4. run dir: config first, metrics continued on resume --------------------------------------
-    metrics_path = out / "metrics.csv"
-    rows: list[dict[str, Any]] = []
-    if is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / DONE_FILE).unlink(missing_ok=True)
-        run_doc = {
-            "train": cfg.to_dict(),
-            "policy": policy_cfg.to_dict(),
-            "preset": cfg.preset,
-            # what the preset filled in (None fields of "train")
-            "resolved": {
-                "steps": steps,
-                "batch_size": batch_size,
-                "lr": base_lr,
-                "eval_every": eval_every,
-                "checkpoint_every": ckpt_every,
-                "warmup_steps": min(cfg.warmup_steps, max(1, steps // 10)),
-                "primitive_balance": float(cfg.resolved("primitive_balance")),
-                "image_encoder": policy_cfg.image_encoder,
-            },
-            "world_size": world_size,
-            "parameters": {
-                "trainable": sum(p.numel() for p in trainable),
-                "unet": sum(p.numel() for p in policy.net.unet.parameters()),
-                "total": sum(p.numel() for p in policy.net.parameters()),
-            },
-            "shape_meta": policy.shape_meta,
-            "env_args": meta["env_args"],
-            "train_windows": len(train_ds),
-            "valid_windows": len(valid_ds) if valid_ds is not None else 0,
-        }
-        (out / "config.json").write_text(json.dumps(run_doc, indent=2, sort_keys=True))
-        rows = _read_metrics(metrics_path, start_step)
-    val_indices = _evenly_spaced(len(valid_ds), cfg.val_items) if valid_ds is not None else []
 
-    # -- 5. loader: shuffled windows, one shard per rank ---------------------------------------------
-    balance = float(cfg.resolved("primitive_balance"))
-    weights = balanced_window_weights(train_ds.window_labels(), balance) if balance else None
+def _make_sampler(
+    cfg: TrainConfig, train_ds: Dataset, sched: _Schedule, procs: _Processes, seed: int
+) -> Sampler:
+    """Shuffled windows: label-balanced draws (primitive_balance > 0), one shard per rank under DDP,
+    else a plain shuffle."""
+    weights = balanced_window_weights(train_ds.window_labels(), sched.balance) if sched.balance else None
     if weights is not None:
-        sampler: Any = WeightedWindowSampler(
-            weights, len(train_ds) // world_size, seed=cfg.seed + start_step, rank=rank
+        return WeightedWindowSampler(weights, len(train_ds) // procs.world_size, seed=seed, rank=procs.rank)
+    if procs.distributed:
+        return torch.utils.data.distributed.DistributedSampler(
+            train_ds,
+            num_replicas=procs.world_size,
+            rank=procs.rank,
+            shuffle=True,
+            seed=cfg.seed,
+            drop_last=True,
         )
-    elif distributed:
-        sampler = torch.utils.data.distributed.DistributedSampler(
-            train_ds, num_replicas=world_size, rank=rank, shuffle=True, seed=cfg.seed, drop_last=True
-        )
-    else:
-        gen = torch.Generator().manual_seed(cfg.seed + start_step)
-        sampler = torch.utils.data.RandomSampler(train_ds, generator=gen)
+    return torch.utils.data.RandomSampler(train_ds, generator=torch.Generator().manual_seed(seed))
+
+
+def _batch_stream(
+    cfg: TrainConfig, train_ds: Dataset, sched: _Schedule, procs: _Processes, seed: int, start_step: int
+) -> BatchStream:
+    """The training batches, from the epoch ``start_step`` falls in (a checkpoint that holds the data
+    order's position moves the stream there with ``BatchStream.resume``)."""
+    tag = cfg.num_workers > 0  # workers seed each item from its place in the run (ItemSeeded)
+    sampler = EpochSampler(_make_sampler(cfg, train_ds, sched, procs, seed), tag=tag)
     loader = DataLoader(
-        train_ds,
-        batch_size=batch_size,
+        ItemSeeded(train_ds, cfg.seed + procs.rank) if tag else train_ds,
+        batch_size=sched.batch_size,
         sampler=sampler,
         num_workers=cfg.num_workers,
-        drop_last=len(train_ds) >= batch_size * world_size,
+        drop_last=len(train_ds) >= sched.batch_size * procs.world_size,
         persistent_workers=cfg.num_workers > 0,
         collate_fn=_collate,
     )
-    batches = _infinite(loader, sampler, start_step // max(1, len(loader)))
+    return BatchStream(loader, sampler, sched.batch_size, epoch=start_step // max(1, len(loader)))
+
+
+class _MetricsLog:
+    """The rows of ``metrics.csv`` (written by rank 0): per row the mean training loss since the
+    previous row, the lr, the training rate since the previous row (evaluation and checkpoint time left
+    out) and, on evaluation rows, the validation metrics."""
+
+    def __init__(self, path: Path, rows: list[dict[str, Any]], saved: Mapping[str, Any]) -> None:
+        self.path, self.rows = path, rows
+        self.recent: list[float] = list(saved.get("recent_losses", []))  # losses since the last row
+        self.train_loss = float(saved.get("train_loss", float("nan")))
+        self.val_loss: float | None = saved.get("val_loss")
+        self.action_mse: float | None = saved.get("action_mse")
+        self.t_row, self.steps_at_row = time.time(), 0
+
+    def add_loss(self, loss: float) -> None:
+        self.train_loss = loss
+        self.recent.append(loss)
+
+    def add_row(self, step: int, lr: float, steps_done: int) -> dict[str, Any]:
+        row: dict[str, Any] = {
+            "step": step,
+            "train_loss": f"{np.mean(self.recent):.6g}",
+            "lr": f"{lr:.6g}",
+            "steps_per_s": f"{(steps_done - self.steps_at_row) / max(1e-9, time.time() - self.t_row):.4g}",
+        }
+        self.recent = []
+        self.rows.append(row)
+        return row
+
+    def add_validation(self, row: dict[str, Any], val_loss: float, action_mse: float) -> None:
+        self.val_loss, self.action_mse = val_loss, action_mse
+        row.update(val_loss=f"{val_loss:.6g}", action_mse=f"{action_mse:.6g}")
+
+    def restart_clock(self, steps_done: int) -> None:
+        self.t_row, self.steps_at_row = time.time(), steps_done
+
+    def write(self) -> None:
+        _write_metrics(self.path, self.rows)
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "recent_losses": list(self.recent),
+            "train_loss": self.train_loss,
+            "val_loss": self.val_loss,
+            "action_mse": self.action_mse,
+        }
+
+
+def _checkpoint_state(
+    step: int, batches: BatchStream, sampler_seed: int, log: _MetricsLog, procs: _Processes
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """(train_state.json, rng_state.safetensors) of a checkpoint at ``step``: every rank's generator
+    states (gathered to all ranks; rank 0 writes them) and rank 0's data position and log."""
+    tensors, doc = capture_rng(procs.device)
+    position, position_tensors = batches.position()
+    mine = ({k: v.cpu() for k, v in {**tensors, **position_tensors}.items()}, doc)
+    ranks: list[Any] = [mine]
+    if procs.distributed:
+        ranks = [None] * procs.world_size
+        torch.distributed.all_gather_object(ranks, mine)  # a transfer between ranks; nothing saved pickles
+    state = {
+        "step": step,
+        "world_size": procs.world_size,
+        "device": procs.device.type,
+        "sampler_seed": sampler_seed,
+        "batches": position,
+        "log": log.state(),
+        "rng": [d for _, d in ranks],
+    }
+    rng = {f"rank{r}.{k}": v for r, (t, _) in enumerate(ranks) for k, v in t.items()}
+    return state, rng
+
+
+def _write_run_doc(
+    out: Path,
+    cfg: TrainConfig,
+    sched: _Schedule,
+    policy: DiffusionPolicy,
+    data: _Data,
+    procs: _Processes,
+) -> None:
+    """``config.json``: what the run is (written first, before any step)."""
+    trainable = [p for p in policy.net.parameters() if p.requires_grad]
+    run_doc = {
+        "train": cfg.to_dict(),
+        "policy": policy.config.to_dict(),
+        "preset": cfg.preset,
+        # what the preset filled in (None fields of "train")
+        "resolved": {
+            "steps": sched.steps,
+            "batch_size": sched.batch_size,
+            "lr": sched.lr,
+            "eval_every": sched.eval_every,
+            "checkpoint_every": sched.checkpoint_every,
+            "warmup_steps": sched.warmup,
+            "primitive_balance": sched.balance,
+            "image_encoder": policy.config.image_encoder,
+        },
+        "world_size": procs.world_size,
+        "parameters": {
+            "trainable": sum(p.numel() for p in trainable),
+            "unet": sum(p.numel() for p in policy.net.unet.parameters()),
+            "total": sum(p.numel() for p in policy.net.parameters()),
+        },
+        "shape_meta": policy.shape_meta,
+        "env_args": data.meta["env_args"],
+        "train_windows": len(data.train),
+        "valid_windows": len(data.valid) if data.valid is not None else 0,
+    }
+    (out / "config.json").write_text(json.dumps(run_doc, indent=2, sort_keys=True))
+
+
+def _finish_run(
+    out: Path,
+    cfg: TrainConfig,
+    policy: DiffusionPolicy,
+    meta: Mapping[str, Any],
+    log: _MetricsLog,
+    result: TrainResult,
+) -> None:
+    """Final policy, loss plot, and ``done.json`` last (a run dir without it is incomplete)."""
+    policy.save(out / "policy.tmp", metadata={**meta, "steps_trained": result.steps})
+    shutil.rmtree(out / "policy", ignore_errors=True)
+    (out / "policy.tmp").rename(out / "policy")
+    plot_losses(
+        log.path, out / "loss.png", title=f"{cfg.preset} preset, {','.join(policy.config.modalities)}"
+    )
+    (out / DONE_FILE).write_text(json.dumps(result.to_dict(), indent=2))
+
+
+def train(
+    cfg: TrainConfig,
+    progress: bool = True,
+    dataset_factory: Callable[..., Dataset] | None = None,
+    labels: Mapping[str, np.ndarray] | None = None,
+) -> TrainResult:
+    """Train a DiffusionPolicy as ``cfg`` says (see the module docstring for what is written).
+
+    ``dataset_factory(**WindowDataset kwargs)`` replaces WindowDataset (tests); ``labels`` passes
+    in-memory segment labels instead of ``cfg.labels``. Under ``torchrun`` every rank calls this;
+    only rank 0 writes. A resumed run continues the interrupted one bit for bit on the same machine
+    (the checkpoint holds every generator's state and the data order's position).
+    """
+    t_start = time.time()
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)  # fewer threads than cores when others share the machine
+
+    # -- 1. setup: processes, schedule, run dir, seeds ----------------------------------------------
+    procs = _start_processes(cfg.device)
+    sched = _Schedule.of(cfg)
+    out = Path(cfg.out)
+    ckpt = _find_checkpoint(out) if cfg.resume else None
+    _check_out_dir(cfg, out, procs)
+    if cfg.resume and (done := finished_run(out, sched.steps)) is not None:
+        return TrainResult(**{k: done[k] for k in TrainResult.__dataclass_fields__ if k in done})
+    seed_rng(cfg.seed + procs.rank)
+
+    # -- 2. data: modalities, windows, normaliser statistics, frozen image features -----------------
+    policy_cfg = cfg.policy_config()
+    data = _load_data(cfg, policy_cfg, dataset_factory or _default_dataset_factory, labels)
+    r3m_state = None
+    if policy_cfg.image_encoder == "r3m":
+        r3m_state = _use_feature_cache(cfg, policy_cfg, data, procs, progress)
+
+    # -- 3. model: policy, optimiser, then the checkpoint's or --init-from's weights ----------------
+    policy = _build_policy(cfg, policy_cfg, data, r3m_state, procs.device)
+    opt = _make_optimizer(cfg, policy, sched.lr)
+    resumed = _resume_from(ckpt, out, policy, opt, data.meta, procs) if ckpt is not None else None
+    if cfg.init_from and ckpt is None:  # a resume continues its own weights instead
+        data.meta["init_steps_trained"] = init_weights(policy, cfg.init_from, procs.device)
+    start_step = resumed.step if resumed is not None else 0
+    # diffusion noise: different per rank (a checkpoint with RNG state replaces this below)
+    torch.manual_seed(cfg.seed + procs.rank + start_step)
+    net: torch.nn.Module = policy.net
+    if procs.distributed:
+        net = torch.nn.parallel.DistributedDataParallel(
+            policy.net, device_ids=[procs.device.index] if procs.device.type == "cuda" else None
+        )
+
+    # -- 4. run dir: config first, metrics continued on resume (rows after the checkpoint dropped) ---
+    metrics_path = out / "metrics.csv"
+    rows: list[dict[str, Any]] = []
+    if procs.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / DONE_FILE).unlink(missing_ok=True)
+        _write_run_doc(out, cfg, sched, policy, data, procs)
+        rows = _read_metrics(metrics_path, start_step)
+    log = _MetricsLog(metrics_path, rows, resumed.doc.get("log", {}) if resumed is not None else {})
+    val_indices = _evenly_spaced(len(data.valid), cfg.val_items) if data.valid is not None else []
+
+    # -- 5. batches: from the checkpoint's place in the data order, generators as they were there ----
+    exact = resumed is not None and resumed.exact
+    sampler_seed = int(resumed.doc["sampler_seed"]) if exact else cfg.seed + start_step
+    batches = _batch_stream(cfg, data.train, sched, procs, sampler_seed, start_step)
+    if exact:  # after the stream has started its epoch (BatchStream.resume says why)
+        batches.resume(resumed.doc["batches"], resumed.rank_tensors(procs.rank))
+        restore_rng(resumed.rank_tensors(procs.rank), resumed.doc["rng"][procs.rank], procs.device)
 
     # -- 6. the loop ---------------------------------------------------------------------------------
-    warmup = min(cfg.warmup_steps, max(1, steps // 10))  # 500 as Diffusion Policy, less for short runs
     bar = None
-    if is_main and progress:
-        from tqdm import tqdm
-
+    if procs.is_main and progress:
         bar = tqdm(
-            total=steps, initial=start_step, desc=f"train [{cfg.preset}]", unit="step", dynamic_ncols=True
+            total=sched.steps,
+            initial=start_step,
+            desc=f"train [{cfg.preset}]",
+            unit="step",
+            dynamic_ncols=True,
         )
     policy.net.train()
-    recent: list[float] = []
-    last_loss = float("nan")
-    val_loss: float | None = None
-    action_mse: float | None = None
     t_loop, steps_done = time.time(), 0
-    t_row, steps_at_row = t_loop, 0  # metrics.csv rate: training steps since the previous row only
-    for step in range(start_step, steps):
-        lr = _lr_at(step, base_lr, warmup, steps)
+    log.restart_clock(steps_done)
+    for step in range(start_step, sched.steps):
+        lr = _lr_at(step, sched.lr, sched.warmup, sched.steps)
         for group in opt.param_groups:
             group["lr"] = lr
-        batch = next(batches)
-        loss, _ = policy.compute_loss(batch, net=net)
+        loss, _ = policy.compute_loss(next(batches), net=net)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         policy.update_ema(step, cfg.ema_power, cfg.ema_max_decay)  # 0-based, as Diffusion Policy
-        last_loss = float(loss.detach())
-        if not math.isfinite(last_loss):
-            raise RuntimeError(f"training diverged: loss {last_loss} at step {step + 1}")
-        recent.append(last_loss)
+        log.add_loss(float(loss.detach()))
+        if not math.isfinite(log.train_loss):
+            raise RuntimeError(f"training diverged: loss {log.train_loss} at step {step + 1}")
         steps_done += 1
         done_step = step + 1
         if bar is not None:
             bar.update(1)
-            bar.set_postfix(loss=f"{last_loss:.4f}", lr=f"{lr:.1e}")
-        if not is_main:
-            continue
-        # -- logging, evaluation and checkpoints (rank 0 only; the others keep stepping) ---------
-        evaluate_now = done_step == steps or (eval_every > 0 and done_step % eval_every == 0)
-        logged = done_step % cfg.log_every == 0 or evaluate_now
+            bar.set_postfix(loss=f"{log.train_loss:.4f}", lr=f"{lr:.1e}")
+        # -- logging and evaluation (rank 0), checkpoints (every rank gives its generators' states) --
+        evaluate_now, checkpoint_now = sched.evaluates(done_step), sched.checkpoints(done_step)
+        logged = procs.is_main and (done_step % cfg.log_every == 0 or evaluate_now)
         if logged:
-            row: dict[str, Any] = {
-                "step": done_step,
-                "train_loss": f"{np.mean(recent):.6g}",
-                "lr": f"{lr:.6g}",
-                "steps_per_s": f"{(steps_done - steps_at_row) / max(1e-9, time.time() - t_row):.4g}",
-            }
-            recent = []
+            row = log.add_row(done_step, lr, steps_done)
             if evaluate_now and val_indices:
                 val_loss, action_mse = validation_metrics(
-                    policy, valid_ds, val_indices, VAL_BATCH, mse_items=cfg.mse_items
+                    policy, data.valid, val_indices, VAL_BATCH, mse_items=cfg.mse_items
                 )
-                row.update(val_loss=f"{val_loss:.6g}", action_mse=f"{action_mse:.6g}")
+                log.add_validation(row, val_loss, action_mse)
                 policy.net.train()
                 if bar is not None:
                     bar.write(f"step {done_step}: val loss {val_loss:.4f}, action MSE {action_mse:.4f}")
-            rows.append(row)
-        checkpoint_now = done_step == steps or (ckpt_every > 0 and done_step % ckpt_every == 0)
-        if checkpoint_now or evaluate_now:  # metrics beyond the checkpoint are trimmed on resume
-            _write_metrics(metrics_path, rows)
+        if procs.is_main and (checkpoint_now or evaluate_now):  # rows beyond the checkpoint go on resume
+            log.write()
         if checkpoint_now:
-            _write_checkpoint(out, policy, opt, done_step, meta)
+            state, rng = _checkpoint_state(done_step, batches, sampler_seed, log, procs)
+            if procs.is_main:
+                _write_checkpoint(out, policy, opt, data.meta, state, rng)
         if logged:
-            t_row, steps_at_row = time.time(), steps_done  # evaluation and checkpoint time left out
+            log.restart_clock(steps_done)  # evaluation and checkpoint time left out of the rate
     if bar is not None:
         bar.close()
     wall = time.time() - t_start
     sps = steps_done / max(1e-9, time.time() - t_loop)
 
     # -- 7. finish: final policy, plot, done marker (written last) ----------------------------------
-    if distributed:
+    if procs.distributed:
         torch.distributed.barrier()
     result = TrainResult(
         out=str(out),
         policy_dir=str(out / "policy"),
         preset=cfg.preset,
-        steps=steps,
-        train_loss=last_loss,
-        val_loss=val_loss,
-        action_mse=action_mse,
+        steps=sched.steps,
+        train_loss=log.train_loss,
+        val_loss=log.val_loss,
+        action_mse=log.action_mse,
         steps_per_s=sps,
         wall_s=wall,
-        world_size=world_size,
+        world_size=procs.world_size,
         policy=policy,
     )
-    for ds in (train_ds, valid_ds):  # release the HDF5 handles the datasets opened lazily
-        close = getattr(getattr(ds, "base", ds), "close", None)
-        if callable(close):
-            close()
-    if is_main:
+    data.close()
+    if procs.is_main:
         if steps_done == 0:  # resumed a run whose steps were all done: final files only
-            _write_metrics(metrics_path, rows)
-        policy.save(out / "policy.tmp", metadata={**meta, "steps_trained": steps})
-        shutil.rmtree(out / "policy", ignore_errors=True)
-        (out / "policy.tmp").rename(out / "policy")
-        plot_losses(
-            metrics_path, out / "loss.png", title=f"{cfg.preset} preset, {','.join(policy_cfg.modalities)}"
-        )
-        (out / DONE_FILE).write_text(json.dumps(result.to_dict(), indent=2))
+            log.write()
+        _finish_run(out, cfg, policy, data.meta, log, result)
     return result
 
 

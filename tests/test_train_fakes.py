@@ -1,17 +1,23 @@
-"""Test helpers (no tests here): a tiny demo file in the collect layout and an in-memory stand-in for
-WindowDataset that yields items in the agreed format, so policy/train tests need no simulator."""
+"""Test helpers (no tests here): a tiny demo file in the collect layout, an in-memory stand-in for
+WindowDataset that yields items in the agreed format, so policy/train tests need no simulator, and a
+WindowDataset that draws from every random generator and can kill the training process."""
 
 from __future__ import annotations
 
 import json
+import os
+import random
+import signal
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
 import torch
 
 from cmaskill.data import schema
+from cmaskill.data.dataset import WindowDataset
 from cmaskill_sim import names
 
 IMAGE_SIZE = 24  # small images keep the conv encoder cheap in tests
@@ -146,3 +152,35 @@ class FakeWindowDataset(torch.utils.data.Dataset):
         else:
             allv = np.concatenate([d["obs"][key] for d in self.demos]).reshape(-1, *self.shape_meta[key])
         return allv.min(0), allv.max(0)
+
+
+class RandomisedWindows(WindowDataset):
+    """WindowDataset whose actions get a small draw from torch's, numpy's and python's global
+    generators per item, so that a training run depends on every generator of the process that makes
+    its items (the trainer, or a DataLoader worker).
+
+    ``KILL`` (set it in the process that trains): {"items": n, "label": k or None}: the training
+    process is killed by SIGKILL when the process making training items (mask "train", label_subset
+    ``(k,)`` when k is given) starts its n-th one; a DataLoader worker kills its parent.
+    """
+
+    KILL: dict[str, Any] | None = None
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        kill = self.KILL
+        subset = kwargs.get("label_subset")
+        self.kill_at = None
+        if kill and kwargs.get("mask") == "train":
+            if kill.get("label") is None or tuple(subset or ()) == (kill["label"],):
+                self.kill_at = int(kill["items"])
+        self.made = 0
+
+    def __getitem__(self, i: int) -> dict:
+        self.made += 1
+        if self.made == self.kill_at:
+            in_worker = torch.utils.data.get_worker_info() is not None
+            os.kill(os.getppid() if in_worker else os.getpid(), signal.SIGKILL)
+        item = super().__getitem__(i)
+        jitter = 1e-3 * (float(torch.rand(())) + float(np.random.rand()) + random.random())
+        return {**item, "action": item["action"] + jitter}
