@@ -58,7 +58,8 @@ BUDGETS: dict[str, StudyBudget] = {
         preset="cpu",
         train_steps=30,
         policy=_SMOKE_POLICY,
-        train_options={"val_items": 16, "mse_items": 4, "eval_every": 0},
+        # checkpoints part-way (not only at the end), so that a resumed smoke study resumes mid-run
+        train_options={"val_items": 16, "mse_items": 4, "eval_every": 0, "checkpoint_every": 3},
         rollout_workers=1,  # two 40-step episodes: a worker pool's start-up would cost more than them
         batch_size=8,
         episodes=2,

@@ -933,10 +933,10 @@ def _batch_stream(
 class _MetricsLog:
     """The rows of ``metrics.csv`` (written by rank 0): per row the mean training loss since the
     previous row, the lr, the training rate since the previous row (evaluation and checkpoint time left
-    out) and, on evaluation rows, the validation metrics."""
+    out) and, on evaluation rows, the validation metrics. The other ranks keep only the last loss."""
 
-    def __init__(self, path: Path, rows: list[dict[str, Any]], saved: Mapping[str, Any]) -> None:
-        self.path, self.rows = path, rows
+    def __init__(self, path: Path, rows: list[dict[str, Any]], saved: Mapping[str, Any], main: bool) -> None:
+        self.path, self.rows, self.main = path, rows, main
         self.recent: list[float] = list(saved.get("recent_losses", []))  # losses since the last row
         self.train_loss = float(saved.get("train_loss", float("nan")))
         self.val_loss: float | None = saved.get("val_loss")
@@ -945,7 +945,8 @@ class _MetricsLog:
 
     def add_loss(self, loss: float) -> None:
         self.train_loss = loss
-        self.recent.append(loss)
+        if self.main:
+            self.recent.append(loss)
 
     def add_row(self, step: int, lr: float, steps_done: int) -> dict[str, Any]:
         row: dict[str, Any] = {
@@ -1116,7 +1117,8 @@ def train(
         (out / DONE_FILE).unlink(missing_ok=True)
         _write_run_doc(out, cfg, sched, policy, data, procs)
         rows = _read_metrics(metrics_path, start_step)
-    log = _MetricsLog(metrics_path, rows, resumed.doc.get("log", {}) if resumed is not None else {})
+    saved_log = resumed.doc.get("log", {}) if resumed is not None else {}
+    log = _MetricsLog(metrics_path, rows, saved_log, main=procs.is_main)
     val_indices = _evenly_spaced(len(data.valid), cfg.val_items) if data.valid is not None else []
 
     # -- 5. batches: from the checkpoint's place in the data order, generators as they were there ----

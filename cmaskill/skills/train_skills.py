@@ -74,7 +74,9 @@ class TrainSkillsConfig:
     selector: selector architecture/training and its switching rule.
     compare_windows: at most this many validation windows per primitive for the comparison.
     compare_draws: noise draws per window in the comparison (both sides get the same ones).
-    resume: keep skill runs that already finished (and resume unfinished ones).
+    resume: keep skill runs that already finished, continue an interrupted one from its checkpoint
+        (bit for bit, as ``cmaskill train --resume``) and train the selector again (it seeds itself,
+        so it comes out the same): the result equals an uninterrupted run's.
     """
 
     data: str
