@@ -109,6 +109,27 @@ def measure(cfg: EnvConfig, n: int, episodes: list[list[np.ndarray]]) -> dict[st
         env.close()
 
 
+def measure_reset(cfg: EnvConfig, repeats: int, steps: list[np.ndarray]) -> dict[str, list[float]]:
+    """Seconds (wall) per episode start, two ways: a fresh env (construct, reset, close: what the
+    project's runners do per episode) and ``reset(seed)`` of an env that has just run ``steps`` (it
+    rebuilds its world, so the seed's episode is the fresh env's bit for bit)."""
+    fresh, used = [], []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        env = OneLegEnv(config=cfg)
+        env.reset(seed=i)
+        fresh.append(time.perf_counter() - t0)
+        for a in steps:
+            env.step(a)
+        t0 = time.perf_counter()
+        env.reset(seed=i + 1)
+        used.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        env.close()
+        fresh[-1] += time.perf_counter() - t0
+    return {"fresh": fresh, "used": used}
+
+
 def calibration_steps_per_second(n: int = 2000) -> float:
     """REFERENCE's physics anchor (pybullet_data Panda + plane, 240 Hz, no control): ~27,000 steps/s."""
     import pybullet as p
@@ -167,6 +188,22 @@ def main() -> None:
             f"{profile:8s} {sub:12s} {obs:24s} {r['rate']:8.1f} {r['wall']:8.1f} {f'>={target:.0f}':>7s}"
             f" {1e3 / r['rate']:8.2f} {r['physics']:8.2f} {r['render']:7.2f} {r['tactile']:8.2f}"
             f" {r['python']:7.2f}  {ok}"
+        )
+    print(
+        "episode start, ms wall (min / median of 7): fresh env (construct + reset + close) vs reset of a used env"
+    )
+    warm = _actions(EnvConfig(), 30, 0)  # a used env has run the first 30 steps of an expert episode
+    configs = {
+        "2 cams + tactile": EnvConfig(image_size=args.image_size),
+        "no cameras": EnvConfig(cameras=(), tactile=False),
+    }
+    for label, cfg in configs.items():
+        r = measure_reset(cfg, 7, warm)
+        f, u = r["fresh"], r["used"]
+        print(
+            f"  {label:18s} fresh {1e3 * min(f):6.1f} / {1e3 * statistics.median(f):6.1f}   used"
+            f" {1e3 * min(u):6.1f} / {1e3 * statistics.median(u):6.1f}   used/fresh (medians)"
+            f" {statistics.median(u) / statistics.median(f):.2f}"
         )
     print("reference anchors (REFERENCE.md, this kind of machine):")
     print(f"  panda-gym PickAndPlace, 1 camera 96x96: {PANDA_GYM_ONE_CAMERA:8.1f} steps/s")

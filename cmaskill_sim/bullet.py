@@ -88,6 +88,13 @@ class BulletSim:
             deterministicOverlappingPairs=1, enableConeFriction=0, numSolverIterations=self.solver_iterations
         )
 
+    def reset_world(self) -> None:
+        """Remove every body, constraint and saved state: the world is as after connecting (the engine
+        parameters re-issued). Bodies loaded next get the ids they got the first time."""
+        self.client.resetSimulation()
+        self.bodies.clear()
+        self.configure()
+
     def save_state(self) -> int:
         """In-memory snapshot of the world (bodies, velocities, contact caches)."""
         return self.client.saveState()

@@ -224,6 +224,26 @@ class OneLegEnv(gym.Env):
         self.render_mode = render_mode
         cfg = self.config
         self.sim = BulletSim(cfg.timestep, solver_iterations=cfg.solver_iterations)
+        self._build_world()
+
+        size = cfg.image_size
+        spaces: dict[str, gym.Space] = {}
+        for cam in cfg.cameras:
+            spaces[cam] = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
+        spaces[names.PROPRIO] = gym.spaces.Box(-np.inf, np.inf, (names.PROPRIO_DIM,), np.float32)
+        if cfg.tactile:
+            spaces[names.TACTILE] = gym.spaces.Box(-np.inf, np.inf, (names.TACTILE_DIM,), np.float32)
+        spaces[names.PARTS_POSES] = gym.spaces.Box(-np.inf, np.inf, (names.PARTS_POSES_DIM,), np.float32)
+        self.observation_space = gym.spaces.Dict(spaces)
+        low = np.concatenate([EE_LOW, -np.ones(6), [0.0]]).astype(np.float32)
+        high = np.concatenate([EE_HIGH, np.ones(6), [GRIPPER_MAX]]).astype(np.float32)
+        self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
+
+    def _build_world(self) -> None:
+        """Load the bodies, constraints and sensors into the empty physics world, snapshot it, and run
+        one throw-away reset. A fresh env and every ``reset`` that rebuilds go through exactly this
+        sequence, which is what makes an episode depend on its seed only (see ``reset``)."""
+        cfg = self.config
         self.table = self.sim.load("table", "workspace_table.urdf", (0, 0, 0), fixed=True)
         self.fixture = self.sim.load("fixture", "fixture.urdf", (0, 0, 0), fixed=True)
         profile = PHYSICS_PROFILES[cfg.physics]
@@ -245,36 +265,27 @@ class OneLegEnv(gym.Env):
             cam: Camera(self.sim, cfg.camera_spec(cam), size, size, self.robot) for cam in names.CAMERAS
         }
         self.tactile = Tactile(self.sim, self.robot)
-        # Snapshot of the freshly built world: every reset starts from it, so an episode never
-        # inherits contact caches from the one before (bit-identical resets).
+        # Snapshot of the freshly built world: each reset starts from it (poses, velocities, contacts).
         self._fresh = self.sim.save_state()
-        self._steps = 0
-        self._stage = 0
-        self._success = False
         # One throw-away reset: the very first reset after building differs from later ones in the
-        # last bits (state the snapshot does not hold); after this one, every reset is identical.
+        # last bits (its restore is the world's first collision pass).
         self._reset_world(np.random.default_rng(0))
-
-        spaces: dict[str, gym.Space] = {}
-        for cam in cfg.cameras:
-            spaces[cam] = gym.spaces.Box(0, 255, (size, size, 3), np.uint8)
-        spaces[names.PROPRIO] = gym.spaces.Box(-np.inf, np.inf, (names.PROPRIO_DIM,), np.float32)
-        if cfg.tactile:
-            spaces[names.TACTILE] = gym.spaces.Box(-np.inf, np.inf, (names.TACTILE_DIM,), np.float32)
-        spaces[names.PARTS_POSES] = gym.spaces.Box(-np.inf, np.inf, (names.PARTS_POSES_DIM,), np.float32)
-        self.observation_space = gym.spaces.Dict(spaces)
-        low = np.concatenate([EE_LOW, -np.ones(6), [0.0]]).astype(np.float32)
-        high = np.concatenate([EE_HIGH, np.ones(6), [GRIPPER_MAX]]).astype(np.float32)
-        self.action_space = gym.spaces.Box(low, high, dtype=np.float32)
-
-        self._steps = 0
-        self._stage = 0
-        self._success = False
-        self._pad_forces: dict[int, tuple[float, float]] = {}
+        self._pristine = True  # nothing but the build and the throw-away reset has run in this world
 
     # ---- Gymnasium API ----------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode; the same seed gives the same episode on a fresh env and on a used one.
+
+        A used world is rebuilt first (``BulletSim.reset_world``, then ``_build_world``): restoring the
+        snapshot alone puts bodies back but not what the collision pipeline carries from the episodes
+        before (its pair cache, the order of its contact manifolds, which orders the solver's work), so
+        the same actions drifted apart in the last bits after some steps and then visibly.
+        """
         super().reset(seed=seed)
+        if not self._pristine:
+            self.sim.reset_world()
+            self._build_world()
+        self._pristine = False
         self._reset_world(self.np_random)
         return self._obs(), self._info()
 
@@ -434,7 +445,8 @@ class OneLegEnv(gym.Env):
 
     def _stud(self) -> dict[str, float] | None:
         """The upright leg whose stud tip is nearest a sleeve axis: offset and height in mm, tilt in deg
-        (None while every leg lies flat). Tells how close an insertion came, step by step."""
+        (None while every leg lies flat; ``info`` then has no ``stud`` key). Tells how close an
+        insertion came, step by step."""
         best = None
         for li in range(len(self.legs)):
             near = stud_near_sleeve(*self.screw.rel_pose(li))
@@ -449,11 +461,14 @@ class OneLegEnv(gym.Env):
         }
 
     def _info(self) -> dict[str, Any]:
-        return {
+        info: dict[str, Any] = {
             "success": bool(self._success),
             "stage": names.STAGES[self._stage],
             "stage_index": int(self._stage),
             "screw_turns": float(self.screw.turns()),
             "steps": int(self._steps),
-            "stud": self._stud(),
         }
+        stud = self._stud()
+        if stud is not None:  # absent, not None: Gymnasium's vector envs batch each key by one type
+            info["stud"] = stud
+        return info
