@@ -14,7 +14,6 @@ import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -48,22 +47,59 @@ def native_stdout_muted() -> Iterator[None]:
         os.close(saved)
 
 
-@dataclass(frozen=True)
 class Contact:
-    """One contact point, body A being the body queried (world frame, N)."""
+    """One contact point, body A being the body queried (world frame, N).
 
-    body_b: int
-    link_b: int
-    pos_on_a: np.ndarray  # (3,)
-    normal_on_b: np.ndarray  # (3,) points from B toward A
-    normal_force: float
-    friction: np.ndarray  # (3,) lateral friction force vector reported for this point
+    Wraps PyBullet's tuple; the vectors are built when read (the task checks only sum normal forces,
+    and most steps read no vector at all).
+    """
+
+    __slots__ = ("_c",)
+
+    def __init__(self, point: tuple) -> None:
+        self._c = point
+
+    @property
+    def body_b(self) -> int:
+        return self._c[2]
+
+    @property
+    def link_b(self) -> int:
+        return self._c[4]
+
+    @property
+    def pos_on_a(self) -> np.ndarray:
+        """(3,)"""
+        return np.array(self._c[5])
+
+    @property
+    def normal_on_b(self) -> np.ndarray:
+        """(3,) points from B toward A."""
+        return np.array(self._c[7])
+
+    @property
+    def normal_force(self) -> float:
+        return float(self._c[9])
+
+    @property
+    def friction(self) -> np.ndarray:
+        """(3,) lateral friction force vector reported for this point."""
+        c = self._c
+        return c[10] * np.array(c[11]) + c[12] * np.array(c[13])
 
 
 class BulletSim:
     """A PyBullet physics server plus a registry of bodies by name."""
 
-    def __init__(self, timestep: float, gravity: float = -9.81, solver_iterations: int = 50) -> None:
+    def __init__(
+        self,
+        timestep: float,
+        gravity: float = -9.81,
+        solver_iterations: int = 50,
+        solver_residual: float | None = None,
+    ) -> None:
+        """``solver_residual``: the constraint solver stops iterating once its squared residual is below
+        this (PyBullet's ``solverResidualThreshold``); None leaves PyBullet's default (1e-7)."""
         with native_stdout_muted():
             self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
         # Hot paths call pybullet directly with this id: BulletClient's per-call attribute wrapping
@@ -72,6 +108,7 @@ class BulletSim:
         self.timestep = float(timestep)
         self.gravity = float(gravity)
         self.solver_iterations = int(solver_iterations)
+        self.solver_residual = solver_residual
         self.bodies: dict[str, int] = {}
         self.configure()
 
@@ -87,6 +124,8 @@ class BulletSim:
         c.setPhysicsEngineParameter(
             deterministicOverlappingPairs=1, enableConeFriction=0, numSolverIterations=self.solver_iterations
         )
+        if self.solver_residual is not None:
+            c.setPhysicsEngineParameter(solverResidualThreshold=self.solver_residual)
 
     def reset_world(self) -> None:
         """Remove every body, constraint and saved state: the world is as after connecting (the engine
@@ -250,6 +289,11 @@ class BulletSim:
         )
         return np.array(s[4]), np.array(s[5]), np.array(s[6]), np.array(s[7])
 
+    def link_frame(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and quaternion xyzw (4,) of ``link``'s frame (no velocities: cheaper)."""
+        s = p.getLinkState(body, link, computeForwardKinematics=1, physicsClientId=self.cid)
+        return np.array(s[4]), np.array(s[5])
+
     def link_pose(self, body: int, link: int) -> tuple[np.ndarray, np.ndarray]:
         """World position (3,) and rotation matrix (3, 3) of ``link``'s frame (no velocities: cheaper)."""
         s = p.getLinkState(body, link, computeForwardKinematics=1, physicsClientId=self.cid)
@@ -281,11 +325,7 @@ class BulletSim:
             kwargs["linkIndexA"] = link_a
         if body_b is not None:
             kwargs["bodyB"] = body_b
-        out = []
-        for c in p.getContactPoints(**kwargs, physicsClientId=self.cid):
-            fric = c[10] * np.array(c[11]) + c[12] * np.array(c[13])
-            out.append(Contact(c[2], c[4], np.array(c[5]), np.array(c[7]), float(c[9]), fric))
-        return out
+        return [Contact(c) for c in p.getContactPoints(**kwargs, physicsClientId=self.cid)]
 
     def has_contact(self, body_a: int, body_b: int) -> bool:
         return len(p.getContactPoints(bodyA=body_a, bodyB=body_b, physicsClientId=self.cid)) > 0

@@ -223,7 +223,11 @@ class OneLegEnv(gym.Env):
             raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
         self.render_mode = render_mode
         cfg = self.config
-        self.sim = BulletSim(cfg.timestep, solver_iterations=cfg.solver_iterations)
+        self.sim = BulletSim(
+            cfg.timestep,
+            solver_iterations=cfg.solver_iterations,
+            solver_residual=PHYSICS_PROFILES[cfg.physics].get("solver_residual"),
+        )
         self._build_world()
 
         size = cfg.image_size
@@ -317,9 +321,10 @@ class OneLegEnv(gym.Env):
                 ik_update(min(1.0, (i + cfg.ik_every) / cfg.substeps))
             sim_step()
             screw_substep()
-        self.screw.check_engage()
+        poses = self._read_poses()
+        self.screw.check_engage(poses)
         self._steps += 1
-        self._update_task()
+        self._update_task(poses)
         terminated = self._success
         truncated = (not terminated) and self._steps >= cfg.max_steps
         return self._obs(), float(self._success), terminated, truncated, self._info()
@@ -365,6 +370,7 @@ class OneLegEnv(gym.Env):
             k += 13
         self.screw.set_state(state[k:])
         self.sim.configure()
+        self._poses = self._read_poses()
 
     # ---- internals --------------------------------------------------------------------------------
     def _check_action(self, action: Any) -> np.ndarray:
@@ -380,8 +386,16 @@ class OneLegEnv(gym.Env):
             )
         return a
 
-    def _update_task(self) -> None:
-        top_pos, top_quat = self.sim.base_pose(self.top)
+    def _read_poses(self) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """The parts' base poses (top first, then the legs), read once after the physics: the engagement
+        test, task checks, observation and info of a step all use these."""
+        return [self.sim.base_pose_tuple(body) for body in self.parts]
+
+    def _update_task(self, poses: list[tuple[tuple[float, ...], tuple[float, ...]]] | None = None) -> None:
+        """Stage and success from the world now; ``poses``: the parts' poses if just read (``_read_poses``).
+        The observation and info of the step use the same poses."""
+        self._poses = poses if poses is not None else self._read_poses()
+        top_pos, top_quat = self._poses[0]
         stage = 0
         if task.top_in_corner(top_pos, top_quat):
             stage = 1
@@ -392,7 +406,7 @@ class OneLegEnv(gym.Env):
         pads = [self._forces_by_body(LEFT_FINGER), self._forces_by_body(RIGHT_FINGER)]
         success = False
         for li, leg in enumerate(self.legs):
-            pos, quat = self.sim.base_pose(leg)
+            pos, quat = self._poses[1 + li]
             forces = (pads[0].get(leg, 0.0), pads[1].get(leg, 0.0))
             # The table-contact query only matters once the pads squeeze a lifted leg (leg_held's other
             # two conditions), so it is skipped otherwise.
@@ -436,11 +450,9 @@ class OneLegEnv(gym.Env):
         ).astype(np.float32)
         if self.config.tactile:
             obs[names.TACTILE] = self.tactile.read(self._finger_contacts)
-        poses = []
-        for body in self.parts:
-            p_, q_ = self.sim.base_pose(body)
-            poses.append(np.concatenate([p_, q_]))
-        obs[names.PARTS_POSES] = np.concatenate(poses).astype(np.float32)
+        obs[names.PARTS_POSES] = np.array(
+            [v for pos, quat in self._poses for v in (*pos, *quat)], dtype=np.float64
+        ).astype(np.float32)
         return obs
 
     def _stud(self) -> dict[str, float] | None:
@@ -448,8 +460,8 @@ class OneLegEnv(gym.Env):
         (None while every leg lies flat; ``info`` then has no ``stud`` key). Tells how close an
         insertion came, step by step."""
         best = None
-        for li in range(len(self.legs)):
-            near = stud_near_sleeve(*self.screw.rel_pose(li))
+        for rel in self.screw.rel_poses(self._poses):
+            near = stud_near_sleeve(*rel)
             if near is not None and (best is None or near[0] < best[0]):
                 best = near
         if best is None:

@@ -170,7 +170,9 @@ def rot6d_to_quat(r6: np.ndarray) -> np.ndarray:
 def rotation_error(m_target: np.ndarray, m_current: np.ndarray) -> np.ndarray:
     """Axis-angle vector (3,) in the world frame that rotates ``m_current`` onto ``m_target``."""
     r = np.asarray(m_target) @ np.asarray(m_current).T
-    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    # np.clip((np.trace(r) - 1) / 2, -1, 1) in scalar operations (it runs several times a step): the
+    # trace summed left to right as numpy does, min/max for clip; bit-identical (checked by a test).
+    cos = min(max((r[0, 0] + r[1, 1] + r[2, 2] - 1.0) / 2.0, -1.0), 1.0)
     angle = np.arccos(cos)
     v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
     if angle < 1e-6:

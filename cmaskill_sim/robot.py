@@ -7,6 +7,7 @@ robot base frame (= world frame here); positions are clipped to FurnitureBench's
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,12 +112,10 @@ class PandaRobot:
         return float(qf.sum())
 
     def hand_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        pos, quat, _, _ = self.sim.link_state(self.body, HAND_LINK)
-        return pos, quat
+        return self.sim.link_frame(self.body, HAND_LINK)
 
     def finger_pose(self, link: int) -> tuple[np.ndarray, np.ndarray]:
-        pos, quat, _, _ = self.sim.link_state(self.body, link)
-        return pos, quat
+        return self.sim.link_frame(self.body, link)
 
     def get_state(self) -> np.ndarray:
         """Joint positions and velocities (9 + 9), commanded arm joints (7), gripper width target,
@@ -179,7 +178,8 @@ class PandaRobot:
         pos, rot = self.sim.link_pose(self.body, EE_LINK)
         e_pos = tgt_pos - pos
         e_rot = rotation_error(tgt_rot, rot)
-        n_pos, n_rot = np.linalg.norm(e_pos), np.linalg.norm(e_rot)
+        # np.linalg.norm of a vector is sqrt(x.dot(x)); called directly here (the same numbers, less overhead)
+        n_pos, n_rot = math.sqrt(e_pos.dot(e_pos)), math.sqrt(e_rot.dot(e_rot))
         if n_pos > cfg.max_step_pos:
             e_pos *= cfg.max_step_pos / n_pos
         if n_rot > cfg.max_step_rot:

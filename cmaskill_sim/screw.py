@@ -32,6 +32,8 @@ from cmaskill_sim.assets_gen import HOLE_OFFSET, LEG_BODY_LEN, SLEEVE_HEIGHT, ST
 from cmaskill_sim.bullet import BulletSim
 from cmaskill_sim.geometry import quat_to_matrix, wrap_angle
 
+# A base pose as PyBullet gives it: position (3,) and quaternion xyzw (4,), tuples or arrays.
+Pose = tuple[tuple[float, ...] | np.ndarray, tuple[float, ...] | np.ndarray]
 LEAD = 0.0094  # m of descent per turn
 # Leg centre above the top's centre when assembled: stud fully in the sleeve, body on the sleeve rim.
 ASSEMBLED_Z = TOP_HEIGHT / 2 + LEG_BODY_LEN / 2
@@ -136,6 +138,14 @@ class ScrewCoupling:
         lp, lq = self.sim.base_pose(self.legs[leg_index])
         return leg_in_top(tp, tq, lp, lq)
 
+    def rel_poses(self, poses: list[Pose]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``rel_pose`` of every leg (the same numbers) from the parts' base poses ``poses`` (top first,
+        then the legs), the top's rotation computed once."""
+        (tp, tq), legs = poses[0], poses[1:]
+        r_t = quat_to_matrix(tq).T
+        tp = np.asarray(tp)
+        return [(r_t @ (np.asarray(lp) - tp), r_t @ quat_to_matrix(lq)) for lp, lq in legs]
+
     def engaged_leg(self, leg_index: int) -> bool:
         return any(c.leg == leg_index for c in self.couplings.values())
 
@@ -160,20 +170,27 @@ class ScrewCoupling:
     def begin_step(self) -> None:
         """Note which legs start this env step with the stud tip above the catch depth (call before the
         substeps; within one step only, so snapshots need no extra state)."""
+        tp, tq = self.sim.base_pose_tuple(self.top)
+        r_t, tp = quat_to_matrix(tq).T, np.asarray(tp)
+        # the leg's height in the top's frame, computed as rel_pose does (same numbers)
         self._above_at_start = [
-            float(self.rel_pose(li)[0][2]) - ASSEMBLED_Z > H_MAX for li in range(len(self.legs))
+            float((r_t @ (np.asarray(self.sim.base_pose_tuple(leg)[0]) - tp))[2]) - ASSEMBLED_Z > H_MAX
+            for leg in self.legs
         ]
 
-    def check_engage(self) -> None:
-        """Engage any aligned leg whose stud is in a free sleeve (call after the physics substeps)."""
-        (tx, ty, tz), (qx, qy, qz, qw) = self.sim.base_pose_tuple(self.top)
+    def check_engage(self, poses: list[Pose] | None = None) -> None:
+        """Engage any aligned leg whose stud is in a free sleeve (call after the physics substeps).
+        ``poses``: the parts' base poses (top first, then the legs) if already read after them."""
+        if poses is None:
+            poses = [self.sim.base_pose_tuple(b) for b in (self.top, *self.legs)]
+        (tx, ty, tz), (qx, qy, qz, qw) = poses[0]
         # The top's z axis (third column of its rotation matrix), for the cheap pre-tests below.
         zx, zy, zz = 2 * (qx * qz + qy * qw), 2 * (qy * qz - qx * qw), 1 - 2 * (qx * qx + qy * qy)
         reach2 = _ENGAGE_REACH * _ENGAGE_REACH
         for li in range(len(self.legs)):
             if self.engaged_leg(li):
                 continue
-            (lx, ly, lz), (ax, ay, az, aw) = self.sim.base_pose_tuple(self.legs[li])
+            (lx, ly, lz), (ax, ay, az, aw) = poses[1 + li]
             dx, dy, dz = lx - tx, ly - ty, lz - tz
             if dx * dx + dy * dy + dz * dz > reach2:
                 continue
@@ -184,7 +201,7 @@ class ScrewCoupling:
                 continue
             if zx * dx + zy * dy + zz * dz < ASSEMBLED_Z - 0.003 - 0.001:
                 continue
-            rel_pos, rel_rot = self.rel_pose(li)
+            rel_pos, rel_rot = leg_in_top(*poses[0], *poses[1 + li])
             if rel_rot[2, 2] < self._cos_tol:
                 continue
             tip = rel_pos + rel_rot @ np.array([0.0, 0.0, STUD_TIP_Z])

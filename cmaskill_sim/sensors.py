@@ -21,7 +21,7 @@ import numpy as np
 from cmaskill_sim import names
 from cmaskill_sim.assets_gen import COLORS, FINGER_LEN, PAD_HALF_X, PAD_LEN
 from cmaskill_sim.bullet import BulletSim, Contact
-from cmaskill_sim.geometry import inverse_transform_point, quat_to_matrix, transform_point
+from cmaskill_sim.geometry import quat_to_matrix, transform_point
 from cmaskill_sim.robot import LEFT_FINGER, RIGHT_FINGER, VISUAL_IS_COLLISION_LINKS, PandaRobot
 
 # The workspace table is painted into the background (it has no visual shape; see BulletSim.render).
@@ -179,11 +179,12 @@ class Tactile:
             return out.astype(np.float32)
         pos, quat = self.robot.finger_pose(link)
         rot = quat_to_matrix(quat)
+        pos = np.asarray(pos)
         uv = np.empty((len(contacts), 2))
         force = np.empty(len(contacts))
         shear = np.zeros(3)
         for i, c in enumerate(contacts):
-            local = inverse_transform_point(pos, quat, c.pos_on_a)
+            local = (c.pos_on_a - pos) @ rot  # geometry.inverse_transform_point, rot computed once
             # Pad coordinates in taxel units: column across the pad, row from the tip.
             uv[i] = (
                 (local[0] + PAD_HALF_X) / (2 * PAD_HALF_X) * names.TAXEL_COLS,

@@ -8,7 +8,7 @@ import pytest
 from cmaskill_sim import names
 from cmaskill_sim.env import PHYSICS_PROFILES, EnvConfig, OneLegEnv, _action_rot6d_to_matrix
 from cmaskill_sim.errors import UserError
-from cmaskill_sim.geometry import rot6d_to_matrix
+from cmaskill_sim.geometry import quat_to_matrix, rot6d_to_matrix, rotation_error
 from cmaskill_sim.robot import ARM_JOINTS
 
 
@@ -24,6 +24,32 @@ def test_action_rot6d_fast_path_is_bit_identical() -> None:
     ]
     for c in cases:
         assert np.array_equal(_action_rot6d_to_matrix(c), rot6d_to_matrix(c)), c
+
+
+def _rotation_error_numpy(m_target: np.ndarray, m_current: np.ndarray) -> np.ndarray:
+    """geometry.rotation_error as first written (np.trace, np.clip): the reference for its scalar form."""
+    r = m_target @ m_current.T
+    angle = np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))
+    v = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    if angle < 1e-6:
+        return 0.5 * v
+    if np.pi - angle < 1e-4:
+        k = int(np.argmax(np.diag(r)))
+        return (r[:, k] + np.eye(3)[:, k]) / np.sqrt(max(2.0 * (1.0 + r[k, k]), 1e-9)) * angle
+    return v * (angle / (2.0 * np.sin(angle)))
+
+
+def test_rotation_error_scalar_form_is_bit_identical() -> None:
+    rng = np.random.default_rng(0)
+    for scale in (1e-8, 1e-4, 1e-2, 1.0, 10.0):  # near-identity, small, large and ~180 deg rotations
+        for _ in range(2000):
+            q1 = rng.normal(size=4)
+            q2 = q1 + scale * rng.normal(size=4)
+            a = quat_to_matrix(q1 / np.linalg.norm(q1))
+            b = quat_to_matrix(q2 / np.linalg.norm(q2))
+            assert np.array_equal(rotation_error(a, b), _rotation_error_numpy(a, b))
+    flip = np.diag([1.0, -1.0, -1.0])  # exactly 180 deg
+    assert np.array_equal(rotation_error(flip, np.eye(3)), _rotation_error_numpy(flip, np.eye(3)))
 
 
 def test_frustum_culling_leaves_images_unchanged_and_restores_colours() -> None:
