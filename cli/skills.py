@@ -68,7 +68,11 @@ def train_skills_cmd(
     compare_draws: int = typer.Option(
         8, help="Noise draws per validation window in the --baseline comparison (same for both sides)."
     ),
-    resume: bool = typer.Option(False, "--resume", help="Keep finished skill runs and continue unfinished ones bit for bit (the selector is retrained)."),
+    resume: bool = typer.Option(
+        False,
+        "--resume",
+        help="Keep finished skill runs and continue unfinished ones bit for bit (the selector is retrained).",
+    ),
     plan: bool = typer.Option(
         False, "--plan", help="Only check the inputs and print each skill's steps, frames and modalities."
     ),

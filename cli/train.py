@@ -32,7 +32,9 @@ def train_cmd(
         "runs/train", help="Run directory (config.json, checkpoint/, metrics.csv, loss.png, policy/)."
     ),
     resume: bool = typer.Option(
-        False, "--resume", help="Continue the run in --out from its last checkpoint: the same run as uninterrupted, bit for bit on one machine (with more --steps, train it on further)."
+        False,
+        "--resume",
+        help="Continue the run in --out from its last checkpoint: the same run as uninterrupted, bit for bit on one machine (with more --steps, train it on further).",
     ),
     eval_every: int = typer.Option(
         None, help="Steps between validation evaluations (default: the preset's)."

@@ -107,7 +107,10 @@ class StudyConfig:
 
     budget: str = helped("cpu", help="smoke (minutes), cpu (default, hours on a laptop) or paper (GPU).")
     out: str = helped("study", help="Study folder: data, runs, analysis, figures, report.md/.html.")
-    resume: bool = helped(False, help="Continue a study in OUT: finished stages are skipped, an interrupted training continues bit for bit.")
+    resume: bool = helped(
+        False,
+        help="Continue a study in OUT: finished stages are skipped, an interrupted training continues bit for bit.",
+    )
     seed: int = helped(0, help="Collect seed (rollouts use unseen seeds from 100000 + SEED).")
     workers: int | str = helped("auto", help="Collect/rollout worker processes ('auto' = CPU count).")
     device: str = helped("auto", help="Torch device for training: auto, cpu or cuda.")
