@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import html
 import json
+import multiprocessing
 import os
 import platform
 import shutil
 import subprocess
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,6 +68,9 @@ class StudyBudget:
     tsne_points: int = 1500
     selector_epochs: int = 30
     select_ks: tuple[int, ...] = tuple(range(2, 13))
+    # train the hierarchies' skills side by side, one process and one thread each: on a 2-core CPU two
+    # single-thread trainings make more steps per second together than one on two threads
+    concurrent_skills: bool = False
 
 
 BUDGETS: dict[str, StudyBudget] = {
@@ -88,7 +93,9 @@ BUDGETS: dict[str, StudyBudget] = {
         select_ks=(2, 3, 4),
     ),
     # The default: the `cpu` preset's model and steps on 50 demos, then half as many again per arm.
-    "cpu": StudyBudget(demos=50, image_size=96, preset="cpu", base_steps=None, extra_steps=None),
+    "cpu": StudyBudget(
+        demos=50, image_size=96, preset="cpu", base_steps=None, extra_steps=None, concurrent_skills=True
+    ),
     # The paper's network sizes and 1.2 M steps per arm (800 k base + 400 k): weeks on a CPU; use a GPU.
     "paper": StudyBudget(demos=50, image_size=96, preset="paper", base_steps=800_000, extra_steps=400_000),
 }
@@ -139,6 +146,7 @@ class Study:
     config: StudyConfig
     root: Path
     state: dict[str, Any]
+    threads: int | None = None  # torch threads of the trainings (None = torch's default)
 
     @property
     def data(self) -> Path:
@@ -309,7 +317,11 @@ def _skills_config(s: Study, variant: str) -> Any:
         batch_size=b.batch_size,
         device=s.config.device,
         seed=s.config.seed,
-        train_options={**b.train_options, **({"policy": dict(b.policy)} if b.policy else {})},
+        train_options={
+            **b.train_options,
+            **({"policy": dict(b.policy)} if b.policy else {}),
+            **({"threads": s.threads} if s.threads else {}),
+        },
         selector=SelectorConfig(epochs=b.selector_epochs),
         resume=out.exists(),
     )
@@ -323,21 +335,40 @@ def attention_selection(s: Study) -> list[dict[str, Any]]:
     return [{"skill": p.name, "modalities": p.modalities} for p in plans]
 
 
+def _skills_skip(s: Study, variant: str) -> dict[str, Any] | None:
+    """The skipped-stage record of a hierarchy that needs no training of its own, else None."""
+    if variant != "attention":
+        return None
+    selection = attention_selection(s)
+    if all(set(sel["modalities"]) == set(names.MODALITIES) for sel in selection):
+        return _skipped(
+            "the attention selection rule keeps all four modalities for every skill, so the "
+            "attention-selected hierarchy is the expert-label hierarchy",
+            selection=selection,
+        )
+    return None
+
+
 def _train_skills(variant: str) -> Callable[[Study], dict[str, Any]]:
     def stage(s: Study) -> dict[str, Any]:
         from cmaskill.skills.train_skills import train_skills  # torch: loaded only when a training stage runs
 
-        if variant == "attention":
-            selection = attention_selection(s)
-            if all(set(sel["modalities"]) == set(names.MODALITIES) for sel in selection):
-                return _skipped(
-                    "the attention selection rule keeps all four modalities for every skill, so the "
-                    "attention-selected hierarchy is the expert-label hierarchy",
-                    selection=selection,
-                )
-        return train_skills(_skills_config(s, variant))
+        return _skills_skip(s, variant) or train_skills(_skills_config(s, variant))
 
     return stage
+
+
+def _skills_in_worker(
+    config: dict[str, Any], root: str, state: dict[str, Any], variant: str, threads: int
+) -> tuple[dict[str, Any], float, bool]:
+    """One hierarchy's train-skills in a worker process: (summary, wall seconds, output reused)."""
+    from cmaskill.skills.train_skills import train_skills  # torch: loaded only when a training stage runs
+
+    study = Study(StudyConfig(**config), Path(root), state, threads=threads)
+    reused = _finished_output_present(study, f"train_skills_{variant}")
+    t0 = time.perf_counter()
+    summary = train_skills(_skills_config(study, variant), progress=False)
+    return summary, time.perf_counter() - t0, reused
 
 
 def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
@@ -498,28 +529,86 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
             if progress:
                 print(f"[reproduce] {name}: done earlier, skipped")
             continue
+        if name.startswith("train_skills_") and config.sizes.concurrent_skills:
+            _train_skills_concurrently(study, progress)
+            continue
         if progress:
             print(f"[reproduce] {name} ...", flush=True)
         reused = _finished_output_present(study, name)
         t0 = time.perf_counter()
         summary = run(study)
-        state["stages"][name] = {
-            "wall_s": round(time.perf_counter() - t0, 2),
-            "commit": state["versions"]["commit"],
-            "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-            # a stage that found its output complete (an earlier run, or one copied in) only re-read it:
-            # its wall time here is not the work's; the output's own record is kept beside it
-            "reused_output": reused or (name == "collect" and summary.get("new_attempts") == 0),
-            "output_wall_s": _output_wall_s(name, summary),
-            "summary": summary,
-        }
-        study.save()
-        if progress:
-            print(f"[reproduce] {name}: {state['stages'][name]['wall_s']:.1f} s", flush=True)
+        _record(study, name, summary, time.perf_counter() - t0, reused, progress)
     report = write_report(study)
     if progress:
         print(f"[reproduce] report: {report} (and {report.with_suffix('.html')})")
     return report
+
+
+def _record(
+    study: Study,
+    name: str,
+    summary: dict[str, Any],
+    wall_s: float,
+    reused: bool,
+    progress: bool,
+    concurrent_with: list[str] | None = None,
+) -> None:
+    study.state["stages"][name] = {
+        "wall_s": round(wall_s, 2),
+        "commit": study.state["versions"]["commit"],
+        "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        # a stage that found its output complete (an earlier run, or one copied in) only re-read it:
+        # its wall time here is not the work's; the output's own record is kept beside it
+        "reused_output": reused or (name == "collect" and summary.get("new_attempts") == 0),
+        "output_wall_s": _output_wall_s(name, summary),
+        **({"concurrent_with": concurrent_with} if concurrent_with else {}),
+        "summary": summary,
+    }
+    study.save()
+    if progress:
+        print(f"[reproduce] {name}: {wall_s:.1f} s", flush=True)
+
+
+def _train_skills_concurrently(study: Study, progress: bool) -> None:
+    """Every pending train-skills stage at once, one process and an equal share of the cores each."""
+    pending = [n for n, _ in STAGES if n.startswith("train_skills_") and n not in study.state["stages"]]
+    runnable = []
+    for name in pending:
+        t0 = time.perf_counter()
+        skip = _skills_skip(study, name.removeprefix("train_skills_"))
+        if skip is not None:
+            _record(study, name, skip, time.perf_counter() - t0, False, progress)
+        else:
+            runnable.append(name)
+    if not runnable:
+        return
+    threads = max(1, (os.cpu_count() or 1) // len(runnable))
+    if progress:
+        print(f"[reproduce] {', '.join(runnable)} side by side, {threads} thread(s) each ...", flush=True)
+    cfg, root = asdict(study.config), str(study.root)
+    with ProcessPoolExecutor(len(runnable), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {
+            pool.submit(
+                _skills_in_worker, cfg, root, study.state, n.removeprefix("train_skills_"), threads
+            ): n
+            for n in runnable
+        }
+        for future in futures:  # recorded in stage order; each keeps its own wall time
+            summary, wall_s, reused = future.result()
+            others = [n for n in runnable if n != futures[future]]
+            _record(study, futures[future], summary, wall_s, reused, progress, concurrent_with=others)
+
+
+def _study_wall_s(stages: dict[str, dict[str, Any]]) -> float:
+    """The study's wall time from its stages': stages run side by side count once (the longest)."""
+    total, seen = 0.0, set()
+    for name, v in stages.items():
+        if name in seen:
+            continue
+        group = [name, *v.get("concurrent_with", [])]
+        seen.update(group)
+        total += max(stages[n]["wall_s"] for n in group if n in stages)
+    return total
 
 
 def _unseen_seed(config: StudyConfig) -> int:
@@ -822,17 +911,19 @@ def _report_blocks(study: Study) -> list[Block]:
     for name in [n for n, _ in STAGES if n in st]:  # pipeline order, also for stages redone later
         v = st[name]
         note = "skipped: " + v["summary"]["reason"] if is_skipped(v) else ""
+        if v.get("concurrent_with"):
+            note = f"ran side by side with {', '.join(v['concurrent_with'])}"
         if v.get("reused_output"):
             own = v.get("output_wall_s")
             note = "output found complete and reused" + (f"; its own run took {own:.0f} s" if own else "")
         rows.append(
             [name, v["wall_s"], v.get("commit", "not recorded"), v.get("finished", "not recorded"), note]
         )
-    total_s = sum(st[n]["wall_s"] for n, _ in STAGES if n in st)
+    total_s = _study_wall_s(st)
     blocks += [
         ("h", 2, "Stages"),
         _table(["stage", "wall time (s)", "commit", "finished", "note"], rows),
-        ("p", f"All stages: {total_s / 60:.1f} min."),
+        ("p", f"The whole study: {total_s / 60:.1f} min (stages run side by side counted once)."),
     ]
     ver = study.state.get("versions", {})
     blocks.append(("p", "Versions: " + ", ".join(f"{k} {v}" for k, v in ver.items())))

@@ -3,28 +3,33 @@ training, attention, segmentation, skills, rollouts) and the report shows each o
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import pytest
 
 from cli.main import run
+from cmaskill import study
 from cmaskill.study import STAGES
 from cmaskill.train import lr_at
 
 
 @pytest.fixture(scope="module")
 def smoke_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The smoke study with the hierarchies' skills trained side by side, as the `cpu` budget does."""
     out = tmp_path_factory.mktemp("study") / "smoke"
-    assert (
-        run(["reproduce", "--budget", "smoke", "--out", str(out), "--workers", "2", "--device", "cpu"]) == 0
-    )
+    side_by_side = dataclasses.replace(study.BUDGETS["smoke"], concurrent_skills=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(study.BUDGETS, "smoke", side_by_side)
+        args = ["reproduce", "--budget", "smoke", "--out", str(out), "--workers", "2", "--device", "cpu"]
+        assert run(args) == 0
     return out
 
 
 def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
     state = json.loads((smoke_study / "study.json").read_text())
-    assert list(state["stages"]) == [name for name, _ in STAGES]
+    assert set(state["stages"]) == {name for name, _ in STAGES}
     assert state["stages"]["collect"]["summary"]["successful_demos"] == 4
     assert not any(v["reused_output"] for v in state["stages"].values())  # all computed here
     assert all(v["commit"] and v["finished"] for v in state["stages"].values())
@@ -77,6 +82,22 @@ def test_both_arms_get_the_same_total_budget_from_one_base(smoke_study: Path) ->
     assert min(steps_logged) <= 20 and max(steps_logged) == 32  # the base's rows, then the continuation
     base_cfg = json.loads((smoke_study / "runs" / "base" / "config.json").read_text())["resolved"]
     assert skills["skill_lr"] == pytest.approx(lr_at(20, base_cfg["lr"], base_cfg["warmup_steps"], 32))
+
+
+def test_the_hierarchies_trained_side_by_side_one_thread_each(smoke_study: Path) -> None:
+    stages = json.loads((smoke_study / "study.json").read_text())["stages"]
+    expert, unsupervised = stages["train_skills_expert"], stages["train_skills_unsupervised"]
+    assert expert["concurrent_with"] == ["train_skills_unsupervised"]
+    assert unsupervised["concurrent_with"] == ["train_skills_expert"]
+    for variant in ("expert", "unsupervised"):
+        skill_dir = next((smoke_study / "runs" / f"skills_{variant}").glob("skill_0_*"))
+        assert json.loads((skill_dir / "config.json").read_text())["train"]["threads"] == 1
+    # the study's wall time counts the two once: the longer of them
+    total = study._study_wall_s(stages)
+    assert total == pytest.approx(
+        sum(v["wall_s"] for v in stages.values()) - min(expert["wall_s"], unsupervised["wall_s"])
+    )
+    assert "ran side by side with train_skills_unsupervised" in (smoke_study / "report.md").read_text()
 
 
 def test_resume_skips_finished_stages(smoke_study: Path, capsys: pytest.CaptureFixture[str]) -> None:
