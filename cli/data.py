@@ -14,6 +14,7 @@ from cmaskill.data.merge import merge_demo_files
 from cmaskill.data.replay import ReplayConfig
 from cmaskill.data.replay import replay as run_replay
 from cmaskill.errors import UserError
+from cmaskill.improve.snippets import SnippetSettings, snippet_source
 from cmaskill.improve.takeover import TakeoverSettings, takeover_source
 
 
@@ -32,6 +33,7 @@ def collect(
     takeover: str | None = option(TakeoverSettings, "policy", "--takeover", default=None),
     takeover_min_offset: float = option(TakeoverSettings, "min_offset_mm", "--takeover-min-offset"),
     takeover_above: float | None = option(TakeoverSettings, "above_rim_mm", "--takeover-above"),
+    snippets: int | None = option(SnippetSettings, "per_demo", "--snippets", default=None),
     keep_failures: bool = option(CollectConfig, "keep_failures"),
     live_images: bool = option(CollectConfig, "live_images"),
     max_attempts: int | None = option(CollectConfig, "max_attempts"),
@@ -45,11 +47,15 @@ def collect(
         raise UserError(
             "--takeover-above needs --takeover RUN (the policy whose approach the expert takes over)"
         )
+    if takeover is not None and snippets is not None:
+        raise UserError("choose one of --takeover and --snippets, not both")
     source = EXPERT_SOURCE
     if takeover is not None:
         source = takeover_source(
             TakeoverSettings(policy=takeover, min_offset_mm=takeover_min_offset, above_rim_mm=takeover_above)
         )
+    if snippets is not None:
+        source = snippet_source(SnippetSettings(per_demo=snippets, first_seed=seed))
     cfg = CollectConfig(
         n=n,
         out=out,
@@ -80,7 +86,7 @@ def collect(
             + (f" ({cpu:.1f} worker CPU s per demo)" if cpu else "")
             + f"; {s['file_bytes'] / 1e6:.1f} MB"
         )
-        if s["failure_reasons"] and takeover is not None:
+        if s["failure_reasons"] and (takeover is not None or snippets is not None):
             typer.echo(
                 "failed attempts: " + "; ".join(f"{n} {why}" for why, n in s["failure_reasons"].items())
             )

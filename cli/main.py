@@ -18,6 +18,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "cli.analysis",  # attend, segment
     "cli.skills",  # train-skills
     "cli.rollout",  # rollout [--hierarchical], compare
+    "cli.improve",  # improve
     "cli.study",  # reproduce
     "cli.info_version",  # version
 )

@@ -85,17 +85,26 @@ def checkpoint_env_kwargs(spec: Any) -> dict[str, Any]:
 def training_seeds(path: str | Path) -> set[int] | None:
     """Env seeds of the demos a checkpoint was trained on (None when the data file is gone).
 
-    Demo seeds are the collection seed plus each demo's attempt index (see cmaskill.data.collect).
+    Each demo records its seed; a demo without one has the collection seed plus its attempt index (see
+    cmaskill.data.collect). The recorded seeds count in merged files, whose demos come from several
+    collections (e.g. a policy's own rollouts added by `cmaskill improve`).
     """
     meta = _read(path).get("metadata", {})
     data = meta.get("data")
     seed0 = meta.get("env_args", {}).get("collection", {}).get("seed")
-    if not data or seed0 is None or not Path(data).is_file():
+    if not data or not Path(data).is_file():
         return None
     try:
         with h5py.File(data, "r", locking=False) as f:
             group = f[schema.DATA]
-            return {int(seed0) + int(group[d].attrs.get(schema.DEMO_ATTEMPT, -1)) for d in group}
+            seeds = set()
+            for d in group:
+                attrs = group[d].attrs
+                if schema.DEMO_SEED in attrs:
+                    seeds.add(int(attrs[schema.DEMO_SEED]))
+                elif seed0 is not None:
+                    seeds.add(int(seed0) + int(attrs.get(schema.DEMO_ATTEMPT, -1)))
+            return seeds or None
     except (OSError, KeyError):
         return None
 

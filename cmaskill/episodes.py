@@ -48,6 +48,10 @@ DEFAULT_ENV_FACTORY = "cmaskill_sim.env:OneLegEnv"
 HARD_STEP_CAP = 100_000
 # Default first seed for learned policies: far above any collect seed (collect uses seed + attempt).
 UNSEEN_SEED_BASE = 100_000
+# First seed of the episodes a learned policy runs to make its own training demos (cmaskill improve):
+# evaluations use seeds in [UNSEEN_SEED_BASE, IMPROVE_SEED_BASE), so a policy never trains on an
+# evaluation episode's initial configuration.
+IMPROVE_SEED_BASE = 500_000
 
 
 class Policy(Protocol):
@@ -188,6 +192,21 @@ def describe_policy_spec(spec: PolicySpec) -> dict[str, Any]:
     """The fields a rollout result adds for ``spec`` (the kind's ``describe``; none: no fields)."""
     hook = policy_kind(spec).describe
     return dict(resolve(hook)(spec)) if hook is not None else {}
+
+
+_CACHED: dict[str, Policy] = {}  # policies built by ``cached_policy`` in this process
+
+
+def cached_policy(spec: PolicySpec) -> Policy:
+    """The policy of ``spec``, built once per process and then reused (a collect source's worker runs
+    many episodes of one policy; loading a checkpoint per episode would cost more than the episode).
+    Learned policies loaded here run torch on one thread: the workers already share the cores."""
+    key = json.dumps(spec.to_dict(), sort_keys=True)
+    if key not in _CACHED:
+        _CACHED[key] = make_policy(spec)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(1)
+    return _CACHED[key]
 
 
 def policy_training_seeds(spec: PolicySpec) -> set[int] | None:

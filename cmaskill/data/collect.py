@@ -428,6 +428,8 @@ def collect(
             if not episode.success:  # why, where the source says (e.g. a takeover whose policy did not miss)
                 why = str(episode.info.get("failure", "the episode did not succeed"))
                 reasons[why] = reasons.get(why, 0) + 1
+            if episode.source is None:
+                episode.source = source.name
             with _DeferSignals():
                 if episode.success or cfg.keep_failures:
                     writer.append(episode, attempt)

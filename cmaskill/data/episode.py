@@ -33,6 +33,8 @@ class Episode:
     # (N,) uint8, 1 on the steps of a deliberate mistake (collect --recovery); None = none in the episode
     deliberate: np.ndarray | None = None
     cpu_s: float = 0.0  # CPU seconds the source spent (for the summary; never written to the file)
+    # what made the demo (schema.SOURCE_*); None: the collect source's name (``collect`` fills it in)
+    source: str | None = None
 
     @property
     def num_samples(self) -> int:

@@ -64,3 +64,15 @@ def json_attr(value: Any) -> Any:
         return json.loads(value)
     except (TypeError, ValueError):
         return value
+
+
+def demo_source(group: h5py.Group) -> str:
+    """What made a demo (``schema.SOURCE_*``): its ``source`` attribute; for a demo written before
+    demos recorded it, "takeover" when its info records a takeover, else "expert"."""
+    source = group.attrs.get(schema.DEMO_SOURCE)
+    if source is not None:
+        return source.decode() if isinstance(source, bytes) else str(source)
+    info = json_attr(group.attrs.get("info", "{}"))
+    if isinstance(info, dict) and isinstance(info.get("takeover"), dict):
+        return schema.SOURCE_TAKEOVER
+    return schema.SOURCE_EXPERT

@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 
 from cmaskill.data import schema
-from cmaskill.data.files import open_demo_file
+from cmaskill.data.files import demo_source, open_demo_file
 from cmaskill_sim import names
 
 
@@ -45,7 +45,8 @@ def _runs(labels: np.ndarray) -> list[tuple[int, int]]:
 def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Summary of a demo file as a JSON-able dict.
 
-    Keys: path, file_bytes, format_version, demos, samples (total, min/mean/max per demo), keys
+    Keys: path, file_bytes, format_version, demos, sources (demos by what made them: expert, takeover,
+    policy, snippet), samples (total, min/mean/max per demo), keys
     ({"actions": {shape (per step), dtype, demos (how many have it)}, "obs/<k>": ...}), primitives
     (per name: steps, segments, mean_duration_steps / _s) when labels exist, masks ({name: count}),
     env_args, attrs (other data attrs), warnings (inconsistencies). UserError if not readable.
@@ -62,6 +63,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
         recovery = 0  # demos whose expert missed an insertion on purpose and retried (collect --recovery)
         takeovers = 0  # demos a learned policy began and the expert finished (collect --takeover)
         early_takeovers = 0  # of those, taken over before contact (--takeover-above)
+        sources: dict[str, int] = defaultdict(int)  # demos by what made them (schema.SOURCE_*)
         for d in demos:
             grp = data[d]
             if not isinstance(grp, h5py.Group):
@@ -78,6 +80,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
                 n = 0
             lengths.append(int(n))
             success += bool(grp.attrs.get(schema.DEMO_SUCCESS, True))
+            sources[demo_source(grp)] += 1
             info = _attr(grp.attrs.get("info", "{}"))
             expert = info.get("expert") if isinstance(info, dict) else None
             recovery += isinstance(expert, dict) and expert.get("insert_misses", 0) > 0
@@ -150,6 +153,7 @@ def describe(path: str | os.PathLike[str]) -> dict[str, Any]:
             "recovery_demos": recovery,
             "takeover_demos": takeovers,
             "early_takeover_demos": early_takeovers,
+            "sources": dict(sorted(sources.items(), key=lambda kv: (-kv[1], kv[0]))),
             "attempts": attrs.get(schema.ATTEMPTS),
             "samples": {
                 "total": int(arr.sum()),
@@ -185,6 +189,11 @@ def format_description(desc: dict[str, Any]) -> str:
                 f" ({desc.get('early_takeover_demos', 0)} taken over before contact, the others at a miss)"
             ]
             if desc.get("takeover_demos")
+            else []
+        ),
+        *(
+            ["sources: " + ", ".join(f"{k} {v}" for k, v in desc["sources"].items())]
+            if desc.get("sources")
             else []
         ),
         f"samples: {s['total']} total, per demo min {s['min']} / mean {s['mean']} / max {s['max']}"

@@ -4,7 +4,7 @@ Layout::
 
     data/                       attrs: total, env_args (JSON), format_version, attempts, failures,
                                        primitive_names (JSON), collect_settings (JSON), action_units
-      demo_<i>/                 attrs: num_samples, seed, attempt, success
+      demo_<i>/                 attrs: num_samples, seed, attempt, success, source
         actions   (N, 10) float32   absolute end-effector targets in env units (NOT in [-1, 1])
         rewards   (N,)    float32
         dones     (N,)    uint8
@@ -46,6 +46,13 @@ NUM_SAMPLES = "num_samples"  # per demo (robomimic)
 DEMO_SEED = "seed"  # per demo: the env/expert seed that produced it
 DEMO_ATTEMPT = "attempt"  # per demo: attempt index (seed = collect seed + attempt)
 DEMO_SUCCESS = "success"  # per demo: bool
+# per demo: what made it, the name of the collect source (demo files written before 2026-12-21 lack it;
+# ``cmaskill.data.files.demo_source`` infers theirs)
+DEMO_SOURCE = "source"
+SOURCE_EXPERT = "expert"  # the scripted expert from reset to the end (collect)
+SOURCE_TAKEOVER = "takeover"  # a learned policy's episode finished by the expert (collect --takeover)
+SOURCE_POLICY = "policy"  # a learned policy's own successful episode (cmaskill improve)
+SOURCE_SNIPPET = "snippet"  # a short expert correction near the insertion (collect --snippets)
 
 TOTAL = "total"  # data attr (robomimic): sum of num_samples over demos
 ENV_ARGS = "env_args"  # data attr (robomimic): JSON {env_name, type, env_kwargs, ...}

@@ -225,6 +225,8 @@ class DemoWriter:
         grp.attrs[schema.DEMO_SEED] = int(episode.seed)
         grp.attrs[schema.DEMO_ATTEMPT] = int(attempt)
         grp.attrs[schema.DEMO_SUCCESS] = bool(episode.success)
+        if episode.source is not None:
+            grp.attrs[schema.DEMO_SOURCE] = str(episode.source)
         if episode.info:
             grp.attrs["info"] = json.dumps(episode.info, sort_keys=True, default=str)
 

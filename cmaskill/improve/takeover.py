@@ -25,7 +25,6 @@ expert did not finish, counts as a failed attempt (nothing is written).
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -41,9 +40,9 @@ from cmaskill.episodes import (
     PolicySpec,
     Recorder,
     Step,
+    cached_policy,
     check_expert,
     episode_env,
-    make_policy,
     reset_policy,
     run_episode,
 )
@@ -150,16 +149,8 @@ def check_takeover(cfg: CollectConfig, expert_kwargs: dict[str, Any]) -> None:
     check_expert({k: v for k, v in expert_kwargs.items() if k != KEY})
 
 
-_POLICIES: dict[str, Policy] = {}  # one loaded policy per worker process
-
-
 def _policy(settings: TakeoverSettings) -> Policy:
-    key = str(Path(settings.policy).resolve())
-    if key not in _POLICIES:
-        _POLICIES[key] = make_policy(settings.spec())
-        if "torch" in sys.modules:  # a learned policy loaded torch: the workers already use the cores
-            sys.modules["torch"].set_num_threads(1)
-    return _POLICIES[key]
+    return cached_policy(settings.spec())  # one loaded policy per worker process
 
 
 class _Takeover(Recorder):
