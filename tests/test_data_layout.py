@@ -201,3 +201,18 @@ def test_diff_files_sees_a_changed_value(demo_file: Path, tmp_path: Path) -> Non
     with h5py.File(copy, "a") as f:
         f["data/demo_1/actions"][3, 2] += 1.0
     assert diff_files(demo_file, copy) == ["data/demo_1/actions: data differs"]
+
+
+def test_each_demo_records_its_source_and_info_counts_them(demo_file: Path, tmp_path: Path) -> None:
+    """Demos carry the name of the collect source that made them; a demo written before demos
+    recorded it counts as the expert's, or as a takeover when its info records one."""
+    desc = describe(demo_file)
+    assert desc["sources"] == {"fake": desc["demos"]}
+    assert f"sources: fake {desc['demos']}" in format_description(desc)
+    old = tmp_path / "old.h5"
+    shutil.copy(demo_file, old)
+    with h5py.File(old, "a") as f:
+        for d in schema.sorted_demo_names(f["data"].keys()):
+            del f["data"][d].attrs[schema.DEMO_SOURCE]
+        f["data/demo_0"].attrs["info"] = json.dumps({"takeover": {"takeover_step": 3}})
+    assert describe(old)["sources"] == {schema.SOURCE_EXPERT: desc["demos"] - 1, schema.SOURCE_TAKEOVER: 1}

@@ -146,7 +146,7 @@ def _units(root: Path) -> tuple[str, list[_Unit], dict[str, Any]]:
     """(kind, the policies a round fine-tunes, the policy's training env settings) of run ``root``."""
     if not root.is_dir():
         raise UserError(
-            f"--policy {root}: no such run dir; give a `cmaskill train` or `train-skills` run dir"
+            f"--policy {root} is not a run dir; give a `cmaskill train` or `train-skills` run dir"
         )
     if (root / MANIFEST_FILE).is_file():
         manifest = read_manifest(root)
