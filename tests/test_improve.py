@@ -35,7 +35,9 @@ from cmaskill.train import TrainConfig, train
 from cmaskill_sim import names
 
 ROOT = Path(__file__).resolve().parents[1]
+# the study's smoke networks, sampling one chunk per plan with 2 DDIM steps (cheap closed-loop steps)
 TINY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
+TINY |= {"plan_samples": 1, "num_inference_steps": 2}
 TRAIN = {"batch_size": 8, "val_items": 16, "mse_items": 4, "eval_every": 0, "threads": 1, "device": "cpu"}
 ROUND_KEYS = {"round", "seeds", "rollouts", "successes", "demos_added", "steps", "wall_s"}
 

@@ -14,8 +14,8 @@ from cmaskill_sim import names
 
 @pytest.mark.parametrize(
     ("seed", "expert"),
-    [(3, {}), (5, {"recovery": 1.0}), (8, {"insert_offset": 0.006})],
-    ids=["clean", "deliberate-miss", "carry-offset"],
+    [(3, {}), (5, {"recovery": 1.0}), (8, {"noise": 0.003})],
+    ids=["clean", "deliberate-miss", "action-noise"],
 )
 def test_the_rule_agrees_with_the_experts_labels(seed: int, expert: dict) -> None:
     with episode_env({"cameras": (), "randomness": "low"}) as env:

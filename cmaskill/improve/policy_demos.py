@@ -27,8 +27,7 @@ from cmaskill.data.episode import Episode, EpisodeRecorder
 from cmaskill.episodes import Policy, PolicySpec, cached_policy, episode_env, run_episode
 from cmaskill.errors import UserError
 from cmaskill.improve.labels import agreement, primitive_labels
-from cmaskill.rollout import policy_spec_from_arg
-from cmaskill.skills.hierarchical import MANIFEST_FILE
+from cmaskill.improve.runs import run_spec, settings_from_dict
 from cmaskill_sim import names
 
 KEY = "policy"  # the expert_kwargs entry holding the PolicyDemoSettings (recorded in the file's settings)
@@ -49,17 +48,10 @@ class PolicyDemoSettings:
 
     @classmethod
     def from_dict(cls, settings: dict[str, Any]) -> PolicyDemoSettings:
-        try:
-            return cls(**settings)
-        except TypeError as exc:
-            raise UserError(f"bad policy-demo settings {settings}: {exc}") from None
-
-    @property
-    def hierarchical(self) -> bool:
-        return (Path(self.policy) / MANIFEST_FILE).is_file()
+        return settings_from_dict(cls, settings, "policy-demo")
 
     def spec(self) -> PolicySpec:
-        return policy_spec_from_arg(self.policy, hierarchical=self.hierarchical)
+        return run_spec(self.policy)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -79,10 +71,8 @@ def policy_source(settings: PolicyDemoSettings) -> EpisodeSource:
 
 def check_policy_source(cfg: CollectConfig, expert_kwargs: dict[str, Any]) -> None:
     """The source's check (in the parent process): no expert options, and a loadable policy."""
-    if cfg.recovery or cfg.insert_offset or cfg.noise:
-        raise UserError(
-            "a policy's own demos take no expert options: drop --recovery, --insert-offset, --noise"
-        )
+    if cfg.recovery or cfg.noise:
+        raise UserError("a policy's own demos take no expert options: drop --recovery and --noise")
     _policy(PolicyDemoSettings.from_dict(expert_kwargs[KEY]))  # a bad run: one line now, not per worker
 
 

@@ -21,7 +21,10 @@ Round r (1, 2, ...), all of it inside ``OUT/round_<r>/``:
 
 A round with no successful rollout adds nothing: the next round starts from the same data and policy.
 ``OUT/improve.json`` records the settings and, once a round is complete, the round
-(``{"rounds": [{"round", "seeds", "rollouts", "successes", "demos_added", "steps", "wall_s", ...}]}``).
+(``{"rounds": [{"round", "seeds", "rollouts", "successes", "demos_added", "steps", "wall_s", ...}]}``:
+``seeds`` the first and last env seed, ``steps`` the fine-tuning steps, ``wall_s`` the round's seconds
+in the process that finished it, ``resumed`` whether an earlier process began it, ``data`` and
+``policy`` the round's training file and policy relative to OUT, or None when it added nothing).
 ``--resume`` continues after a kill or Ctrl-C: finished rounds are never redone, the unfinished one
 continues where its files stand (collect resumes its file, training its checkpoint).
 """
@@ -71,8 +74,8 @@ class ImproveConfig:
         "expert labels (a hierarchy: every skill and the selector are fine-tuned)."
     )
     data: str = helped(
-        help="The demo file the policy was trained on (or one of the same env settings); each round's "
-        "demos are added to it in a new file."
+        help="The demo file the policy was trained on (or one of the same env settings; the rounds roll out "
+        "at its randomness); each round's demos are added to it in a new file."
     )
     out: str = helped(help="Folder of the rounds: improve.json, round_<r>/ (never an input).")
     rounds: int = helped(1, help="Rounds to run (with --resume: the total wanted).")
@@ -302,8 +305,8 @@ def _write_state(out: Path, state: dict[str, Any]) -> None:
 
 def _current(cfg: ImproveConfig, state: dict[str, Any]) -> tuple[Path, Path]:
     """(policy, training file) the next round starts from."""
-    out = Path(cfg.out)
-    policy, data = Path(cfg.policy), Path(cfg.data)
+    out = Path(cfg.out).resolve()
+    policy, data = Path(cfg.policy).resolve(), Path(cfg.data).resolve()
     for rec in state["rounds"]:
         policy = out / rec["policy"] if rec["policy"] else policy
         data = out / rec["data"] if rec["data"] else data
@@ -316,7 +319,7 @@ def _rollouts(cfg: ImproveConfig, r: int, policy: Path, env_kwargs: dict[str, An
     collect_cfg = CollectConfig(
         n=cfg.episodes,
         max_attempts=cfg.episodes,
-        out=str(Path(cfg.out) / f"round_{r}" / ROLLOUTS),
+        out=str(Path(cfg.out).resolve() / f"round_{r}" / ROLLOUTS),
         seed=seeds.start,
         randomness=env.pop("randomness"),
         image_size=env.pop("image_size"),
@@ -390,7 +393,7 @@ def _finetune_round(
     done = [u.steps + sum(rec["unit_steps"][i] for rec in state["rounds"]) for i, u in enumerate(units)]
     shares = split_budget(steps, [u.steps or 1 for u in units], "matched") if len(units) > 1 else [steps]
     lrs = [_continued_lr(u, d, s) for u, d, s in zip(units, done, shares, strict=True)]
-    target = Path(cfg.out) / f"round_{r}" / POLICY_DIR
+    target = Path(cfg.out).resolve() / f"round_{r}" / POLICY_DIR
     results = []
     for unit, s, lr in zip(units, shares, lrs, strict=True):
         if progress:
@@ -453,7 +456,7 @@ def improve(cfg: ImproveConfig, progress: bool = True) -> dict[str, Any]:
     written; KeyboardInterrupt (Ctrl-C, or a collect interrupted by SIGTERM) leaves every finished
     round and the unfinished round's files for ``--resume``."""
     state = plan(cfg)
-    out = Path(cfg.out)
+    out = Path(cfg.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     _write_state(out, state)
     _, env_kwargs = _data_env(Path(cfg.data))

@@ -39,6 +39,7 @@ from cmaskill.data.collect import CollectConfig, EpisodeSource, render_from_stat
 from cmaskill.data.episode import Episode, EpisodeRecorder
 from cmaskill.episodes import Recorder, Step, check_expert, episode_env, run_episode
 from cmaskill.errors import UserError
+from cmaskill.improve.runs import settings_from_dict
 from cmaskill.options import helped
 from cmaskill_sim import names
 from cmaskill_sim.expert import ScriptedExpert
@@ -97,10 +98,7 @@ class SnippetSettings:
 
     @classmethod
     def from_dict(cls, settings: dict[str, Any]) -> SnippetSettings:
-        try:
-            return cls(**settings)
-        except TypeError as exc:
-            raise UserError(f"bad snippet settings {settings}: {exc}") from None
+        return settings_from_dict(cls, settings, "snippet")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

@@ -47,7 +47,7 @@ from cmaskill.episodes import (
     run_episode,
 )
 from cmaskill.errors import UserError
-from cmaskill.rollout import policy_spec_from_arg
+from cmaskill.improve.runs import is_hierarchy, run_spec, settings_from_dict
 from cmaskill_sim import names
 from cmaskill_sim.expert import ScriptedExpert
 
@@ -106,17 +106,14 @@ class TakeoverSettings:
     @classmethod
     def from_dict(cls, settings: dict[str, Any]) -> TakeoverSettings:
         """Settings from a dict (e.g. a file's recorded ones); UserError for an unknown field."""
-        try:
-            return cls(**settings)
-        except TypeError as exc:
-            raise UserError(f"bad takeover settings {settings}: {exc}") from None
+        return settings_from_dict(cls, settings, "takeover")
 
     @property
     def hierarchical(self) -> bool:
-        return (Path(self.policy) / "skills.json").is_file()
+        return is_hierarchy(self.policy)
 
     def spec(self) -> PolicySpec:
-        return policy_spec_from_arg(self.policy, hierarchical=self.hierarchical)
+        return run_spec(self.policy)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
