@@ -13,9 +13,9 @@ lowered into the sleeve) and the snippet ends ``after_steps`` steps after the th
 
 The demo written is the perturbation (labelled ``insert``, marked ``deliberate``: with
 `train --deliberate skip` its actions are never imitated; its frames give the first windows their
-observation history) and the expert's correction (labelled by the expert, ``insert``), 10-40 steps in
-all, with ``source`` "snippet" and ``info["snippet"]`` saying where it branched and how far off the
-axis the correction started. A snippet whose correction does not insert within ``max_steps``, whose
+observation history) and the expert's correction (labelled by the expert, ``insert``): about 10
+steps (at most ``perturb_steps + max_steps + after_steps``), with ``source`` "snippet" and
+``info["snippet"]`` saying where it branched and how far off the axis the correction started. A snippet whose correction does not insert within ``max_steps``, whose
 thread catches during the perturbation, or whose expert episode never reaches the insertion, is a
 failed attempt.
 
