@@ -25,7 +25,6 @@ expert did not finish, counts as a failed attempt (nothing is written).
 
 from __future__ import annotations
 
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -41,14 +40,14 @@ from cmaskill.episodes import (
     PolicySpec,
     Recorder,
     Step,
+    cached_policy,
     check_expert,
     episode_env,
-    make_policy,
     reset_policy,
     run_episode,
 )
 from cmaskill.errors import UserError
-from cmaskill.rollout import policy_spec_from_arg
+from cmaskill.improve.runs import is_hierarchy, run_spec, settings_from_dict
 from cmaskill_sim import names
 from cmaskill_sim.expert import ScriptedExpert
 
@@ -107,17 +106,14 @@ class TakeoverSettings:
     @classmethod
     def from_dict(cls, settings: dict[str, Any]) -> TakeoverSettings:
         """Settings from a dict (e.g. a file's recorded ones); UserError for an unknown field."""
-        try:
-            return cls(**settings)
-        except TypeError as exc:
-            raise UserError(f"bad takeover settings {settings}: {exc}") from None
+        return settings_from_dict(cls, settings, "takeover")
 
     @property
     def hierarchical(self) -> bool:
-        return (Path(self.policy) / "skills.json").is_file()
+        return is_hierarchy(self.policy)
 
     def spec(self) -> PolicySpec:
-        return policy_spec_from_arg(self.policy, hierarchical=self.hierarchical)
+        return run_spec(self.policy)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -149,16 +145,8 @@ def check_takeover(cfg: CollectConfig, expert_kwargs: dict[str, Any]) -> None:
     check_expert({k: v for k, v in expert_kwargs.items() if k != KEY})
 
 
-_POLICIES: dict[str, Policy] = {}  # one loaded policy per worker process
-
-
 def _policy(settings: TakeoverSettings) -> Policy:
-    key = str(Path(settings.policy).resolve())
-    if key not in _POLICIES:
-        _POLICIES[key] = make_policy(settings.spec())
-        if "torch" in sys.modules:  # a learned policy loaded torch: the workers already use the cores
-            sys.modules["torch"].set_num_threads(1)
-    return _POLICIES[key]
+    return cached_policy(settings.spec())  # one loaded policy per worker process
 
 
 class _Takeover(Recorder):
