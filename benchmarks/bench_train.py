@@ -1,18 +1,24 @@
-"""Training and inference speed of the CMA diffusion policy, against REFERENCE.md's figures.
+"""Training and inference speed of the CMA diffusion policy, as ratios to a reference measured in the same run.
 
-    python benchmarks/bench_train.py            # all figures (about 2 minutes on 2 cores)
-    python benchmarks/bench_train.py --quick    # fewer repetitions
-    python benchmarks/bench_train.py --json out.json
+    python benchmarks/bench_train.py            # every figure (a few minutes on 2 cores)
+    python benchmarks/bench_train.py --quick    # the cpu-preset figures, fewer repetitions
+    python benchmarks/bench_train.py --threads 1 --json out.json
 
-Figures (batch 32, horizon 16, obs steps 2, fused AdamW step, torch's default thread count):
-- U-Net only (global cond 1024, as the reference measurement): s/step at [256,512,1024] and
-  [64,128,256], with the ratio to the reference (1.0 s and 94 ms measured here on the reference class).
-- Whole policy training step (encoders + CMA + U-Net + EMA update) on in-memory batches:
-  ``cpu`` preset (conv encoder on 96x96 images, U-Net [64,128,256]) and ``paper`` preset (cached
-  frozen R3M features + U-Net [256,512,1024]). Data loading is not included (see bench_data.py).
-- Inference: action-chunk latency at batch 1 with the default DDIM steps (target <= 60 ms at cpu),
-  one noise draw per plan and 8 (``rollout --plan-samples 8``, the medoid plan).
-- R3M ResNet-18 feature extraction, frames/s at 96x96 (the one-off cost the feature cache saves).
+The reference is a plain Diffusion-Policy-sized ConditionalUnet1D (benchmarks/reference_unet.py: the
+reference class's structure and exact parameter count, nn.Conv1d -> GroupNorm -> Mish blocks, default
+AdamW), one training step at batch 32, horizon 16, global condition 1024. Every figure is timed in
+rounds that interleave it with that reference step, so both see the same machine load, and is printed
+as min and median milliseconds and as the ratio of its min / median to the reference's min / median.
+
+Figures (batch 32, horizon 16, obs steps 2, torch's default thread count unless --threads):
+- U-Net only: cmaskill's ConditionalUnet1D step (fused AdamW, as cmaskill.train) at the reference size.
+- Policy training step (encoders + CMA + U-Net + fused AdamW + EMA update) on in-memory batches at
+  the ``cpu`` preset (conv encoder on 96x96 images, U-Net [64,128,256]); data loading not included
+  (see bench_data.py). Opt-in numerics (PolicyConfig fields, off by default) are timed beside it.
+- Inference: one plan at batch 1 with the default 10 DDIM steps, one noise draw and the ``cpu``
+  preset's 8 (the medoid plan), raw pixels in.
+- Without --quick, the same at the ``paper`` size (cached R3M features, U-Net [256,512,1024]) against
+  the reference at that size, and the R3M feature extraction and its cache.
 """
 
 from __future__ import annotations
@@ -24,50 +30,72 @@ import time
 from collections.abc import Callable
 
 import torch
+from reference_unet import reference_train_step
 
 from cmaskill.models.unet import ConditionalUnet1D
 from cmaskill.policy import DiffusionPolicy, PolicyConfig
 from cmaskill.train import PRESETS
 from cmaskill_sim import names
 
-CONSENSUS_DRAWS = 8  # rollout --plan-samples 8: the medoid of 8 chunks per plan
-REFERENCE_S_PER_STEP = {(256, 512, 1024): 1.0, (64, 128, 256): 0.094}
+CONSENSUS_DRAWS = 8  # the cpu preset's plan_samples: the medoid of 8 chunks per plan
 IMAGE = 96
 BATCH = 32
+SIZES = {"cpu": (64, 128, 256), "paper": (256, 512, 1024)}
 
 
-def timed(fn: Callable[[], None], reps: int, warmup: int = 2) -> float:
-    """Median seconds per call after ``warmup`` calls."""
-    for _ in range(warmup):
-        fn()
-    times = []
+def rounds(figures: dict[str, Callable[[], object]], reps: int, warmup: int = 2) -> dict[str, list[float]]:
+    """Seconds per call of each figure, ``reps`` rounds that each call every figure once (in order)."""
+    for fn in figures.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in figures}
     for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        for name, fn in figures.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return times
 
 
-def unet_step(down_dims: tuple[int, ...], reps: int) -> float:
+def report(times: dict[str, list[float]], reference: str, results: dict[str, object]) -> None:
+    """Print each figure as min / median ms and its ratios to ``reference``; add them to ``results``."""
+    ref_min, ref_med = min(times[reference]), statistics.median(times[reference])
+    for name, ts in times.items():
+        lo, med = min(ts), statistics.median(ts)
+        results[name] = {
+            "min_ms": lo * 1000,
+            "median_ms": med * 1000,
+            "ratio_min": lo / ref_min,
+            "ratio_median": med / ref_med,
+            "reps": len(ts),
+        }
+        print(
+            f"  {name:58s} {lo * 1000:8.1f} / {med * 1000:8.1f} ms   "
+            f"{lo / ref_min:5.2f}x / {med / ref_med:5.2f}x the reference",
+            flush=True,
+        )
+
+
+def unet_step(down_dims: tuple[int, ...]) -> Callable[[], None]:
+    """cmaskill's U-Net training step on the reference's inputs (fused AdamW, as cmaskill.train)."""
     torch.manual_seed(0)
     unet = ConditionalUnet1D(10, 1024, 128, down_dims, 5, 8, True)
-    opt = torch.optim.AdamW(unet.parameters(), lr=1e-4)
-    x, cond = torch.randn(BATCH, 16, 10), torch.randn(BATCH, 1024)
+    opt = torch.optim.AdamW(unet.parameters(), lr=1e-4, fused=True)
+    x, cond, noise = torch.randn(BATCH, 16, 10), torch.randn(BATCH, 1024), torch.randn(BATCH, 16, 10)
     t = torch.randint(0, 100, (BATCH,))
 
     def step() -> None:
-        loss = torch.nn.functional.mse_loss(unet(x, t, cond), x)
+        loss = torch.nn.functional.mse_loss(unet(x, t, cond), noise)
         opt.zero_grad()
         loss.backward()
         opt.step()
 
-    return timed(step, reps)
+    return step
 
 
-def make_policy(preset: str) -> DiffusionPolicy:
+def make_policy(preset: str, **overrides: object) -> DiffusionPolicy:
     torch.manual_seed(0)
-    values = dict(PRESETS[preset]["policy"])
-    cfg = PolicyConfig(**values)
+    cfg = PolicyConfig(**{**dict(PRESETS[preset]["policy"]), **overrides})
     shapes = {
         names.FRONT_RGB: [IMAGE, IMAGE, 3],
         names.WRIST_RGB: [IMAGE, IMAGE, 3],
@@ -78,23 +106,25 @@ def make_policy(preset: str) -> DiffusionPolicy:
 
 
 def batch_for(policy: DiffusionPolicy, batch: int, features: bool) -> dict:
+    g = torch.Generator().manual_seed(0)
     obs = {}
     for m in policy.config.modalities:
         if m in names.CAMERAS:
             obs[m] = (
-                torch.randn(batch, 2, 512)
+                torch.randn(batch, 2, 512, generator=g)
                 if features
-                else torch.randint(0, 256, (batch, 2, IMAGE, IMAGE, 3), dtype=torch.uint8)
+                else torch.randint(0, 256, (batch, 2, IMAGE, IMAGE, 3), dtype=torch.uint8, generator=g)
             )
         else:
-            obs[m] = torch.randn(batch, 2, policy.shape_meta[m][0])
-    return {"obs": obs, "action": torch.randn(batch, 16, 10)}
+            obs[m] = torch.randn(batch, 2, policy.shape_meta[m][0], generator=g)
+    return {"obs": obs, "action": torch.rand(batch, 16, 10, generator=g) * 2 - 1}
 
 
-def policy_step(preset: str, reps: int) -> float:
-    policy = make_policy(preset)
-    features = policy.config.image_encoder == "r3m"
-    batch = batch_for(policy, BATCH, features)
+def policy_step(preset: str, **overrides: object) -> Callable[[], None]:
+    """One training step as cmaskill.train runs it: loss, backward, fused AdamW, EMA update."""
+    policy = make_policy(preset, **overrides)
+    policy.net.train()
+    batch = batch_for(policy, BATCH, policy.config.image_encoder == "r3m")
     opt = torch.optim.AdamW(  # fused, as cmaskill.train uses
         [p for p in policy.net.parameters() if p.requires_grad], lr=1e-4, fused=True
     )
@@ -102,19 +132,20 @@ def policy_step(preset: str, reps: int) -> float:
 
     def step() -> None:
         loss, _ = policy.compute_loss(batch)
-        opt.zero_grad()
+        opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        count[0] += 1
         policy.update_ema(count[0])
+        count[0] += 1
 
-    return timed(step, reps)
+    return step
 
 
-def inference_latency(preset: str, reps: int, plan_samples: int = 1) -> float:
-    policy = make_policy(preset).eval().set_sampler(plan_samples=plan_samples)
-    window = batch_for(policy, 1, features=False)["obs"]  # raw pixels: the frozen trunk runs too
-    return timed(lambda: policy.predict_action_chunk(window), reps)
+def plan(preset: str, draws: int, **overrides: object) -> Callable[[], object]:
+    """One plan at batch 1 (raw pixels in: a frozen R3M trunk runs too)."""
+    policy = make_policy(preset, plan_samples=draws, **overrides).eval()
+    window = batch_for(policy, 1, features=False)["obs"]
+    return lambda: policy.predict_action_chunk(window)
 
 
 def r3m_frames_per_s(reps: int) -> float:
@@ -122,7 +153,7 @@ def r3m_frames_per_s(reps: int) -> float:
 
     ext = R3MFeatureExtractor()
     images = torch.randint(0, 256, (64, IMAGE, IMAGE, 3), dtype=torch.uint8)
-    return 64 / timed(lambda: ext(images), reps, warmup=1)
+    return 64 / min(rounds({"r3m": lambda: ext(images)}, reps, warmup=1)["r3m"])
 
 
 def feature_cache_speedup(frames: int = 200) -> dict[str, float]:
@@ -159,48 +190,55 @@ def feature_cache_speedup(frames: int = 200) -> dict[str, float]:
     return {"frames": 2 * frames, "build_s": t1 - t0, "reuse_s": t2 - t1}
 
 
+def preset_figures(preset: str) -> dict[str, Callable[[], object]]:
+    """The figures of one preset, the reference step first."""
+    dims = SIZES[preset]
+    steps = PolicyConfig().num_inference_steps
+    draws = PRESETS[preset]["policy"].get("plan_samples", 1)
+    figures: dict[str, Callable[[], object]] = {
+        f"reference U-Net step {list(dims)}": reference_train_step(dims, BATCH)[1],
+        f"cmaskill U-Net step {list(dims)}": unet_step(dims),
+        f"policy train step [{preset}]": policy_step(preset),
+        f"plan [{preset}], batch 1, {steps} DDIM steps, 1 draw": plan(preset, 1),
+    }
+    if draws > 1:
+        figures[f"plan [{preset}], batch 1, {steps} DDIM steps, {draws} draws"] = plan(preset, draws)
+    return figures
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repetitions")
+    parser.add_argument("--quick", action="store_true", help="cpu-preset figures only, fewer repetitions")
     parser.add_argument("--json", help="also write the figures to this JSON file")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    parser.add_argument("--reps", type=int, default=None, help="rounds per preset (default 10, --quick 4)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    reps = 3 if args.quick else 10
-    results: dict[str, object] = {"threads": torch.get_num_threads(), "batch": BATCH}
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {BATCH}, horizon 16")
-    for dims, ref in REFERENCE_S_PER_STEP.items():
-        s = unet_step(dims, max(2, reps // (3 if dims[0] == 256 else 1)))
-        results[f"unet_{'_'.join(map(str, dims))}_s_per_step"] = s
-        results[f"unet_{'_'.join(map(str, dims))}_ratio_to_reference"] = s / ref
-        print(
-            f"U-Net {list(dims)}: {s * 1000:8.1f} ms/step  ({s / ref:.2f}x the reference {ref * 1000:.0f} ms)"
-        )
-    for preset in ("cpu", "paper"):
-        s = policy_step(preset, max(2, reps // (3 if preset == "paper" else 1)))
-        results[f"train_{preset}_steps_per_s"] = 1 / s
-        print(f"policy train step [{preset}]: {s * 1000:8.1f} ms/step = {1 / s:.2f} steps/s")
-    for preset, draws in (("cpu", 1), ("cpu", CONSENSUS_DRAWS), ("paper", 1)):
-        s = inference_latency(preset, reps, draws)
-        results[f"inference_{preset}_ms" + (f"_{draws}_draws" if draws > 1 else "")] = s * 1000
-        target = " (target <= 60 ms)" if (preset, draws) == ("cpu", 1) else ""
-        print(
-            f"inference [{preset}], batch 1, {PolicyConfig().num_inference_steps} DDIM steps, "
-            f"{draws} draw{'s' if draws > 1 else ''} per plan: {s * 1000:6.1f} ms{target}"
-        )
-    fps = r3m_frames_per_s(max(2, reps // 3))
-    results["r3m_frames_per_s_96px"] = fps
+    reps = args.reps or (4 if args.quick else 10)
+    results: dict[str, object] = {"threads": torch.get_num_threads(), "batch": BATCH, "reps": reps}
     print(
-        f"R3M ResNet-18 features at {IMAGE}x{IMAGE}: {fps:.0f} frames/s = {4 * BATCH / fps:.2f} s per training "
-        f"step if run per step (2 cameras x 2 obs steps x batch {BATCH}); cached: a table look-up"
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads, batch {BATCH}, horizon 16; "
+        f"{reps} rounds, each figure min / median ms and min / median ratio to the reference step"
     )
-    cache = feature_cache_speedup(50 if args.quick else 200)
-    results["feature_cache"] = cache
-    print(
-        f"R3M feature cache, {cache['frames']} frames: first run {cache['build_s']:.2f} s, "
-        f"second run {cache['reuse_s'] * 1000:.1f} ms (x{cache['build_s'] / cache['reuse_s']:.0f})"
-    )
+    for preset in ("cpu",) if args.quick else ("cpu", "paper"):
+        print(f"[{preset}]", flush=True)
+        figures = preset_figures(preset)
+        reference = next(iter(figures))
+        report(rounds(figures, reps if preset == "cpu" else max(2, reps // 3)), reference, results)
+    if not args.quick:
+        fps = r3m_frames_per_s(3)
+        results["r3m_frames_per_s_96px"] = fps
+        print(
+            f"R3M ResNet-18 features at {IMAGE}x{IMAGE}: {fps:.0f} frames/s = {4 * BATCH / fps:.2f} s per "
+            f"training step if run per step (2 cameras x 2 obs steps x batch {BATCH}); cached: a table look-up"
+        )
+        cache = feature_cache_speedup(200)
+        results["feature_cache"] = cache
+        print(
+            f"R3M feature cache, {cache['frames']} frames: first run {cache['build_s']:.2f} s, "
+            f"second run {cache['reuse_s'] * 1000:.1f} ms (x{cache['build_s'] / cache['reuse_s']:.0f})"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

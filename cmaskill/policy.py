@@ -238,6 +238,54 @@ def ema_decay(step: int, power: float = 0.75, max_decay: float = 0.9999) -> floa
     return float(min(max_decay, max(0.0, 1.0 - (1.0 + step) ** -power)))
 
 
+@dataclass(frozen=True)
+class DDIMStep:
+    """One deterministic DDIM update (eta 0, epsilon prediction, clipped x0) with its coefficients
+    precomputed: the operations of diffusers' ``DDIMScheduler.step`` in the same order on the same
+    0-d tensors, so the result is bit-identical to it, without its per-call Python."""
+
+    timestep: torch.Tensor  # 0-d int
+    sqrt_beta: torch.Tensor  # (1 - alpha_bar_t) ** 0.5
+    sqrt_alpha: torch.Tensor  # alpha_bar_t ** 0.5
+    sqrt_alpha_prev: torch.Tensor  # alpha_bar_prev ** 0.5
+    direction: torch.Tensor  # (1 - alpha_bar_prev) ** 0.5
+    clip: float | None  # |x0| clip range, None = no clip
+
+    def apply(self, eps: torch.Tensor, sample: torch.Tensor) -> torch.Tensor:
+        """x_t, predicted noise -> x_prev."""
+        x0 = (sample - self.sqrt_beta * eps) / self.sqrt_alpha
+        if self.clip is not None:
+            x0 = x0.clamp(-self.clip, self.clip)
+        return self.sqrt_alpha_prev * x0 + self.direction * eps
+
+
+def ddim_steps(scheduler: Any, num_inference_steps: int) -> list[DDIMStep]:
+    """The DDIM updates of ``scheduler`` (a diffusers DDIMScheduler) for ``num_inference_steps``."""
+    config = scheduler.config
+    if config.prediction_type != "epsilon" or config.thresholding:
+        raise ValueError("ddim_steps supports epsilon prediction without thresholding only")
+    scheduler.set_timesteps(num_inference_steps)
+    stride = config.num_train_timesteps // scheduler.num_inference_steps
+    steps = []
+    for t in scheduler.timesteps:
+        prev = t - stride
+        alpha = scheduler.alphas_cumprod[t]
+        alpha_prev = scheduler.alphas_cumprod[prev] if prev >= 0 else scheduler.final_alpha_cumprod
+        beta = 1 - alpha
+        steps.append(
+            DDIMStep(
+                timestep=t,
+                sqrt_beta=beta ** (0.5),
+                sqrt_alpha=alpha ** (0.5),
+                sqrt_alpha_prev=alpha_prev ** (0.5),
+                # diffusers: (1 - alpha_bar_prev - std**2) ** 0.5 with std = eta * ... = 0 (exactly)
+                direction=(1 - alpha_prev) ** (0.5),
+                clip=float(config.clip_sample_range) if config.clip_sample else None,
+            )
+        )
+    return steps
+
+
 class DiffusionPolicy(nn.Module):
     """CMA diffusion policy with EMA weights and a min-max normaliser (see the module docstring).
 
@@ -275,6 +323,7 @@ class DiffusionPolicy(nn.Module):
         )
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sample_scheduler = DDIMScheduler(**schedule, set_alpha_to_one=True, steps_offset=0)
+        self._ddim: dict[int, list[DDIMStep]] = {}  # DDIM updates per number of inference steps
         self.primitive: str | None = None
         self.last_attention: dict[str, float] | None = None
         self.reset()
@@ -396,18 +445,20 @@ class DiffusionPolicy(nn.Module):
     ) -> tuple[torch.Tensor, AttentionOutput]:
         net = self.ema_net if use_ema else self.net
         cond, tokens, weights = net.encode(self._prepare_obs(obs_window))
-        sched = self.sample_scheduler
-        sched.set_timesteps(num_inference_steps or self.config.num_inference_steps)
+        n_steps = num_inference_steps or self.config.num_inference_steps
+        if n_steps not in self._ddim:
+            self._ddim[n_steps] = ddim_steps(self.sample_scheduler, n_steps)
+        steps = self._ddim[n_steps]
         shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
         k = self.config.plan_samples
         if k > 1:  # k noise draws per window, denoised as one batch: (B*k, ...) window-major
             cond = cond.repeat_interleave(k, dim=0)
             shape = (shape[0] * k, *shape[1:])
         traj = torch.randn(shape, generator=generator, device=self.device)
-        films = net.unet.precompute_global(cond)  # the condition is fixed over the denoising loop
-        for t in sched.timesteps:
-            eps = net.unet(traj, t.to(self.device), None, global_films=films)
-            traj = sched.step(eps, t, traj).prev_sample
+        # the condition and the denoising steps are fixed for the plan: every FiLM term computed once
+        plan = net.unet.film_plan(cond, torch.stack([step.timestep for step in steps]))
+        for step, films in zip(steps, plan, strict=True):
+            traj = step.apply(net.unet(traj, None, None, films=films), traj)
         if k > 1:
             traj = self._medoid(traj.view(-1, k, *traj.shape[1:]))
         att = AttentionOutput(

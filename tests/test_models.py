@@ -167,7 +167,7 @@ def test_conv_encoder_random_crop_in_training_centre_crop_in_eval() -> None:
     img = torch.randint(0, 255, (4, 32, 32, 3), dtype=torch.uint8)
     enc.eval()
     assert torch.equal(enc(img), enc(img))  # centre crop: deterministic
-    x = enc._crop(torch.rand(4, 3, 32, 32))
-    assert x.shape == (4, 3, 24, 24)
+    pixels = torch.rand(4, 32, 32, 3)  # the crop works on (N, H, W, 3) pixels
+    assert torch.equal(enc._crop(pixels), pixels[:, 4:28, 4:28])
     enc.train()
     assert not torch.equal(enc(img), enc(img))  # random crops differ

@@ -85,23 +85,31 @@ class ConvImageEncoder(nn.Module):
         self.crop_ratio = float(crop_ratio)
 
     def _crop(self, x: torch.Tensor) -> torch.Tensor:
-        h, w = x.shape[-2:]
+        """(N, H, W, 3) -> (N, h, w, 3): the crop of ``crop_ratio``, random per image in training."""
+        h, w = x.shape[1:3]
         ch, cw = max(1, round(h * self.crop_ratio)), max(1, round(w * self.crop_ratio))
         if (ch, cw) == (h, w):
             return x
         if not self.training:
             top, left = (h - ch) // 2, (w - cw) // 2
-            return x[..., top : top + ch, left : left + cw]
+            return x[:, top : top + ch, left : left + cw]
         tops = torch.randint(0, h - ch + 1, (x.shape[0],)).tolist()
         lefts = torch.randint(0, w - cw + 1, (x.shape[0],)).tolist()
-        return torch.stack(
-            [img[:, t : t + ch, lf : lf + cw] for img, t, lf in zip(x, tops, lefts, strict=True)]
-        )
+        return torch.stack([img[t : t + ch, lf : lf + cw] for img, t, lf in zip(x, tops, lefts, strict=True)])
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         lead = images.shape[:-3]
-        x = _hwc_uint8_to_nchw(images.reshape(-1, *images.shape[-3:]))
-        x = self.trunk(self._crop(x) * 2.0 - 1.0)  # centre pixels at 0
+        # crop the uint8 pixels (a quarter of the bytes of floats), then scale to [-1, 1] in place:
+        # the same values as scaling first ((p / 255) * 2 - 1, rounded at each op, as before)
+        pixels = images.reshape(-1, *images.shape[-3:])
+        x = self._crop(pixels).permute(0, 3, 1, 2)
+        if self.training and x.shape[-2:] != pixels.shape[1:3]:
+            # the random crops are stacked into a new tensor: NCHW, as they were before this crop
+            # moved ahead of the scaling (the conv's rounding depends on the memory format); the
+            # eval crop and the uncropped images stay channels-last views, as they were
+            x = x.contiguous()
+        x = x.float().div_(255.0).mul_(2.0).sub_(1.0)  # centre pixels at 0
+        x = self.trunk(x)
         return self.head(self.keypoints(x)).reshape(*lead, -1)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -35,40 +35,62 @@ class SinusoidalStepEmbedding(nn.Module):
         return torch.cat((angles.sin(), angles.cos()), dim=-1)
 
 
+def _gemm_applies(x: torch.Tensor, min_channels: int) -> bool:
+    """Whether a conv over ``x`` (B, C, T) takes the unfold + GEMM path (rules measured on 2 CPU cores,
+    torch 2.13, oneDNN; benchmarks/bench_train.py prints the resulting speeds)."""
+    b, c, t = x.shape
+    if x.device.type != "cpu":
+        return False
+    if torch.is_grad_enabled():
+        return t <= SameConv1d.GEMM_MAX_TRAIN_STEPS and c >= min_channels
+    return b * t <= SameConv1d.GEMM_MAX_COLUMNS
+
+
 class SameConv1d(nn.Conv1d):
     """Conv1d with same padding; where torch's CPU conv is slow, one unfold + GEMM instead.
 
-    Measured on 2 CPU cores (torch 2.13, oneDNN): no-grad batch-1 sampling with 128-512 channels over
-    4-8 time steps ran 3-6x slower through the conv than through the explicit GEMM; in training
-    (forward + backward, batch 32) the GEMM was 2.2x faster at 256 -> 256 channels over 4 steps and
-    no faster or slower at 8-16 steps, so training uses it only over <= 4 steps. Parameters and
-    results are those of nn.Conv1d (up to float rounding); autograd differentiates either path.
+    Measured on 2 CPU cores (torch 2.13, oneDNN): without grad, at batch 1 and 8 (the sampler's
+    batches) over 4-16 time steps the GEMM was as fast or up to 2.6x faster than the conv at every
+    U-Net shape; in training (forward + backward, batch 32) it was 2.2x faster at 256 -> 256 channels
+    over 4 steps and no faster at 8-16 steps, so training uses it only over <= 4 steps. The GEMM is
+    F.linear (at 4-8 rows twice as fast as addmm with a transposed weight). Parameters and results
+    are those of nn.Conv1d (up to float rounding); autograd differentiates either path.
     """
 
-    GEMM_MAX_COLUMNS = 64  # no grad: batch * time at or below which the GEMM path is used
+    GEMM_MAX_COLUMNS = 128  # no grad: batch * time at or below which the GEMM path is used
     GEMM_MAX_TRAIN_STEPS = 4  # with grad: time steps at or below which it is used
-    GEMM_MIN_CHANNELS = 128
+    GEMM_MIN_CHANNELS = 128  # with grad: input channels from which it is used
 
-    def __init__(self, c_in: int, c_out: int, kernel: int) -> None:
-        super().__init__(c_in, c_out, kernel, padding=kernel // 2)
+    def __init__(self, c_in: int, c_out: int, kernel: int, stride: int = 1) -> None:
+        padding = kernel // 2 if stride == 1 else (kernel - 1) // 2
+        super().__init__(c_in, c_out, kernel, stride=stride, padding=padding)
 
     def uses_gemm(self, x: torch.Tensor) -> bool:
-        b, c, t = x.shape
-        if c < self.GEMM_MIN_CHANNELS or x.device.type != "cpu":
-            return False
-        if torch.is_grad_enabled():
-            return t <= self.GEMM_MAX_TRAIN_STEPS
-        return b * t <= self.GEMM_MAX_COLUMNS
+        return _gemm_applies(x, self.GEMM_MIN_CHANNELS)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.uses_gemm(x):
             return super().forward(x)
-        b, c, t = x.shape
-        k = self.kernel_size[0]
-        cols = F.pad(x, (k // 2, k // 2)).unfold(2, k, 1)  # (B, C, T, k)
-        cols = cols.permute(0, 2, 1, 3).reshape(b * t, c * k)
-        out = torch.addmm(self.bias, cols, self.weight.reshape(self.out_channels, -1).t())
-        return out.reshape(b, t, self.out_channels).transpose(1, 2)
+        b, c, _ = x.shape
+        k, s, p = self.kernel_size[0], self.stride[0], self.padding[0]
+        cols = F.pad(x, (p, p)).unfold(2, k, s)  # (B, C, T_out, k)
+        t_out = cols.shape[2]
+        cols = cols.permute(0, 2, 1, 3).reshape(b * t_out, c * k)
+        out = F.linear(cols, self.weight.reshape(self.out_channels, -1), self.bias)
+        return out.view(b, t_out, self.out_channels).transpose(1, 2)
+
+
+class PointwiseConv1d(nn.Conv1d):
+    """1x1 Conv1d (the residual projections); without grad and from 128 input channels, one F.linear
+    over the time steps (at batch 8, 512 -> 128 channels over 4 steps: 4x faster than the conv)."""
+
+    def __init__(self, c_in: int, c_out: int) -> None:
+        super().__init__(c_in, c_out, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.is_grad_enabled() or x.shape[1] < SameConv1d.GEMM_MIN_CHANNELS or not _gemm_applies(x, 0):
+            return super().forward(x)
+        return F.linear(x.transpose(1, 2), self.weight[:, :, 0], self.bias).transpose(1, 2)
 
 
 class ConvUnit(nn.Sequential):
@@ -80,6 +102,11 @@ class ConvUnit(nn.Sequential):
             nn.GroupNorm(groups, c_out),
             nn.Mish(),
         )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        norm = self[1]
+        # the functional ops directly: the same computation without two module calls per unit
+        return F.mish(F.group_norm(self[0](x), norm.num_groups, norm.weight, norm.bias, norm.eps))
 
 
 class FiLMResidualBlock(nn.Module):
@@ -101,7 +128,7 @@ class FiLMResidualBlock(nn.Module):
         # Mish then Linear (the condition is a raw concatenation of embeddings). The U-Net applies the
         # Mish once for all blocks; the Sequential stays so parameter names (cond_proj.1.*) are kept.
         self.cond_proj = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out if film_scale else c_out))
-        self.skip = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.skip = PointwiseConv1d(c_in, c_out) if c_in != c_out else nn.Identity()
 
     def global_film(self, global_act: torch.Tensor) -> torch.Tensor:
         """The global-condition part of the FiLM projection (B, C or 2C), bias included, from
@@ -113,22 +140,35 @@ class FiLMResidualBlock(nn.Module):
         lin = self.cond_proj[1]
         return F.linear(global_act, lin.weight[:, lin.in_features - global_act.shape[-1] :], lin.bias)
 
-    def forward(
-        self, x: torch.Tensor, cond_act: torch.Tensor, global_film: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        """``global_film`` given: ``cond_act`` is Mish of the step embedding only (B, step_dim)."""
-        h = self.units[0](x)
-        lin = self.cond_proj[1]
-        if global_film is None:
-            film = lin(cond_act)
-        else:
-            film = F.linear(cond_act, lin.weight[:, : cond_act.shape[-1]]) + global_film
-        film = film.unsqueeze(-1)  # (B, C or 2C, 1), broadcast over time
+    def split_film(self, film: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """A FiLM projection (B, C or 2C) -> (scale or None, bias), each (B, C, 1) to broadcast over time."""
+        film = film.unsqueeze(-1)
         if self.film_scale:
-            scale, bias = film[:, : self.c_out], film[:, self.c_out :]
-            h = scale * h + bias
+            return film[:, : self.c_out], film[:, self.c_out :]
+        return None, film
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        cond_act: torch.Tensor | None,
+        global_film: torch.Tensor | None = None,
+        film: tuple[torch.Tensor | None, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """``global_film`` given: ``cond_act`` is Mish of the step embedding only (B, step_dim).
+        ``film`` given (scale or None, bias) from ``ConditionalUnet1D.film_plan``: ``cond_act`` is unused."""
+        h = self.units[0](x)
+        if film is not None:
+            scale, bias = film
+            # one fused multiply-add (rounds once where scale * h + bias rounds twice)
+            h = h + bias if scale is None else torch.addcmul(bias, scale, h)
         else:
-            h = h + film
+            lin = self.cond_proj[1]
+            if global_film is None:
+                projected = lin(cond_act)
+            else:
+                projected = F.linear(cond_act, lin.weight[:, : cond_act.shape[-1]]) + global_film
+            scale, bias = self.split_film(projected)
+            h = h + bias if scale is None else scale * h + bias
         h = self.units[1](h)
         return h + self.skip(x)
 
@@ -167,7 +207,7 @@ class ConditionalUnet1D(nn.Module):
         self.down = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(levels):
             last = i == len(levels) - 1
-            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+            resample = nn.Identity() if last else SameConv1d(c_out, c_out, 3, stride=2)
             self.down.append(nn.ModuleList([block(c_in, c_out), block(c_out, c_out), resample]))
         self.mid = nn.ModuleList([block(dims[-1], dims[-1]), block(dims[-1], dims[-1])])
         self.up = nn.ModuleList()
@@ -177,7 +217,7 @@ class ConditionalUnet1D(nn.Module):
             self.up.append(nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in), upsample]))
         self.final = nn.Sequential(
             ConvUnit(down_dims[0], down_dims[0], kernel_size, n_groups),
-            nn.Conv1d(down_dims[0], input_dim, 1),
+            PointwiseConv1d(down_dims[0], input_dim),
         )
         self.time_divisor = 2 ** (len(down_dims) - 1)
 
@@ -190,35 +230,67 @@ class ConditionalUnet1D(nn.Module):
         global_act = F.mish(global_cond)  # shared by every block, as in forward
         return [block.global_film(global_act) for block in self.blocks()]
 
+    def film_plan(
+        self, global_cond: torch.Tensor, steps: torch.Tensor
+    ) -> list[list[tuple[torch.Tensor | None, torch.Tensor]]]:
+        """Every block's FiLM (scale, bias) at each of ``steps`` (S,), for ``forward(..., films=plan[i])``.
+
+        A sampler's condition and its denoising steps are fixed for a whole plan, so the step encoder and
+        all FiLM projections run here once, as S-row GEMMs, instead of at every step: the same function
+        as forward with ``global_cond`` up to float rounding. Returns plan[i][block] with (B, C, 1) terms.
+        """
+        global_act = F.mish(global_cond)  # (B, G)
+        step_act = F.mish(self.step_encoder(steps.reshape(-1).to(global_cond.device)))  # (S, E)
+        plan: list[list[tuple[torch.Tensor | None, torch.Tensor]]] = [[] for _ in range(step_act.shape[0])]
+        for block in self.blocks():
+            lin = block.cond_proj[1]
+            step_part = F.linear(step_act, lin.weight[:, : step_act.shape[-1]])  # (S, C or 2C)
+            films = step_part[:, None, :] + block.global_film(global_act)[None]  # (S, B, C or 2C)
+            for per_step, film in zip(plan, films, strict=True):
+                per_step.append(block.split_film(film))
+        return plan
+
     def forward(
         self,
         sample: torch.Tensor,
-        steps: torch.Tensor | int,
+        steps: torch.Tensor | int | None,
         global_cond: torch.Tensor | None,
         global_films: list[torch.Tensor] | None = None,
+        films: list[tuple[torch.Tensor | None, torch.Tensor]] | None = None,
     ) -> torch.Tensor:
-        """``global_films`` (from precompute_global) replaces ``global_cond``: same result, cheaper."""
+        """``global_films`` (from precompute_global) replaces ``global_cond``; ``films`` (one step of
+        ``film_plan``) replaces both and ``steps``: the same result up to float rounding, cheaper."""
         if sample.shape[1] % self.time_divisor:
             raise ValueError(f"horizon {sample.shape[1]} must be divisible by {self.time_divisor}")
-        if not torch.is_tensor(steps):
-            steps = torch.tensor([steps], device=sample.device)
-        steps = steps.reshape(-1).to(sample.device).expand(sample.shape[0])
-        step_emb = self.step_encoder(steps)
-        if global_films is None:
-            cond = torch.cat((step_emb, global_cond), dim=-1)
-            films = itertools.repeat(None)
+        cond: torch.Tensor | None = None
+        if films is not None:
+            block_films: Iterator[tuple[torch.Tensor | None, torch.Tensor] | None] = iter(films)
+            step_films: Iterator[torch.Tensor | None] = itertools.repeat(None)
         else:
-            cond, films = step_emb, iter(global_films)
-        cond = F.mish(cond)  # the first op of every block's FiLM projection, computed once
+            if not torch.is_tensor(steps):
+                steps = torch.tensor([steps], device=sample.device)
+            steps = steps.reshape(-1).to(sample.device).expand(sample.shape[0])
+            step_emb = self.step_encoder(steps)
+            if global_films is None:
+                cond = torch.cat((step_emb, global_cond), dim=-1)
+                step_films = itertools.repeat(None)
+            else:
+                cond, step_films = step_emb, iter(global_films)
+            cond = F.mish(cond)  # the first op of every block's FiLM projection, computed once
+            block_films = itertools.repeat(None)
+
+        def run(block: FiLMResidualBlock, x: torch.Tensor) -> torch.Tensor:
+            return block(x, cond, next(step_films), next(block_films))
+
         x = sample.transpose(1, 2)  # (B, C, T): convolve over time
         skips: list[torch.Tensor] = []
         for block_a, block_b, downsample in self.down:
-            x = block_b(block_a(x, cond, next(films)), cond, next(films))
+            x = run(block_b, run(block_a, x))
             skips.append(x)
             x = downsample(x)
         for block in self.mid:
-            x = block(x, cond, next(films))
+            x = run(block, x)
         for block_a, block_b, upsample in self.up:
             x = torch.cat((x, skips.pop()), dim=1)
-            x = upsample(block_b(block_a(x, cond, next(films)), cond, next(films)))
+            x = upsample(run(block_b, run(block_a, x)))
         return self.final(x).transpose(1, 2)
