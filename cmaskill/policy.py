@@ -72,6 +72,10 @@ class PolicyConfig:
     # chunks sampled per plan (one encoder pass, a batch of initial noises); the plan is their medoid
     # over the actions it executes, a consensus that stays on one mode (a mean could blend two)
     plan_samples: int = 1
+    # opt-in, changes the numerics: the training forward (compute_loss) under torch.autocast to
+    # bfloat16 (matmuls and convolutions in bf16; weights, optimiser and loss in fp32). Off by default
+    # until closed-loop success on paired seeds says otherwise; sampling is unaffected
+    train_bf16: bool = False
 
     def __post_init__(self) -> None:
         self.modalities = tuple(self.modalities)
@@ -122,6 +126,8 @@ class PolicyConfig:
             )
         if self.conv_width < 4 or self.conv_width % 4:
             raise UserError(f"PolicyConfig.conv_width={self.conv_width} must be a positive multiple of 4")
+        if not isinstance(self.train_bf16, bool):
+            raise UserError(f"PolicyConfig.train_bf16={self.train_bf16!r} must be true or false")
         if not 0.5 <= self.crop_ratio <= 1.0:
             raise UserError(f"PolicyConfig.crop_ratio={self.crop_ratio} must be in [0.5, 1]")
         if self.num_inference_steps > self.num_train_timesteps:
@@ -410,7 +416,9 @@ class DiffusionPolicy(nn.Module):
             0, self.config.num_train_timesteps, (b,), generator=generator, device=self.device
         )
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
-        pred = net(obs, noisy, steps)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.train_bf16):
+            pred = net(obs, noisy, steps)
+        pred = pred.float()
         if reduction == "none":
             per_window = (pred - noise).square().flatten(1).mean(1)
             return per_window, {"loss": float(per_window.detach().mean())}
@@ -457,8 +465,9 @@ class DiffusionPolicy(nn.Module):
         traj = torch.randn(shape, generator=generator, device=self.device)
         # the condition and the denoising steps are fixed for the plan: every FiLM term computed once
         plan = net.unet.film_plan(cond, torch.stack([step.timestep for step in steps]))
+        denoise = net.unet.sampling_forward(traj)
         for step, films in zip(steps, plan, strict=True):
-            traj = step.apply(net.unet(traj, None, None, films=films), traj)
+            traj = step.apply(denoise(traj, films), traj)
         if k > 1:
             traj = self._medoid(traj.view(-1, k, *traj.shape[1:]))
         att = AttentionOutput(

@@ -10,6 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from cmaskill.errors import UserError
 from cmaskill.models.unet import ConditionalUnet1D, PointwiseConv1d, SameConv1d
 from cmaskill.policy import DiffusionPolicy, ddim_steps
 from cmaskill_sim import names
@@ -166,3 +167,68 @@ def test_a_checkpoint_saved_before_the_fast_paths_gives_the_same_outputs() -> No
     torch.manual_seed(8)  # the training crop's random offsets
     loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(9))
     assert float(loss.detach()) == pytest.approx(expected["train_loss"], abs=1e-5)
+
+
+def test_traced_sampler_is_bit_identical_and_follows_weight_updates(monkeypatch: pytest.MonkeyPatch) -> None:
+    traces = []
+    real_trace = torch.jit.trace
+
+    def counting_trace(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        traces.append(args[0])
+        return real_trace(*args, **kwargs)
+
+    monkeypatch.setattr(torch.jit, "trace", counting_trace)
+    policy = DiffusionPolicy.load(OLD_POLICY).set_sampler(plan_samples=3)
+    obs = old_window(policy, 1, seed=13)
+
+    def chunk(trace_after: int | None) -> torch.Tensor:
+        monkeypatch.setattr(ConditionalUnet1D, "TRACE_AFTER", trace_after)
+        return policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(14))
+
+    eager = chunk(None)
+    assert torch.equal(chunk(0), eager) and torch.equal(chunk(0), eager)
+    assert len(traces) == 1  # one trace per input shape, reused
+    with torch.no_grad():  # an in-place update, as the EMA makes: the trace follows it
+        for p in policy.ema_net.parameters():
+            p.mul_(1.01)
+    assert torch.equal(chunk(0), chunk(None)) and not torch.equal(chunk(0), eager)
+    assert len(traces) == 1
+
+
+def test_traced_unet_at_the_cpu_size_is_bit_identical(monkeypatch: pytest.MonkeyPatch) -> None:
+    torch.manual_seed(0)
+    unet = ConditionalUnet1D(10, 1024, 128, (64, 128, 256)).eval()
+    monkeypatch.setattr(ConditionalUnet1D, "TRACE_AFTER", 0)
+    with torch.no_grad():
+        for batch in (1, 8):
+            x = torch.randn(batch, 16, 10)
+            films = unet.film_plan(torch.randn(batch, 1024), torch.tensor([50]))[0]
+            assert torch.equal(unet.sampling_forward(x)(x, films), unet(x, None, None, films=films))
+
+
+def test_bf16_training_is_opt_in_recorded_and_close_to_fp32() -> None:
+    """PolicyConfig.train_bf16 (off by default) runs the training forward under bf16 autocast: the
+    loss on the same batch and noise stays within 1 % of fp32's, the gradients point the
+    same way, and the setting is saved with the policy."""
+    fp32 = DiffusionPolicy.load(OLD_POLICY)
+    assert fp32.config.train_bf16 is False  # configs saved before the field load with it off
+    bf16 = DiffusionPolicy.load(OLD_POLICY)
+    bf16.config.train_bf16 = True
+    batch = {
+        "obs": old_window(fp32, 8, seed=15),
+        "action": torch.rand(8, 8, 10, generator=torch.Generator().manual_seed(16)) - 0.5,
+    }
+    grads = []
+    for policy in (fp32, bf16):
+        loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(17))
+        loss.backward()
+        grads.append(torch.cat([p.grad.flatten() for p in policy.net.parameters()]))
+        policy.net.zero_grad()
+        assert loss.dtype == torch.float32
+        if policy is fp32:
+            ref = float(loss.detach())
+    assert float(loss.detach()) == pytest.approx(ref, rel=0.01) and float(loss.detach()) != ref
+    assert F.cosine_similarity(grads[0], grads[1], dim=0) > 0.995
+    assert bf16.config.to_dict()["train_bf16"] is True
+    with pytest.raises(UserError, match="train_bf16"):
+        type(bf16.config).from_dict({**bf16.config.to_dict(), "train_bf16": "yes"})

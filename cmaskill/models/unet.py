@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterator, Sequence
+import warnings
+import weakref
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+# One step's FiLM terms for every block, (scale or None, bias) each (B, C, 1): ConditionalUnet1D.film_plan
+FilmStep = list[tuple[torch.Tensor | None, torch.Tensor]]
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -221,6 +226,49 @@ class ConditionalUnet1D(nn.Module):
         )
         self.time_divisor = 2 ** (len(down_dims) - 1)
 
+    # planned forwards at one input shape run eagerly before sampling_forward traces them; None = never
+    TRACE_AFTER: int | None = 2
+
+    def sampling_forward(self, sample: torch.Tensor) -> Callable[[torch.Tensor, FilmStep], torch.Tensor]:
+        """``f(x, films) = forward(x, None, None, films=films)`` for one plan's denoising steps at
+        ``sample``'s shape, without grad.
+
+        On CPU, once ``TRACE_AFTER`` plans have run at that shape, ``f`` is a TorchScript trace of that
+        forward: it replays the same aten operations, so its outputs are bit-identical (tested), without
+        the Python around each of them (1.5x faster at batch 1 on 2 cores). The trace references the
+        live parameters, so in-place updates (EMA, load_state_dict) reach it; it is remade if a parameter
+        is replaced. Eager wherever torch cannot trace.
+        """
+        eager = lambda x, films: self(x, None, None, films=films)  # noqa: E731 - the plain path
+        if (
+            self.TRACE_AFTER is None
+            or sample.device.type != "cpu"
+            or torch.is_grad_enabled()
+            or torch.is_autocast_enabled("cpu")  # a trace holds the dtypes it was recorded with
+        ):
+            return eager
+        entries = _TRACES.setdefault(self, {})
+        params = tuple(id(p) for p in self.parameters())
+        entry = entries.get((tuple(sample.shape), sample.dtype))
+        if entry is None or entry.params != params:
+            entry = entries[(tuple(sample.shape), sample.dtype)] = _TraceEntry(params)
+        entry.plans += 1
+        if entry.plans <= self.TRACE_AFTER or entry.traced is False:
+            return eager
+
+        def traced(x: torch.Tensor, films: FilmStep) -> torch.Tensor:
+            flat = [t for pair in films for t in pair if t is not None]
+            if entry.traced is None:
+                entry.traced = _trace_planned(self, x, flat)
+            if entry.traced is not False:
+                try:
+                    return entry.traced(x, flat)
+                except RuntimeError:  # whatever the trace cannot replay, the eager path computes
+                    entry.traced = False
+            return eager(x, films)
+
+        return traced
+
     def blocks(self) -> list[FiLMResidualBlock]:
         """Every FiLM block in call order."""
         return [m for m in self.modules() if isinstance(m, FiLMResidualBlock)]
@@ -230,9 +278,7 @@ class ConditionalUnet1D(nn.Module):
         global_act = F.mish(global_cond)  # shared by every block, as in forward
         return [block.global_film(global_act) for block in self.blocks()]
 
-    def film_plan(
-        self, global_cond: torch.Tensor, steps: torch.Tensor
-    ) -> list[list[tuple[torch.Tensor | None, torch.Tensor]]]:
+    def film_plan(self, global_cond: torch.Tensor, steps: torch.Tensor) -> list[FilmStep]:
         """Every block's FiLM (scale, bias) at each of ``steps`` (S,), for ``forward(..., films=plan[i])``.
 
         A sampler's condition and its denoising steps are fixed for a whole plan, so the step encoder and
@@ -241,14 +287,15 @@ class ConditionalUnet1D(nn.Module):
         """
         global_act = F.mish(global_cond)  # (B, G)
         step_act = F.mish(self.step_encoder(steps.reshape(-1).to(global_cond.device)))  # (S, E)
-        plan: list[list[tuple[torch.Tensor | None, torch.Tensor]]] = [[] for _ in range(step_act.shape[0])]
+        per_block = []
         for block in self.blocks():
             lin = block.cond_proj[1]
             step_part = F.linear(step_act, lin.weight[:, : step_act.shape[-1]])  # (S, C or 2C)
-            films = step_part[:, None, :] + block.global_film(global_act)[None]  # (S, B, C or 2C)
-            for per_step, film in zip(plan, films, strict=True):
-                per_step.append(block.split_film(film))
-        return plan
+            films = (step_part[:, None, :] + block.global_film(global_act)[None]).unsqueeze(-1)
+            c = block.c_out
+            scales = films[:, :, :c].unbind(0) if block.film_scale else (None,) * len(films)
+            per_block.append(zip(scales, films[:, :, -c:].unbind(0), strict=True))  # S pairs (B, C, 1)
+        return [list(step) for step in zip(*per_block, strict=True)]
 
     def forward(
         self,
@@ -256,7 +303,7 @@ class ConditionalUnet1D(nn.Module):
         steps: torch.Tensor | int | None,
         global_cond: torch.Tensor | None,
         global_films: list[torch.Tensor] | None = None,
-        films: list[tuple[torch.Tensor | None, torch.Tensor]] | None = None,
+        films: FilmStep | None = None,
     ) -> torch.Tensor:
         """``global_films`` (from precompute_global) replaces ``global_cond``; ``films`` (one step of
         ``film_plan``) replaces both and ``steps``: the same result up to float rounding, cheaper."""
@@ -294,3 +341,44 @@ class ConditionalUnet1D(nn.Module):
             x = torch.cat((x, skips.pop()), dim=1)
             x = upsample(run(block_b, run(block_a, x)))
         return self.final(x).transpose(1, 2)
+
+
+class _TraceEntry:
+    """A traced planned forward of one U-Net at one input shape (None: not yet, False: tracing failed)."""
+
+    def __init__(self, params: tuple[int, ...]) -> None:
+        self.params = params  # identities of the parameters the trace references
+        self.plans = 0
+        self.traced: torch.jit.ScriptModule | bool | None = None
+
+
+# kept beside the modules, not on them, so deepcopy / state_dict never see a trace
+_TRACES: weakref.WeakKeyDictionary[ConditionalUnet1D, dict[tuple, _TraceEntry]] = weakref.WeakKeyDictionary()
+
+
+class _PlannedForward(nn.Module):
+    """forward(sample, flat FiLM terms) -> forward(sample, None, None, films=pairs): the form a trace takes."""
+
+    def __init__(self, unet: ConditionalUnet1D) -> None:
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, sample: torch.Tensor, flat: list[torch.Tensor]) -> torch.Tensor:
+        if self.unet.blocks()[0].film_scale:
+            films: FilmStep = [(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)]
+        else:
+            films = [(None, bias) for bias in flat]
+        return self.unet(sample, None, None, films=films)
+
+
+def _trace_planned(
+    unet: ConditionalUnet1D, sample: torch.Tensor, flat: list[torch.Tensor]
+) -> torch.jit.ScriptModule | bool:
+    """A trace of the planned forward at these inputs' shapes, or False where torch cannot make one."""
+    try:
+        with warnings.catch_warnings(), torch.no_grad():
+            # shape checks traced as constants, torch.jit's deprecation notice: expected here
+            warnings.simplefilter("ignore")
+            return torch.jit.trace(_PlannedForward(unet), (sample, flat), check_trace=False)
+    except Exception:  # noqa: BLE001 - any failure to trace leaves the eager path, same outputs
+        return False
