@@ -14,7 +14,9 @@ Figures (batch 32, horizon 16, obs steps 2, torch's default thread count unless 
 - U-Net only: cmaskill's ConditionalUnet1D step (fused AdamW, as cmaskill.train) at the reference size.
 - Policy training step (encoders + CMA + U-Net + fused AdamW + EMA update) on in-memory batches at
   the ``cpu`` preset (conv encoder on 96x96 images, U-Net [64,128,256]); data loading not included
-  (see bench_data.py). Opt-in numerics (PolicyConfig fields, off by default) are timed beside it.
+  (see bench_data.py). Beside it, its FLOPs and the floor they set at this run's measured fp32 GEMM
+  rate, and the opt-in numerics (off by default): ``train_bf16`` (timed, with its loss and gradient
+  deviation on one batch) and a plan with fewer DDIM steps (``num_inference_steps``).
 - Inference: one plan at batch 1 with the default 10 DDIM steps, one noise draw and the ``cpu``
   preset's 8 (the medoid plan), raw pixels in.
 - Without --quick, the same at the ``paper`` size (cached R3M features, U-Net [256,512,1024]) against
@@ -190,8 +192,8 @@ def feature_cache_speedup(frames: int = 200) -> dict[str, float]:
     return {"frames": 2 * frames, "build_s": t1 - t0, "reuse_s": t2 - t1}
 
 
-def preset_figures(preset: str) -> dict[str, Callable[[], object]]:
-    """The figures of one preset, the reference step first."""
+def preset_figures(preset: str, opt_in: bool) -> dict[str, Callable[[], object]]:
+    """The figures of one preset, the reference step first; ``opt_in``: also the opt-in numerics."""
     dims = SIZES[preset]
     steps = PolicyConfig().num_inference_steps
     draws = PRESETS[preset]["policy"].get("plan_samples", 1)
@@ -203,7 +205,49 @@ def preset_figures(preset: str) -> dict[str, Callable[[], object]]:
     }
     if draws > 1:
         figures[f"plan [{preset}], batch 1, {steps} DDIM steps, {draws} draws"] = plan(preset, draws)
+    if opt_in:
+        figures[f"opt-in: policy train step [{preset}], train_bf16"] = policy_step(preset, train_bf16=True)
+        for fewer in (5,):
+            figures[f"opt-in: plan [{preset}], {fewer} DDIM steps, {draws} draws"] = plan(
+                preset, draws, num_inference_steps=fewer
+            )
     return figures
+
+
+def policy_step_flops(preset: str) -> float:
+    """FLOPs of one policy training step's forward + backward (torch's flop counter)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    policy = make_policy(preset)
+    policy.net.train()
+    batch = batch_for(policy, BATCH, policy.config.image_encoder == "r3m")
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = policy.compute_loss(batch)
+        loss.backward()
+    return float(counter.get_total_flops())
+
+
+def matmul_flops_per_s(reps: int = 5) -> float:
+    """This run's fp32 GEMM rate (1024^3, best of ``reps``): what arithmetic can reach here."""
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    return 2 * 1024**3 / min(rounds({"mm": lambda: a @ b}, reps)["mm"])
+
+
+def bf16_deviation(preset: str) -> dict[str, float]:
+    """train_bf16 against fp32 on one batch and noise: relative loss change, gradient cosine."""
+    out = []
+    for bf16 in (False, True):
+        policy = make_policy(preset, train_bf16=bf16)
+        policy.net.train()
+        batch = batch_for(policy, BATCH, policy.config.image_encoder == "r3m")
+        torch.manual_seed(1)  # the same random crops
+        loss, _ = policy.compute_loss(batch, generator=torch.Generator().manual_seed(2))
+        loss.backward()
+        grad = torch.cat([p.grad.flatten() for p in policy.net.parameters() if p.grad is not None]).double()
+        out.append((float(loss.detach()), grad))
+    (loss32, g32), (loss16, g16) = out
+    cosine = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
+    return {"loss_relative_change": loss16 / loss32 - 1, "gradient_cosine": cosine}
 
 
 def main() -> None:
@@ -223,9 +267,25 @@ def main() -> None:
     )
     for preset in ("cpu",) if args.quick else ("cpu", "paper"):
         print(f"[{preset}]", flush=True)
-        figures = preset_figures(preset)
+        figures = preset_figures(preset, opt_in=preset == "cpu")
         reference = next(iter(figures))
-        report(rounds(figures, reps if preset == "cpu" else max(2, reps // 3)), reference, results)
+        times = rounds(figures, reps if preset == "cpu" else max(2, reps // 3))
+        report(times, reference, results)
+        if preset == "cpu":
+            flops, rate = policy_step_flops(preset), matmul_flops_per_s()
+            floor = flops / rate
+            ref = min(times[reference])
+            results["policy_step_floor"] = {"gflop": flops / 1e9, "gemm_gflop_per_s": rate / 1e9}
+            print(
+                f"  policy train step [{preset}] arithmetic: {flops / 1e9:.2f} GFLOP; at this run's fp32 GEMM "
+                f"rate ({rate / 1e9:.0f} GFLOP/s) >= {floor * 1000:.1f} ms = {floor / ref:.2f}x the reference"
+            )
+            dev = bf16_deviation(preset)
+            results["train_bf16_deviation"] = dev
+            print(
+                f"  opt-in train_bf16 against fp32, one batch: loss {dev['loss_relative_change']:+.2%}, "
+                f"gradient cosine {dev['gradient_cosine']:.4f}"
+            )
     if not args.quick:
         fps = r3m_frames_per_s(3)
         results["r3m_frames_per_s_96px"] = fps

@@ -27,6 +27,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cmaskill.errors import UserError
+from cmaskill.models import tracing
 from cmaskill.models.cma import CrossModalityAttention
 from cmaskill.models.encoders import ConvImageEncoder, LowDimEncoder, R3MImageEncoder
 from cmaskill.models.unet import ConditionalUnet1D
@@ -222,18 +223,50 @@ class PolicyNetwork(nn.Module):
     def encode(
         self, obs: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-        """obs window -> (global condition (B, L*D), CMA tokens (B, L, D), per-layer weights)."""
+        """obs window -> (global condition (B, L*D), CMA tokens (B, L, D), per-layer weights).
+
+        In eval mode without grad on CPU, after a few calls at one input signature, a TorchScript
+        replay of this function (bit-identical outputs; see cmaskill.models.tracing)."""
+        inputs = [obs[m] for m in self.config.modalities]
+        if self.deterministic() and tracing.traceable(*inputs):
+            key = ("encode", *((tuple(x.shape), x.dtype) for x in inputs))
+            replay = tracing.replay(self, key, lambda: _EncodeInputs(self))
+            if replay is not None:
+                cond, tokens, weights = replay(*inputs)
+                return cond, tokens, list(weights)
+        return self.encode_eager(dict(zip(self.config.modalities, inputs, strict=True)))
+
+    def encode_eager(
+        self, obs: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """``encode`` computed op by op (what a replay of it replays)."""
         tokens = torch.stack(
             [self.encoders[m](obs[m]) for m in self.config.modalities], dim=2
         )  # (B, To, N, D)
         out, weights = self.cma(tokens)
         return out.flatten(1), out, weights
 
+    def deterministic(self) -> bool:
+        """Whether ``encode`` is a fixed function of its inputs: encoders and CMA in eval mode (no
+        random crops, no dropout), so a trace of it may stand for it."""
+        return not (self.training or self.cma.training or any(e.training for e in self.encoders.values()))
+
     def forward(
         self, obs: Mapping[str, torch.Tensor], noisy_actions: torch.Tensor, steps: torch.Tensor
     ) -> torch.Tensor:
         cond, _, _ = self.encode(obs)
         return self.unet(noisy_actions, steps, cond)
+
+
+class _EncodeInputs(nn.Module):
+    """encode as a function of the modality tensors in config order: the form a trace takes."""
+
+    def __init__(self, net: PolicyNetwork) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        return self.net.encode_eager(dict(zip(self.net.config.modalities, inputs, strict=True)))
 
 
 def ema_decay(step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:

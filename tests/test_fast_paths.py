@@ -11,6 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from cmaskill.errors import UserError
+from cmaskill.models import tracing
 from cmaskill.models.unet import ConditionalUnet1D, PointwiseConv1d, SameConv1d
 from cmaskill.policy import DiffusionPolicy, ddim_steps
 from cmaskill_sim import names
@@ -182,23 +183,23 @@ def test_traced_sampler_is_bit_identical_and_follows_weight_updates(monkeypatch:
     obs = old_window(policy, 1, seed=13)
 
     def chunk(trace_after: int | None) -> torch.Tensor:
-        monkeypatch.setattr(ConditionalUnet1D, "TRACE_AFTER", trace_after)
+        monkeypatch.setattr(tracing, "TRACE_AFTER", trace_after)
         return policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(14))
 
     eager = chunk(None)
     assert torch.equal(chunk(0), eager) and torch.equal(chunk(0), eager)
-    assert len(traces) == 1  # one trace per input shape, reused
+    assert len(traces) == 2  # the encoders + CMA and the U-Net, once per input signature, reused
     with torch.no_grad():  # an in-place update, as the EMA makes: the trace follows it
         for p in policy.ema_net.parameters():
             p.mul_(1.01)
     assert torch.equal(chunk(0), chunk(None)) and not torch.equal(chunk(0), eager)
-    assert len(traces) == 1
+    assert len(traces) == 2
 
 
 def test_traced_unet_at_the_cpu_size_is_bit_identical(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
     unet = ConditionalUnet1D(10, 1024, 128, (64, 128, 256)).eval()
-    monkeypatch.setattr(ConditionalUnet1D, "TRACE_AFTER", 0)
+    monkeypatch.setattr(tracing, "TRACE_AFTER", 0)
     with torch.no_grad():
         for batch in (1, 8):
             x = torch.randn(batch, 16, 10)
@@ -232,3 +233,26 @@ def test_bf16_training_is_opt_in_recorded_and_close_to_fp32() -> None:
     assert bf16.config.to_dict()["train_bf16"] is True
     with pytest.raises(UserError, match="train_bf16"):
         type(bf16.config).from_dict({**bf16.config.to_dict(), "train_bf16": "yes"})
+
+
+def test_replays_follow_replaced_parameters_and_never_stand_for_training_mode(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(tracing, "TRACE_AFTER", 0)
+    policy = DiffusionPolicy.load(OLD_POLICY)
+    obs = old_window(policy, 1, seed=18)
+
+    def chunk() -> torch.Tensor:
+        return policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(19))
+
+    before = chunk()
+    head = policy.ema_net.unet.final[1]
+    head.bias = torch.nn.Parameter(head.bias.detach() + 0.5)  # a new parameter object
+    after = chunk()
+    monkeypatch.setattr(tracing, "TRACE_AFTER", None)
+    assert torch.equal(after, chunk()) and not torch.equal(after, before)
+    monkeypatch.setattr(tracing, "TRACE_AFTER", 0)
+    policy.net.train()  # random crops: every call draws new ones, so no trace may stand for them
+    with torch.no_grad():
+        first, second = (policy.net.encode(policy._prepare_obs(obs))[0] for _ in range(2))
+    assert not torch.equal(first, second)

@@ -86,7 +86,7 @@ class ConvImageEncoder(nn.Module):
 
     def _crop(self, x: torch.Tensor) -> torch.Tensor:
         """(N, H, W, 3) -> (N, h, w, 3): the crop of ``crop_ratio``, random per image in training."""
-        h, w = x.shape[1:3]
+        h, w = int(x.shape[1]), int(x.shape[2])
         ch, cw = max(1, round(h * self.crop_ratio)), max(1, round(w * self.crop_ratio))
         if (ch, cw) == (h, w):
             return x

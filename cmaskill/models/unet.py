@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import itertools
 import math
-import warnings
-import weakref
 from collections.abc import Callable, Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from cmaskill.models import tracing
 
 # One step's FiLM terms for every block, (scale or None, bias) each (B, C, 1): ConditionalUnet1D.film_plan
 FilmStep = list[tuple[torch.Tensor | None, torch.Tensor]]
@@ -226,52 +226,28 @@ class ConditionalUnet1D(nn.Module):
         )
         self.time_divisor = 2 ** (len(down_dims) - 1)
 
-    # planned forwards at one input shape run eagerly before sampling_forward traces them; None = never
-    TRACE_AFTER: int | None = 2
-
     def sampling_forward(self, sample: torch.Tensor) -> Callable[[torch.Tensor, FilmStep], torch.Tensor]:
         """``f(x, films) = forward(x, None, None, films=films)`` for one plan's denoising steps at
-        ``sample``'s shape, without grad.
-
-        On CPU, once ``TRACE_AFTER`` plans have run at that shape, ``f`` is a TorchScript trace of that
-        forward: it replays the same aten operations, so its outputs are bit-identical (tested), without
-        the Python around each of them (1.5x faster at batch 1 on 2 cores). The trace references the
-        live parameters, so in-place updates (EMA, load_state_dict) reach it; it is remade if a parameter
-        is replaced. Eager wherever torch cannot trace.
-        """
+        ``sample``'s shape, without grad: on CPU, after a few plans at that shape, a TorchScript replay
+        of that forward (bit-identical outputs, 1.5x faster at batch 1 on 2 cores; see
+        cmaskill.models.tracing)."""
         eager = lambda x, films: self(x, None, None, films=films)  # noqa: E731 - the plain path
-        if (
-            self.TRACE_AFTER is None
-            or sample.device.type != "cpu"
-            or torch.is_grad_enabled()
-            or torch.is_autocast_enabled("cpu")  # a trace holds the dtypes it was recorded with
-        ):
+        if not tracing.traceable(sample):
             return eager
-        entries = _TRACES.setdefault(self, {})
-        params = tuple(id(p) for p in self.parameters())
-        entry = entries.get((tuple(sample.shape), sample.dtype))
-        if entry is None or entry.params != params:
-            entry = entries[(tuple(sample.shape), sample.dtype)] = _TraceEntry(params)
-        entry.plans += 1
-        if entry.plans <= self.TRACE_AFTER or entry.traced is False:
+        replay = tracing.replay(
+            self, ("planned", tuple(sample.shape), sample.dtype), lambda: _PlannedForward(self)
+        )
+        if replay is None:
             return eager
-
-        def traced(x: torch.Tensor, films: FilmStep) -> torch.Tensor:
-            flat = [t for pair in films for t in pair if t is not None]
-            if entry.traced is None:
-                entry.traced = _trace_planned(self, x, flat)
-            if entry.traced is not False:
-                try:
-                    return entry.traced(x, flat)
-                except RuntimeError:  # whatever the trace cannot replay, the eager path computes
-                    entry.traced = False
-            return eager(x, films)
-
-        return traced
+        return lambda x, films: replay(x, [t for pair in films for t in pair if t is not None])
 
     def blocks(self) -> list[FiLMResidualBlock]:
         """Every FiLM block in call order."""
-        return [m for m in self.modules() if isinstance(m, FiLMResidualBlock)]
+        return [
+            *(b for level in self.down for b in level[:2]),
+            *self.mid,
+            *(b for level in self.up for b in level[:2]),
+        ]
 
     def precompute_global(self, global_cond: torch.Tensor) -> list[torch.Tensor]:
         """Per-block global FiLM terms for ``forward(..., global_films=...)`` (reused across steps)."""
@@ -285,16 +261,22 @@ class ConditionalUnet1D(nn.Module):
         all FiLM projections run here once, as S-row GEMMs, instead of at every step: the same function
         as forward with ``global_cond`` up to float rounding. Returns plan[i][block] with (B, C, 1) terms.
         """
+        blocks = self.blocks()
         global_act = F.mish(global_cond)  # (B, G)
         step_act = F.mish(self.step_encoder(steps.reshape(-1).to(global_cond.device)))  # (S, E)
-        per_block = []
-        for block in self.blocks():
-            lin = block.cond_proj[1]
-            step_part = F.linear(step_act, lin.weight[:, : step_act.shape[-1]])  # (S, C or 2C)
-            films = (step_part[:, None, :] + block.global_film(global_act)[None]).unsqueeze(-1)
-            c = block.c_out
-            scales = films[:, :, :c].unbind(0) if block.film_scale else (None,) * len(films)
-            per_block.append(zip(scales, films[:, :, -c:].unbind(0), strict=True))  # S pairs (B, C, 1)
+        e = step_act.shape[-1]
+        # the step parts of all blocks as one GEMM (their weights are small: E columns each); the
+        # global parts block by block (their weights are most of the U-Net's: no copy of them)
+        step_weight = torch.cat([block.cond_proj[1].weight[:, :e] for block in blocks])
+        global_part = torch.cat([block.global_film(global_act) for block in blocks], dim=-1)
+        films = (F.linear(step_act, step_weight)[:, None, :] + global_part[None]).unsqueeze(-1)
+        per_block, start = [], 0  # films: (S, B, sum of the blocks' C or 2C, 1)
+        for block in blocks:
+            c, width = block.c_out, block.cond_proj[1].out_features
+            film = films[:, :, start : start + width]
+            scales = film[:, :, :c].unbind(0) if block.film_scale else (None,) * len(film)
+            per_block.append(zip(scales, film[:, :, -c:].unbind(0), strict=True))  # S pairs (B, C, 1)
+            start += width
         return [list(step) for step in zip(*per_block, strict=True)]
 
     def forward(
@@ -343,19 +325,6 @@ class ConditionalUnet1D(nn.Module):
         return self.final(x).transpose(1, 2)
 
 
-class _TraceEntry:
-    """A traced planned forward of one U-Net at one input shape (None: not yet, False: tracing failed)."""
-
-    def __init__(self, params: tuple[int, ...]) -> None:
-        self.params = params  # identities of the parameters the trace references
-        self.plans = 0
-        self.traced: torch.jit.ScriptModule | bool | None = None
-
-
-# kept beside the modules, not on them, so deepcopy / state_dict never see a trace
-_TRACES: weakref.WeakKeyDictionary[ConditionalUnet1D, dict[tuple, _TraceEntry]] = weakref.WeakKeyDictionary()
-
-
 class _PlannedForward(nn.Module):
     """forward(sample, flat FiLM terms) -> forward(sample, None, None, films=pairs): the form a trace takes."""
 
@@ -369,16 +338,3 @@ class _PlannedForward(nn.Module):
         else:
             films = [(None, bias) for bias in flat]
         return self.unet(sample, None, None, films=films)
-
-
-def _trace_planned(
-    unet: ConditionalUnet1D, sample: torch.Tensor, flat: list[torch.Tensor]
-) -> torch.jit.ScriptModule | bool:
-    """A trace of the planned forward at these inputs' shapes, or False where torch cannot make one."""
-    try:
-        with warnings.catch_warnings(), torch.no_grad():
-            # shape checks traced as constants, torch.jit's deprecation notice: expected here
-            warnings.simplefilter("ignore")
-            return torch.jit.trace(_PlannedForward(unet), (sample, flat), check_trace=False)
-    except Exception:  # noqa: BLE001 - any failure to trace leaves the eager path, same outputs
-        return False
