@@ -3,6 +3,7 @@
     python benchmarks/bench_train.py            # every figure (a few minutes on 2 cores)
     python benchmarks/bench_train.py --quick    # the cpu-preset figures, fewer repetitions
     python benchmarks/bench_train.py --threads 1 --json out.json
+    python benchmarks/bench_train.py --deviation-policy RUN/policy --deviation-data DEMOS.h5
 
 The reference is a plain Diffusion-Policy-sized ConditionalUnet1D (benchmarks/reference_unet.py: the
 reference class's structure and exact parameter count, nn.Conv1d -> GroupNorm -> Mish blocks, default
@@ -250,13 +251,51 @@ def bf16_deviation(preset: str) -> dict[str, float]:
     return {"loss_relative_change": loss16 / loss32 - 1, "gradient_cosine": cosine}
 
 
+def ddim_step_deviation(policy_dir: str, data: str, windows: int = 48) -> None:
+    """A trained policy's sampled chunks with fewer DDIM steps against its default, on validation
+    windows of ``data`` at fixed noise: executed-action MSE to the demos and mean |difference|."""
+    import numpy as np
+
+    from cmaskill.data.dataset import WindowDataset
+
+    policy = DiffusionPolicy.load(policy_dir)
+    cfg = policy.config
+    ds = WindowDataset(data, list(cfg.modalities), obs_steps=cfg.obs_steps, horizon=cfg.horizon, mask="valid")
+    items = [ds[int(i)] for i in np.linspace(0, len(ds) - 1, min(windows, len(ds)))]
+    batch = torch.utils.data.default_collate(items)
+    norm = policy.normalizer
+    demos = norm.normalize("action", torch.as_tensor(batch["action"]).float())
+    lo, hi = cfg.obs_steps - 1, cfg.obs_steps - 1 + cfg.n_action_steps
+    print(f"DDIM steps against {cfg.num_inference_steps} on {len(items)} validation windows ({policy_dir}):")
+    for draws in sorted({1, cfg.plan_samples}):
+        base = None
+        for n in sorted({cfg.num_inference_steps, 8, 5, 3}, reverse=True):
+            policy.set_sampler(plan_samples=draws, num_inference_steps=n)
+            gen = torch.Generator().manual_seed(0)
+            chunk = norm.normalize("action", policy.predict_action_chunk(batch["obs"], generator=gen))
+            base = chunk if base is None else base
+            mse = float((chunk - demos)[:, lo:hi].square().mean())
+            diff = float((chunk - base)[:, lo:hi].abs().mean())
+            print(
+                f"  {draws} draw{'s' if draws > 1 else ''}, {n:2d} steps: executed-action MSE to the demos "
+                f"{mse:.4f}, mean |difference| {diff:.4f} (normalised actions)"
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="cpu-preset figures only, fewer repetitions")
     parser.add_argument("--json", help="also write the figures to this JSON file")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--reps", type=int, default=None, help="rounds per preset (default 10, --quick 4)")
+    parser.add_argument("--deviation-policy", help="a trained policy dir: DDIM-step deviations only")
+    parser.add_argument("--deviation-data", help="its demo file (validation windows)")
     args = parser.parse_args()
+    if args.deviation_policy:
+        if not args.deviation_data:
+            parser.error("--deviation-policy needs --deviation-data")
+        ddim_step_deviation(args.deviation_policy, args.deviation_data)
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     reps = args.reps or (4 if args.quick else 10)
