@@ -1,7 +1,7 @@
 """Training and inference speed of the CMA diffusion policy, as ratios to a reference measured in the same run.
 
-    python benchmarks/bench_train.py            # every figure (a few minutes on 2 cores)
-    python benchmarks/bench_train.py --quick    # the cpu-preset figures, fewer repetitions
+    python benchmarks/bench_train.py            # every figure (about 4 minutes on 2 cores)
+    python benchmarks/bench_train.py --quick    # the cpu-preset figures, 4 rounds (about 1 minute)
     python benchmarks/bench_train.py --threads 1 --json out.json
     python benchmarks/bench_train.py --deviation-policy RUN/policy --deviation-data DEMOS.h5
 
@@ -11,7 +11,9 @@ AdamW), one training step at batch 32, horizon 16, global condition 1024. Every 
 rounds that interleave it with that reference step, so both see the same machine load, and is printed
 as min and median milliseconds and as the ratio of its min / median to the reference's min / median.
 
-Figures (batch 32, horizon 16, obs steps 2, torch's default thread count unless --threads):
+Figures (batch 32, horizon 16, obs steps 2, torch's default thread count unless --threads; on a
+shared machine ``--threads 1`` is the steadier: two OpenMP threads competing with other jobs slowed
+every figure several-fold, unevenly):
 - U-Net only: cmaskill's ConditionalUnet1D step (fused AdamW, as cmaskill.train) at the reference size.
 - Policy training step (encoders + CMA + U-Net + fused AdamW + EMA update) on in-memory batches at
   the ``cpu`` preset (conv encoder on 96x96 images, U-Net [64,128,256]); data loading not included

@@ -2,7 +2,7 @@
 
 At batch 1 the sampler's networks are per-operation overhead, not arithmetic: a ``torch.jit.trace`` of a
 no-grad forward replays the operations it recorded (no fusion on CPU, so every output is bit-identical to
-the eager one; tests/test_fast_paths.py checks), 1.3-1.5x faster on 2 cores. A trace fixes the Python
+the eager one; tests/test_fast_paths.py checks), 1.3-1.5x faster on 1 thread. A trace fixes the Python
 control flow and the shapes it saw, so one is made per input signature, and only after ``TRACE_AFTER``
 eager calls with it (short-lived policies never pay the ~1 s of tracing). A trace references the live
 parameter tensors, so in-place updates (the EMA, ``load_state_dict``) reach it; if a parameter object is

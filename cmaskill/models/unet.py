@@ -54,12 +54,13 @@ def _gemm_applies(x: torch.Tensor, min_channels: int) -> bool:
 class SameConv1d(nn.Conv1d):
     """Conv1d with same padding; where torch's CPU conv is slow, one unfold + GEMM instead.
 
-    Measured on 2 CPU cores (torch 2.13, oneDNN): without grad, at batch 1 and 8 (the sampler's
-    batches) over 4-16 time steps the GEMM was as fast or up to 2.6x faster than the conv at every
-    U-Net shape; in training (forward + backward, batch 32) it was 2.2x faster at 256 -> 256 channels
-    over 4 steps and no faster at 8-16 steps, so training uses it only over <= 4 steps. The GEMM is
-    F.linear (at 4-8 rows twice as fast as addmm with a transposed weight). Parameters and results
-    are those of nn.Conv1d (up to float rounding); autograd differentiates either path.
+    Measured on a 2-core AMD EPYC (torch 2.13, oneDNN, 1 thread): without grad, at batch 1 and 8 (the
+    sampler's batches) over 4-16 time steps the GEMM was as fast as the conv or up to 2.6x faster, at
+    every U-Net shape. In training (forward + backward, batch 32) it was 2.2x faster at 256 -> 256
+    channels over 4 steps on 2 threads (on 1 thread: as fast) and no faster at 8-16 steps, so training
+    uses it only over <= 4 steps. The GEMM is F.linear (at 4-8 rows twice as fast as addmm with a
+    transposed weight). Parameters and results are those of nn.Conv1d (up to float rounding);
+    autograd differentiates either path.
     """
 
     GEMM_MAX_COLUMNS = 128  # no grad: batch * time at or below which the GEMM path is used
@@ -87,7 +88,7 @@ class SameConv1d(nn.Conv1d):
 
 class PointwiseConv1d(nn.Conv1d):
     """1x1 Conv1d (the residual projections); without grad and from 128 input channels, one F.linear
-    over the time steps (at batch 8, 512 -> 128 channels over 4 steps: 4x faster than the conv)."""
+    over the time steps (at batch 8, 512 -> 128 channels over 4 steps, 1 thread: 4x faster than the conv)."""
 
     def __init__(self, c_in: int, c_out: int) -> None:
         super().__init__(c_in, c_out, 1)
@@ -229,7 +230,7 @@ class ConditionalUnet1D(nn.Module):
     def sampling_forward(self, sample: torch.Tensor) -> Callable[[torch.Tensor, FilmStep], torch.Tensor]:
         """``f(x, films) = forward(x, None, None, films=films)`` for one plan's denoising steps at
         ``sample``'s shape, without grad: on CPU, after a few plans at that shape, a TorchScript replay
-        of that forward (bit-identical outputs, 1.5x faster at batch 1 on 2 cores; see
+        of that forward (bit-identical outputs, 1.5x faster at batch 1 on 1 thread; see
         cmaskill.models.tracing)."""
         eager = lambda x, films: self(x, None, None, films=films)  # noqa: E731 - the plain path
         if not tracing.traceable(sample):
