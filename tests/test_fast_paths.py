@@ -256,3 +256,20 @@ def test_replays_follow_replaced_parameters_and_never_stand_for_training_mode(
     with torch.no_grad():
         first, second = (policy.net.encode(policy._prepare_obs(obs))[0] for _ in range(2))
     assert not torch.equal(first, second)
+
+
+def test_a_traced_policy_is_freed_when_dropped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The traces live beside the networks, not in them: a study that loads policy after policy must
+    not keep every one alive."""
+    import gc
+    import weakref
+
+    monkeypatch.setattr(tracing, "TRACE_AFTER", 0)
+    policy = DiffusionPolicy.load(OLD_POLICY)
+    obs = old_window(policy, 1, seed=20)
+    for _ in range(2):
+        policy.predict_action_chunk(obs)
+    alive = weakref.ref(policy.ema_net)
+    del policy
+    gc.collect()
+    assert alive() is None

@@ -27,9 +27,10 @@ TRACE_AFTER: int | None = 2
 class _Entry:
     """One input signature's state: eager calls so far and its trace (None: not yet; False: failed)."""
 
-    def __init__(self, params: list[tuple[dict, str, torch.Tensor]], wrapper: nn.Module) -> None:
-        self.params = params  # (owning module's parameter dict, name, the tensor the trace references)
-        self.wrapper = wrapper  # what is traced, and what runs where its trace cannot
+    def __init__(self, params: list[tuple[dict, str, torch.Tensor]]) -> None:
+        # (owning module's parameter dict, name, the tensor the trace references); nothing here refers
+        # to the module itself, which would keep it alive as a key of _ENTRIES
+        self.params = params
         self.calls = 0
         self.traced: Any = None
 
@@ -68,20 +69,21 @@ def replay(module: nn.Module, key: Hashable, make: Callable[[], nn.Module]) -> C
             for name, p in m._parameters.items()
             if p is not None
         ]
-        entry = entries[key] = _Entry(params, make())
+        entry = entries[key] = _Entry(params)
     entry.calls += 1
     if TRACE_AFTER is None or entry.calls <= TRACE_AFTER or entry.traced is False:
         return None
+    wrapper = make()  # what is traced, and what runs where its trace cannot
 
     def call(*args: Any) -> Any:
         if entry.traced is None:
-            entry.traced = _trace(entry.wrapper, args)
+            entry.traced = _trace(wrapper, args)
         if entry.traced is not False:
             try:
                 return entry.traced(*args)
             except RuntimeError:  # whatever the trace cannot replay, the eager wrapper computes
                 entry.traced = False
-        return entry.wrapper(*args)
+        return wrapper(*args)
 
     return call
 
