@@ -27,6 +27,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cmaskill.errors import UserError
+from cmaskill.models import tracing
 from cmaskill.models.cma import CrossModalityAttention
 from cmaskill.models.encoders import ConvImageEncoder, LowDimEncoder, R3MImageEncoder
 from cmaskill.models.unet import ConditionalUnet1D
@@ -72,6 +73,10 @@ class PolicyConfig:
     # chunks sampled per plan (one encoder pass, a batch of initial noises); the plan is their medoid
     # over the actions it executes, a consensus that stays on one mode (a mean could blend two)
     plan_samples: int = 1
+    # opt-in, changes the numerics: the training forward (compute_loss) under torch.autocast to
+    # bfloat16 (matmuls and convolutions in bf16; weights, optimiser and loss in fp32). Off by default
+    # until closed-loop success on paired seeds says otherwise; sampling is unaffected
+    train_bf16: bool = False
 
     def __post_init__(self) -> None:
         self.modalities = tuple(self.modalities)
@@ -122,6 +127,8 @@ class PolicyConfig:
             )
         if self.conv_width < 4 or self.conv_width % 4:
             raise UserError(f"PolicyConfig.conv_width={self.conv_width} must be a positive multiple of 4")
+        if not isinstance(self.train_bf16, bool):
+            raise UserError(f"PolicyConfig.train_bf16={self.train_bf16!r} must be true or false")
         if not 0.5 <= self.crop_ratio <= 1.0:
             raise UserError(f"PolicyConfig.crop_ratio={self.crop_ratio} must be in [0.5, 1]")
         if self.num_inference_steps > self.num_train_timesteps:
@@ -216,12 +223,33 @@ class PolicyNetwork(nn.Module):
     def encode(
         self, obs: Mapping[str, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-        """obs window -> (global condition (B, L*D), CMA tokens (B, L, D), per-layer weights)."""
+        """obs window -> (global condition (B, L*D), CMA tokens (B, L, D), per-layer weights).
+
+        In eval mode without grad on CPU, after a few calls at one input signature, a TorchScript
+        replay of this function (bit-identical outputs; see cmaskill.models.tracing)."""
+        inputs = [obs[m] for m in self.config.modalities]
+        if self.deterministic() and tracing.traceable(*inputs):
+            key = ("encode", *((tuple(x.shape), x.dtype) for x in inputs))
+            replay = tracing.replay(self, key, lambda: _EncodeInputs(self))
+            if replay is not None:
+                cond, tokens, weights = replay(*inputs)
+                return cond, tokens, list(weights)
+        return self.encode_eager(dict(zip(self.config.modalities, inputs, strict=True)))
+
+    def encode_eager(
+        self, obs: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """``encode`` computed op by op (what a replay of it replays)."""
         tokens = torch.stack(
             [self.encoders[m](obs[m]) for m in self.config.modalities], dim=2
         )  # (B, To, N, D)
         out, weights = self.cma(tokens)
         return out.flatten(1), out, weights
+
+    def deterministic(self) -> bool:
+        """Whether ``encode`` is a fixed function of its inputs: encoders and CMA in eval mode (no
+        random crops, no dropout), so a trace of it may stand for it."""
+        return not (self.training or self.cma.training or any(e.training for e in self.encoders.values()))
 
     def forward(
         self, obs: Mapping[str, torch.Tensor], noisy_actions: torch.Tensor, steps: torch.Tensor
@@ -230,12 +258,71 @@ class PolicyNetwork(nn.Module):
         return self.unet(noisy_actions, steps, cond)
 
 
+class _EncodeInputs(nn.Module):
+    """encode as a function of the modality tensors in config order: the form a trace takes."""
+
+    def __init__(self, net: PolicyNetwork) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        return self.net.encode_eager(dict(zip(self.net.config.modalities, inputs, strict=True)))
+
+
 def ema_decay(step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:
     """Diffusion Policy's EMA warm-up: 1 - (1 + step)^-power for the 0-based optimiser step, clipped
     to [0, max_decay]; 0 at the first step, so the EMA starts as a copy of the trained weights."""
     if step <= 0:
         return 0.0
     return float(min(max_decay, max(0.0, 1.0 - (1.0 + step) ** -power)))
+
+
+@dataclass(frozen=True)
+class DDIMStep:
+    """One deterministic DDIM update (eta 0, epsilon prediction, clipped x0) with its coefficients
+    precomputed: the operations of diffusers' ``DDIMScheduler.step`` in the same order on the same
+    0-d tensors, so the result is bit-identical to it, without its per-call Python."""
+
+    timestep: torch.Tensor  # 0-d int
+    sqrt_beta: torch.Tensor  # (1 - alpha_bar_t) ** 0.5
+    sqrt_alpha: torch.Tensor  # alpha_bar_t ** 0.5
+    sqrt_alpha_prev: torch.Tensor  # alpha_bar_prev ** 0.5
+    direction: torch.Tensor  # (1 - alpha_bar_prev) ** 0.5
+    clip: float | None  # |x0| clip range, None = no clip
+
+    def apply(self, eps: torch.Tensor, sample: torch.Tensor) -> torch.Tensor:
+        """x_t, predicted noise -> x_prev."""
+        x0 = (sample - self.sqrt_beta * eps) / self.sqrt_alpha
+        if self.clip is not None:
+            x0 = x0.clamp(-self.clip, self.clip)
+        return self.sqrt_alpha_prev * x0 + self.direction * eps
+
+
+def ddim_steps(scheduler: Any, num_inference_steps: int) -> list[DDIMStep]:
+    """The DDIM updates of ``scheduler`` (a diffusers DDIMScheduler) for ``num_inference_steps``."""
+    config = scheduler.config
+    if config.prediction_type != "epsilon" or config.thresholding:
+        raise ValueError("ddim_steps supports epsilon prediction without thresholding only")
+    scheduler.set_timesteps(num_inference_steps)
+    stride = config.num_train_timesteps // scheduler.num_inference_steps
+    steps = []
+    for t in scheduler.timesteps:
+        prev = t - stride
+        alpha = scheduler.alphas_cumprod[t]
+        alpha_prev = scheduler.alphas_cumprod[prev] if prev >= 0 else scheduler.final_alpha_cumprod
+        beta = 1 - alpha
+        steps.append(
+            DDIMStep(
+                timestep=t,
+                sqrt_beta=beta ** (0.5),
+                sqrt_alpha=alpha ** (0.5),
+                sqrt_alpha_prev=alpha_prev ** (0.5),
+                # diffusers: (1 - alpha_bar_prev - std**2) ** 0.5 with std = eta * ... = 0 (exactly)
+                direction=(1 - alpha_prev) ** (0.5),
+                clip=float(config.clip_sample_range) if config.clip_sample else None,
+            )
+        )
+    return steps
 
 
 class DiffusionPolicy(nn.Module):
@@ -275,6 +362,7 @@ class DiffusionPolicy(nn.Module):
         )
         self.train_scheduler = DDPMScheduler(**schedule)
         self.sample_scheduler = DDIMScheduler(**schedule, set_alpha_to_one=True, steps_offset=0)
+        self._ddim: dict[int, list[DDIMStep]] = {}  # DDIM updates per number of inference steps
         self.primitive: str | None = None
         self.last_attention: dict[str, float] | None = None
         self.reset()
@@ -361,7 +449,9 @@ class DiffusionPolicy(nn.Module):
             0, self.config.num_train_timesteps, (b,), generator=generator, device=self.device
         )
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
-        pred = net(obs, noisy, steps)
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.train_bf16):
+            pred = net(obs, noisy, steps)
+        pred = pred.float()
         if reduction == "none":
             per_window = (pred - noise).square().flatten(1).mean(1)
             return per_window, {"loss": float(per_window.detach().mean())}
@@ -396,18 +486,21 @@ class DiffusionPolicy(nn.Module):
     ) -> tuple[torch.Tensor, AttentionOutput]:
         net = self.ema_net if use_ema else self.net
         cond, tokens, weights = net.encode(self._prepare_obs(obs_window))
-        sched = self.sample_scheduler
-        sched.set_timesteps(num_inference_steps or self.config.num_inference_steps)
+        n_steps = num_inference_steps or self.config.num_inference_steps
+        if n_steps not in self._ddim:
+            self._ddim[n_steps] = ddim_steps(self.sample_scheduler, n_steps)
+        steps = self._ddim[n_steps]
         shape = (cond.shape[0], self.config.horizon, self.config.action_dim)
         k = self.config.plan_samples
         if k > 1:  # k noise draws per window, denoised as one batch: (B*k, ...) window-major
             cond = cond.repeat_interleave(k, dim=0)
             shape = (shape[0] * k, *shape[1:])
         traj = torch.randn(shape, generator=generator, device=self.device)
-        films = net.unet.precompute_global(cond)  # the condition is fixed over the denoising loop
-        for t in sched.timesteps:
-            eps = net.unet(traj, t.to(self.device), None, global_films=films)
-            traj = sched.step(eps, t, traj).prev_sample
+        # the condition and the denoising steps are fixed for the plan: every FiLM term computed once
+        plan = net.unet.film_plan(cond, torch.stack([step.timestep for step in steps]))
+        denoise = net.unet.sampling_forward(traj)
+        for step, films in zip(steps, plan, strict=True):
+            traj = step.apply(denoise(traj, films), traj)
         if k > 1:
             traj = self._medoid(traj.view(-1, k, *traj.shape[1:]))
         att = AttentionOutput(
