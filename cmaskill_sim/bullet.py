@@ -96,10 +96,10 @@ class BulletSim:
         timestep: float,
         gravity: float = -9.81,
         solver_iterations: int = 50,
-        solver_residual: float | None = None,
+        joint_erp: float | None = None,
     ) -> None:
-        """``solver_residual``: the constraint solver stops iterating once its squared residual is below
-        this (PyBullet's ``solverResidualThreshold``); None leaves PyBullet's default (1e-7)."""
+        """``joint_erp``: the share of a constraint's position error corrected per substep, for every
+        constraint but contacts and motors (PyBullet's ``erp``); None leaves PyBullet's default (0.2)."""
         with native_stdout_muted():
             self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
         # Hot paths call pybullet directly with this id: BulletClient's per-call attribute wrapping
@@ -108,7 +108,7 @@ class BulletSim:
         self.timestep = float(timestep)
         self.gravity = float(gravity)
         self.solver_iterations = int(solver_iterations)
-        self.solver_residual = solver_residual
+        self.joint_erp = joint_erp
         self.bodies: dict[str, int] = {}
         self.configure()
 
@@ -124,8 +124,8 @@ class BulletSim:
         c.setPhysicsEngineParameter(
             deterministicOverlappingPairs=1, enableConeFriction=0, numSolverIterations=self.solver_iterations
         )
-        if self.solver_residual is not None:
-            c.setPhysicsEngineParameter(solverResidualThreshold=self.solver_residual)
+        if self.joint_erp is not None:
+            c.setPhysicsEngineParameter(erp=self.joint_erp)
 
     def reset_world(self) -> None:
         """Remove every body, constraint and saved state: the world is as after connecting (the engine

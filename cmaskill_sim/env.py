@@ -62,9 +62,13 @@ def _action_rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
 
 
 # Named physics presets (EnvConfig.physics): the four EnvConfig fields, then the per-substep constants
-# that depend on the substep length (motor position gains, the screw's spin brake). "default" is the
-# recorded physics: never change it. "fast" uses 3x longer substeps; its gains were tuned by expert
-# success (the per-second-equivalent gains, 1 - (1 - g) ** 3, made the insertion fail: 4/16 seeds).
+# that depend on the substep length (motor position gains, the screw's spin brake) and optional solver
+# settings (BulletSim's joint_erp; absent = PyBullet's default). "default" is the recorded physics: never
+# change it. "fast" uses 3x longer substeps; its gains were tuned by expert success (the per-second-
+# equivalent gains, 1 - (1 - g) ** 3, made the insertion fail: 4/16 seeds). "fast_erp" is "fast" with
+# the joint constraints' position correction per substep raised to the default's per-second rate,
+# 1 - (1 - 0.2) ** 3: with 0.2 per 12.5 ms substep an engaged leg settles onto its thread slowly (the
+# thread tests in test_sim_screw run under "fast_erp" as under "default").
 PHYSICS_PROFILES: dict[str, dict[str, Any]] = {
     "default": {
         "timestep": 1.0 / 240.0,
@@ -80,6 +84,16 @@ PHYSICS_PROFILES: dict[str, dict[str, Any]] = {
         "substeps": 8,
         "ik_every": 2,
         "solver_iterations": 50,
+        "position_gain": 0.43,
+        "finger_gain": 0.29,
+        "spin_keep": 0.165,
+    },
+    "fast_erp": {
+        "timestep": 1.0 / 80.0,
+        "substeps": 8,
+        "ik_every": 2,
+        "solver_iterations": 50,
+        "joint_erp": 1.0 - (1.0 - 0.2) ** 3,
         "position_gain": 0.43,
         "finger_gain": 0.29,
         "spin_keep": 0.165,
@@ -114,6 +128,10 @@ class EnvConfig:
             --seed 500 --no-cameras --workers 2 --env-options '{"physics": "fast"}'``): 20/20 at low,
             20/20 at med, mean 217 / 218 steps. Not the same physics: never mix with data recorded
             under "default".
+        "fast_erp": "fast" with the joint constraints' position correction scaled to its substeps
+            (PHYSICS_PROFILES), as fast. Speed: ``python benchmarks/bench_sim.py``; expert success:
+            ``cmaskill rollout --policy expert --episodes 100 --seed 0 --no-cameras --env-options
+            '{"physics": "fast_erp"}'`` at low and med. Not the same physics either.
         With physics="default" and hand-set fields the per-substep gains keep their 1/240 s values.
     camera_overrides: per camera name, fields of CameraSpec to change (eye, target, up, fov_deg, ...).
     """
@@ -226,7 +244,7 @@ class OneLegEnv(gym.Env):
         self.sim = BulletSim(
             cfg.timestep,
             solver_iterations=cfg.solver_iterations,
-            solver_residual=PHYSICS_PROFILES[cfg.physics].get("solver_residual"),
+            joint_erp=PHYSICS_PROFILES[cfg.physics].get("joint_erp"),
         )
         self._build_world()
 
@@ -281,9 +299,9 @@ class OneLegEnv(gym.Env):
         """Start an episode; the same seed gives the same episode on a fresh env and on a used one.
 
         A used world is rebuilt first (``BulletSim.reset_world``, then ``_build_world``): restoring the
-        snapshot alone puts bodies back but not what the collision pipeline carries from the episodes
-        before (its pair cache, the order of its contact manifolds, which orders the solver's work), so
-        the same actions drifted apart in the last bits after some steps and then visibly.
+        snapshot alone puts the bodies back but not the collision pipeline's own bookkeeping from the
+        episodes before (overlapping pairs, contact manifolds and their order, which sets the solver's),
+        and the same actions then drifted apart in the last bits after some steps, then visibly.
         """
         super().reset(seed=seed)
         if not self._pristine:
@@ -460,7 +478,7 @@ class OneLegEnv(gym.Env):
         (None while every leg lies flat; ``info`` then has no ``stud`` key). Tells how close an
         insertion came, step by step."""
         best = None
-        for rel in self.screw.rel_poses(self._poses):
+        for rel in self.screw.upright_rel_poses(self._poses):
             near = stud_near_sleeve(*rel)
             if near is not None and (best is None or near[0] < best[0]):
                 best = near

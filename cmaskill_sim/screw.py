@@ -97,6 +97,12 @@ def stud_near_sleeve(rel_pos: np.ndarray, rel_rot: np.ndarray) -> tuple[float, f
     return offset, above, math.acos(min(1.0, float(rel_rot[2, 2])))
 
 
+def _z_axis(q: tuple[float, ...] | np.ndarray) -> tuple[float, float, float]:
+    """Third column of a unit quaternion's rotation matrix (the body's z axis in the world), plain floats."""
+    x, y, z, w = (float(v) for v in q)
+    return 2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y)
+
+
 def _relative_yaw(top_quat: tuple[float, ...], leg_quat: tuple[float, ...]) -> float:
     """Yaw (rad) of the leg about the top's z axis, from R_rel = R_top^T R_leg (pure floats: per substep)."""
     tx, ty, tz, tw = top_quat
@@ -138,13 +144,22 @@ class ScrewCoupling:
         lp, lq = self.sim.base_pose(self.legs[leg_index])
         return leg_in_top(tp, tq, lp, lq)
 
-    def rel_poses(self, poses: list[Pose]) -> list[tuple[np.ndarray, np.ndarray]]:
-        """``rel_pose`` of every leg (the same numbers) from the parts' base poses ``poses`` (top first,
-        then the legs), the top's rotation computed once."""
+    def upright_rel_poses(self, poses: list[Pose]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """``rel_pose`` (the same numbers) of the legs that may be upright (``stud_near_sleeve`` not
+        None), from the parts' base poses ``poses`` (top first, then the legs); the top's rotation is
+        computed once. Legs whose axis is more than 30 deg off the top's by a margin far above rounding
+        (the axes' dot product in plain floats) are left out: they are lying."""
         (tp, tq), legs = poses[0], poses[1:]
+        zx, zy, zz = _z_axis(tq)
         r_t = quat_to_matrix(tq).T
         tp = np.asarray(tp)
-        return [(r_t @ (np.asarray(lp) - tp), r_t @ quat_to_matrix(lq)) for lp, lq in legs]
+        out = []
+        for lp, lq in legs:
+            lzx, lzy, lzz = _z_axis(lq)
+            if zx * lzx + zy * lzy + zz * lzz < UPRIGHT_COS - 1e-6:
+                continue
+            out.append((r_t @ (np.asarray(lp) - tp), r_t @ quat_to_matrix(lq)))
+        return out
 
     def engaged_leg(self, leg_index: int) -> bool:
         return any(c.leg == leg_index for c in self.couplings.values())
@@ -171,32 +186,36 @@ class ScrewCoupling:
         """Note which legs start this env step with the stud tip above the catch depth (call before the
         substeps; within one step only, so snapshots need no extra state)."""
         tp, tq = self.sim.base_pose_tuple(self.top)
-        r_t, tp = quat_to_matrix(tq).T, np.asarray(tp)
-        # the leg's height in the top's frame, computed as rel_pose does (same numbers)
-        self._above_at_start = [
-            float((r_t @ (np.asarray(self.sim.base_pose_tuple(leg)[0]) - tp))[2]) - ASSEMBLED_Z > H_MAX
-            for leg in self.legs
-        ]
+        zx, zy, zz = _z_axis(tq)
+        above = []
+        for leg in self.legs:
+            lp = self.sim.base_pose_tuple(leg)[0]
+            # The leg's height in the top's frame in plain floats; within a margin far above rounding
+            # of the threshold, as rel_pose computes it (so the answer is rel_pose's either way).
+            h = zx * (lp[0] - tp[0]) + zy * (lp[1] - tp[1]) + zz * (lp[2] - tp[2]) - ASSEMBLED_Z
+            if abs(h - H_MAX) < 1e-9:
+                h = float(self.rel_pose(self.legs.index(leg))[0][2]) - ASSEMBLED_Z
+            above.append(h > H_MAX)
+        self._above_at_start = above
 
     def check_engage(self, poses: list[Pose] | None = None) -> None:
         """Engage any aligned leg whose stud is in a free sleeve (call after the physics substeps).
         ``poses``: the parts' base poses (top first, then the legs) if already read after them."""
         if poses is None:
             poses = [self.sim.base_pose_tuple(b) for b in (self.top, *self.legs)]
-        (tx, ty, tz), (qx, qy, qz, qw) = poses[0]
-        # The top's z axis (third column of its rotation matrix), for the cheap pre-tests below.
-        zx, zy, zz = 2 * (qx * qz + qy * qw), 2 * (qy * qz - qx * qw), 1 - 2 * (qx * qx + qy * qy)
+        (tx, ty, tz), tq = poses[0]
+        zx, zy, zz = _z_axis(tq)  # the top's z axis, for the cheap pre-tests below
         reach2 = _ENGAGE_REACH * _ENGAGE_REACH
         for li in range(len(self.legs)):
             if self.engaged_leg(li):
                 continue
-            (lx, ly, lz), (ax, ay, az, aw) = poses[1 + li]
+            (lx, ly, lz), lq = poses[1 + li]
             dx, dy, dz = lx - tx, ly - ty, lz - tz
             if dx * dx + dy * dy + dz * dz > reach2:
                 continue
             # Pre-tests with margins far above rounding (1e-6, 1 mm) so they only skip legs that the
             # full test below would reject too: tilted legs (lying ones) and legs below the thread.
-            lzx, lzy, lzz = 2 * (ax * az + ay * aw), 2 * (ay * az - ax * aw), 1 - 2 * (ax * ax + ay * ay)
+            lzx, lzy, lzz = _z_axis(lq)
             if zx * lzx + zy * lzy + zz * lzz < self._cos_tol - 1e-6:
                 continue
             if zx * dx + zy * dy + zz * dz < ASSEMBLED_Z - 0.003 - 0.001:

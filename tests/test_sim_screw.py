@@ -16,9 +16,11 @@ from cmaskill_sim.screw import ASSEMBLED_Z, HOLES, LEAD
 HOLE = 3  # the sleeve nearest the robot's right, clear of the arm at its reset pose
 
 
-@pytest.fixture()
-def env():
-    e = OneLegEnv(cameras=(), tactile=False)
+# The coupling's tests run under the recorded physics and fast_erp (its longer substeps must leave
+# the thread's behaviour as it is).
+@pytest.fixture(params=["default", "fast_erp"])
+def env(request):
+    e = OneLegEnv(cameras=(), tactile=False, physics=request.param)
     e.reset(seed=0)
     yield e
     e.close()
@@ -34,7 +36,7 @@ def _place_leg_in_sleeve(
     q = quat_multiply(tq, quat_from_axis_angle([0, 0, 1], yaw))
     q = quat_multiply(q, quat_from_axis_angle([1, 0, 0], math.radians(tilt_deg)))
     env.sim.reset_base(env.legs[0], pos, q)
-    for _ in range(3):
+    for _ in range(max(1, round(0.0125 / env.config.timestep))):  # 12.5 ms of fall, whatever the substep
         env.sim.step()
     env.screw.check_engage()
 

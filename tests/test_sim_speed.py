@@ -79,10 +79,11 @@ def test_frustum_culling_leaves_images_unchanged_and_restores_colours() -> None:
 
 
 def test_physics_profiles_fill_the_fields() -> None:
-    fast = EnvConfig(physics="fast")
-    for key in ("timestep", "substeps", "ik_every", "solver_iterations"):
-        assert getattr(fast, key) == PHYSICS_PROFILES["fast"][key]
-    assert EnvConfig.from_dict(fast.to_dict()) == fast
+    for name in ("fast", "fast_erp"):
+        cfg = EnvConfig(physics=name)
+        for key in ("timestep", "substeps", "ik_every", "solver_iterations"):
+            assert getattr(cfg, key) == PHYSICS_PROFILES[name][key]
+        assert EnvConfig.from_dict(cfg.to_dict()) == cfg
     assert EnvConfig().substeps == 24 and EnvConfig().physics == "default"
     with pytest.raises(UserError, match="substeps"):
         EnvConfig(physics="fast", substeps=12)
@@ -92,12 +93,24 @@ def test_physics_profiles_fill_the_fields() -> None:
         EnvConfig(physics="turbo")
 
 
-def test_fast_profile_env_steps() -> None:
-    env = OneLegEnv(physics="fast", cameras=(), tactile=True)
+def test_joint_erp_reaches_the_engine_only_where_a_profile_sets_it() -> None:
+    for name, erp in (("default", None), ("fast", None), ("fast_erp", 0.488)):
+        env = OneLegEnv(physics=name, cameras=(), tactile=False)
+        try:
+            for _ in range(2):  # as built, and after a reset that rebuilds the world
+                assert env.sim.joint_erp == (None if erp is None else pytest.approx(erp))
+                env.reset(seed=0)
+        finally:
+            env.close()
+
+
+@pytest.mark.parametrize("profile", ["fast", "fast_erp"])
+def test_fast_profiles_env_steps(profile: str) -> None:
+    env = OneLegEnv(physics=profile, cameras=(), tactile=True)
     try:
         obs, _ = env.reset(seed=0)
-        assert env.robot.control.position_gain == PHYSICS_PROFILES["fast"]["position_gain"]
-        assert env.screw.spin_keep == PHYSICS_PROFILES["fast"]["spin_keep"]
+        assert env.robot.control.position_gain == PHYSICS_PROFILES[profile]["position_gain"]
+        assert env.screw.spin_keep == PHYSICS_PROFILES[profile]["spin_keep"]
         z0 = float(obs[names.PROPRIO][2])
         a = np.concatenate([obs[names.PROPRIO][:9], [0.065]]).astype(np.float32)
         a[2] += 0.03
@@ -110,10 +123,11 @@ def test_fast_profile_env_steps() -> None:
 
 
 @pytest.mark.slow
-def test_fast_profile_expert_succeeds() -> None:
+@pytest.mark.parametrize("profile", ["fast", "fast_erp"])
+def test_fast_profiles_expert_succeeds(profile: str) -> None:
     from cmaskill_sim.expert import ScriptedExpert
 
-    env = OneLegEnv(physics="fast", cameras=(), tactile=False, randomness="med")
+    env = OneLegEnv(physics=profile, cameras=(), tactile=False, randomness="med")
     try:
         for seed in (500, 501):
             obs, _ = env.reset(seed=seed)
@@ -126,3 +140,42 @@ def test_fast_profile_expert_succeeds() -> None:
             assert info["success"], (seed, info)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("profile", list(PHYSICS_PROFILES))
+def test_every_profile_holds_a_grasped_leg_through_expert_speed_moves(profile: str) -> None:
+    """Close across a lying leg's square body, lift it 15 cm, then jump the hand up to 3 cm per step
+    (the expert's free-space speed) for 2 s: the leg moves less than 1 mm / 1 deg in the hand."""
+    env = OneLegEnv(physics=profile, cameras=(), tactile=False)
+    try:
+        for seed in (0, 4):
+            obs, _ = env.reset(seed=seed)
+            parts = obs[names.PARTS_POSES].astype(np.float64)
+            leg, axis = parts[7:10], quat_to_matrix(parts[10:14])[:, 2]
+            x = np.array([axis[0], axis[1], 0.0]) / np.hypot(axis[0], axis[1])  # hand x along the leg
+            rot = np.stack([x, np.cross([0.0, 0.0, -1.0], x), [0.0, 0.0, -1.0]], axis=1)
+            for pos, width, n in ((leg + [0, 0, 0.1], 0.065, 10), (leg, 0.065, 10), (leg, 0.0, 8)):
+                for _ in range(n):
+                    env.step(_hand_action(pos, rot, width))
+            for _ in range(10):
+                env.step(_hand_action(leg + [0, 0, 0.15], rot, 0.0))
+            start = _leg_in_hand(env)
+            rng = np.random.default_rng(seed)
+            for _ in range(20):
+                env.step(_hand_action(leg + [0, 0, 0.15] + rng.uniform(-0.03, 0.03, size=3), rot, 0.0))
+                pos, rel = _leg_in_hand(env)
+                assert np.linalg.norm(pos - start[0]) < 1e-3, (seed, pos - start[0])
+                assert np.trace(start[1].T @ rel) > 1.0 + 2.0 * np.cos(np.radians(1.0)), seed
+    finally:
+        env.close()
+
+
+def _hand_action(pos: np.ndarray, rot: np.ndarray, width: float) -> np.ndarray:
+    return np.concatenate([pos, rot[:2].ravel(), [width]]).astype(np.float32)
+
+
+def _leg_in_hand(env: OneLegEnv) -> tuple[np.ndarray, np.ndarray]:
+    hand_pos, hand_quat = env.robot.hand_pose()
+    leg_pos, leg_quat = env.sim.base_pose(env.legs[0])
+    r = quat_to_matrix(hand_quat)
+    return r.T @ (leg_pos - hand_pos), r.T @ quat_to_matrix(leg_quat)
