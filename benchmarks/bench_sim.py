@@ -2,7 +2,7 @@
 cameras (96x96) + tactile and with cameras and tactile off, where a step's time goes, and what starting an
 episode costs.
 
-Run: ``python benchmarks/bench_sim.py [--repeats 5] [--steps 300] [--profiles default,fast,fast_erp]``. Not a
+Run: ``python benchmarks/bench_sim.py [--repeats 5] [--steps 300] [--profiles default,fast]``. Not a
 test.
 The env replays the scripted expert's actions of seeds 0, 1, 2 (pushing, grasping, inserting, screwing:
 the contact-heavy work of a real collection), recorded under the same profile.

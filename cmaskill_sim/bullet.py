@@ -91,15 +91,7 @@ class Contact:
 class BulletSim:
     """A PyBullet physics server plus a registry of bodies by name."""
 
-    def __init__(
-        self,
-        timestep: float,
-        gravity: float = -9.81,
-        solver_iterations: int = 50,
-        joint_erp: float | None = None,
-    ) -> None:
-        """``joint_erp``: the share of a constraint's position error corrected per substep, for every
-        constraint but contacts and motors (PyBullet's ``erp``); None leaves PyBullet's default (0.2)."""
+    def __init__(self, timestep: float, gravity: float = -9.81, solver_iterations: int = 50) -> None:
         with native_stdout_muted():
             self.client = bullet_client.BulletClient(connection_mode=p.DIRECT)
         # Hot paths call pybullet directly with this id: BulletClient's per-call attribute wrapping
@@ -108,7 +100,6 @@ class BulletSim:
         self.timestep = float(timestep)
         self.gravity = float(gravity)
         self.solver_iterations = int(solver_iterations)
-        self.joint_erp = joint_erp
         self.bodies: dict[str, int] = {}
         self.configure()
 
@@ -124,8 +115,6 @@ class BulletSim:
         c.setPhysicsEngineParameter(
             deterministicOverlappingPairs=1, enableConeFriction=0, numSolverIterations=self.solver_iterations
         )
-        if self.joint_erp is not None:
-            c.setPhysicsEngineParameter(erp=self.joint_erp)
 
     def reset_world(self) -> None:
         """Remove every body, constraint and saved state: the world is as after connecting (the engine

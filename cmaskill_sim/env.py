@@ -62,13 +62,9 @@ def _action_rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
 
 
 # Named physics presets (EnvConfig.physics): the four EnvConfig fields, then the per-substep constants
-# that depend on the substep length (motor position gains, the screw's spin brake) and optional solver
-# settings (BulletSim's joint_erp; absent = PyBullet's default). "default" is the recorded physics: never
-# change it. "fast" uses 3x longer substeps; its gains were tuned by expert success (the per-second-
-# equivalent gains, 1 - (1 - g) ** 3, made the insertion fail: 4/16 seeds). "fast_erp" is "fast" with
-# the joint constraints' position correction per substep raised to the default's per-second rate,
-# 1 - (1 - 0.2) ** 3: with 0.2 per 12.5 ms substep an engaged leg settles onto its thread slowly (the
-# thread tests in test_sim_screw run under "fast_erp" as under "default").
+# that depend on the substep length (motor position gains, the screw's spin brake). "default" is the
+# recorded physics: never change it. "fast" uses 3x longer substeps; its gains were tuned by expert
+# success (the per-second-equivalent gains, 1 - (1 - g) ** 3, made the insertion fail: 4/16 seeds).
 PHYSICS_PROFILES: dict[str, dict[str, Any]] = {
     "default": {
         "timestep": 1.0 / 240.0,
@@ -84,16 +80,6 @@ PHYSICS_PROFILES: dict[str, dict[str, Any]] = {
         "substeps": 8,
         "ik_every": 2,
         "solver_iterations": 50,
-        "position_gain": 0.43,
-        "finger_gain": 0.29,
-        "spin_keep": 0.165,
-    },
-    "fast_erp": {
-        "timestep": 1.0 / 80.0,
-        "substeps": 8,
-        "ik_every": 2,
-        "solver_iterations": 50,
-        "joint_erp": 1.0 - (1.0 - 0.2) ** 3,
         "position_gain": 0.43,
         "finger_gain": 0.29,
         "spin_keep": 0.165,
@@ -128,10 +114,6 @@ class EnvConfig:
             --seed 500 --no-cameras --workers 2 --env-options '{"physics": "fast"}'``): 20/20 at low,
             20/20 at med, mean 217 / 218 steps. Not the same physics: never mix with data recorded
             under "default".
-        "fast_erp": "fast" with the joint constraints' position correction scaled to its substeps
-            (PHYSICS_PROFILES), as fast. Speed: ``python benchmarks/bench_sim.py``; expert success:
-            ``cmaskill rollout --policy expert --episodes 100 --seed 0 --no-cameras --env-options
-            '{"physics": "fast_erp"}'`` at low and med. Not the same physics either.
         With physics="default" and hand-set fields the per-substep gains keep their 1/240 s values.
     camera_overrides: per camera name, fields of CameraSpec to change (eye, target, up, fov_deg, ...).
     """
@@ -241,11 +223,7 @@ class OneLegEnv(gym.Env):
             raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
         self.render_mode = render_mode
         cfg = self.config
-        self.sim = BulletSim(
-            cfg.timestep,
-            solver_iterations=cfg.solver_iterations,
-            joint_erp=PHYSICS_PROFILES[cfg.physics].get("joint_erp"),
-        )
+        self.sim = BulletSim(cfg.timestep, solver_iterations=cfg.solver_iterations)
         self._build_world()
 
         size = cfg.image_size
@@ -330,6 +308,7 @@ class OneLegEnv(gym.Env):
 
     def step(self, action: np.ndarray):
         a = self._check_action(action)
+        self._pristine = False
         self.robot.set_target(a[_POS], _action_rot6d_to_matrix(a[_ROT6D]), a[9])
         cfg = self.config
         sim_step, screw_substep, ik_update = self.sim.step, self.screw.substep, self.robot.ik_update
@@ -378,6 +357,7 @@ class OneLegEnv(gym.Env):
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (self.state_dim,):
             raise UserError(f"state must have shape ({self.state_dim},), got {state.shape}")
+        self._pristine = False
         self._steps, self._stage, self._success = int(state[0]), int(state[1]), bool(state[2] > 0.5)
         k = 3
         self.robot.set_state(state[k : k + PandaRobot.STATE_DIM])

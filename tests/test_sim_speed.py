@@ -79,11 +79,10 @@ def test_frustum_culling_leaves_images_unchanged_and_restores_colours() -> None:
 
 
 def test_physics_profiles_fill_the_fields() -> None:
-    for name in ("fast", "fast_erp"):
-        cfg = EnvConfig(physics=name)
-        for key in ("timestep", "substeps", "ik_every", "solver_iterations"):
-            assert getattr(cfg, key) == PHYSICS_PROFILES[name][key]
-        assert EnvConfig.from_dict(cfg.to_dict()) == cfg
+    fast = EnvConfig(physics="fast")
+    for key in ("timestep", "substeps", "ik_every", "solver_iterations"):
+        assert getattr(fast, key) == PHYSICS_PROFILES["fast"][key]
+    assert EnvConfig.from_dict(fast.to_dict()) == fast
     assert EnvConfig().substeps == 24 and EnvConfig().physics == "default"
     with pytest.raises(UserError, match="substeps"):
         EnvConfig(physics="fast", substeps=12)
@@ -93,24 +92,12 @@ def test_physics_profiles_fill_the_fields() -> None:
         EnvConfig(physics="turbo")
 
 
-def test_joint_erp_reaches_the_engine_only_where_a_profile_sets_it() -> None:
-    for name, erp in (("default", None), ("fast", None), ("fast_erp", 0.488)):
-        env = OneLegEnv(physics=name, cameras=(), tactile=False)
-        try:
-            for _ in range(2):  # as built, and after a reset that rebuilds the world
-                assert env.sim.joint_erp == (None if erp is None else pytest.approx(erp))
-                env.reset(seed=0)
-        finally:
-            env.close()
-
-
-@pytest.mark.parametrize("profile", ["fast", "fast_erp"])
-def test_fast_profiles_env_steps(profile: str) -> None:
-    env = OneLegEnv(physics=profile, cameras=(), tactile=True)
+def test_fast_profile_env_steps() -> None:
+    env = OneLegEnv(physics="fast", cameras=(), tactile=True)
     try:
         obs, _ = env.reset(seed=0)
-        assert env.robot.control.position_gain == PHYSICS_PROFILES[profile]["position_gain"]
-        assert env.screw.spin_keep == PHYSICS_PROFILES[profile]["spin_keep"]
+        assert env.robot.control.position_gain == PHYSICS_PROFILES["fast"]["position_gain"]
+        assert env.screw.spin_keep == PHYSICS_PROFILES["fast"]["spin_keep"]
         z0 = float(obs[names.PROPRIO][2])
         a = np.concatenate([obs[names.PROPRIO][:9], [0.065]]).astype(np.float32)
         a[2] += 0.03
@@ -123,11 +110,10 @@ def test_fast_profiles_env_steps(profile: str) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("profile", ["fast", "fast_erp"])
-def test_fast_profiles_expert_succeeds(profile: str) -> None:
+def test_fast_profile_expert_succeeds() -> None:
     from cmaskill_sim.expert import ScriptedExpert
 
-    env = OneLegEnv(physics=profile, cameras=(), tactile=False, randomness="med")
+    env = OneLegEnv(physics="fast", cameras=(), tactile=False, randomness="med")
     try:
         for seed in (500, 501):
             obs, _ = env.reset(seed=seed)
