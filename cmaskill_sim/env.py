@@ -223,11 +223,7 @@ class OneLegEnv(gym.Env):
             raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or None")
         self.render_mode = render_mode
         cfg = self.config
-        self.sim = BulletSim(
-            cfg.timestep,
-            solver_iterations=cfg.solver_iterations,
-            solver_residual=PHYSICS_PROFILES[cfg.physics].get("solver_residual"),
-        )
+        self.sim = BulletSim(cfg.timestep, solver_iterations=cfg.solver_iterations)
         self._build_world()
 
         size = cfg.image_size
@@ -281,9 +277,9 @@ class OneLegEnv(gym.Env):
         """Start an episode; the same seed gives the same episode on a fresh env and on a used one.
 
         A used world is rebuilt first (``BulletSim.reset_world``, then ``_build_world``): restoring the
-        snapshot alone puts bodies back but not what the collision pipeline carries from the episodes
-        before (its pair cache, the order of its contact manifolds, which orders the solver's work), so
-        the same actions drifted apart in the last bits after some steps and then visibly.
+        snapshot alone puts the bodies back but not the collision pipeline's own bookkeeping from the
+        episodes before (overlapping pairs, contact manifolds and their order, which sets the solver's),
+        and the same actions then drifted apart in the last bits after some steps, then visibly.
         """
         super().reset(seed=seed)
         if not self._pristine:
@@ -312,6 +308,7 @@ class OneLegEnv(gym.Env):
 
     def step(self, action: np.ndarray):
         a = self._check_action(action)
+        self._pristine = False
         self.robot.set_target(a[_POS], _action_rot6d_to_matrix(a[_ROT6D]), a[9])
         cfg = self.config
         sim_step, screw_substep, ik_update = self.sim.step, self.screw.substep, self.robot.ik_update
@@ -360,6 +357,7 @@ class OneLegEnv(gym.Env):
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (self.state_dim,):
             raise UserError(f"state must have shape ({self.state_dim},), got {state.shape}")
+        self._pristine = False
         self._steps, self._stage, self._success = int(state[0]), int(state[1]), bool(state[2] > 0.5)
         k = 3
         self.robot.set_state(state[k : k + PandaRobot.STATE_DIM])
@@ -460,7 +458,7 @@ class OneLegEnv(gym.Env):
         (None while every leg lies flat; ``info`` then has no ``stud`` key). Tells how close an
         insertion came, step by step."""
         best = None
-        for rel in self.screw.rel_poses(self._poses):
+        for rel in self.screw.upright_rel_poses(self._poses):
             near = stud_near_sleeve(*rel)
             if near is not None and (best is None or near[0] < best[0]):
                 best = near

@@ -16,9 +16,10 @@ from cmaskill_sim.screw import ASSEMBLED_Z, HOLES, LEAD
 HOLE = 3  # the sleeve nearest the robot's right, clear of the arm at its reset pose
 
 
-@pytest.fixture()
-def env():
-    e = OneLegEnv(cameras=(), tactile=False)
+# The coupling's tests run under the recorded physics and the fast profile (its 3x longer substeps).
+@pytest.fixture(params=["default", "fast"])
+def env(request):
+    e = OneLegEnv(cameras=(), tactile=False, physics=request.param)
     e.reset(seed=0)
     yield e
     e.close()
@@ -34,7 +35,7 @@ def _place_leg_in_sleeve(
     q = quat_multiply(tq, quat_from_axis_angle([0, 0, 1], yaw))
     q = quat_multiply(q, quat_from_axis_angle([1, 0, 0], math.radians(tilt_deg)))
     env.sim.reset_base(env.legs[0], pos, q)
-    for _ in range(3):
+    for _ in range(max(1, round(0.0125 / env.config.timestep))):  # 12.5 ms of fall, whatever the substep
         env.sim.step()
     env.screw.check_engage()
 
@@ -89,7 +90,9 @@ def test_no_turning_no_descent(env: OneLegEnv) -> None:
     _spin(env, 0.0, 2)
     h0 = _height(env)
     _spin(env, 0.0, 20)
-    assert abs(_height(env) - h0) < 2e-4
+    # Under "fast" the leg settles onto the thread over about 0.4 s instead of 0.1 s (the constraints'
+    # position correction per 12.5 ms substep is the default's per 4.2 ms), so it is still settling here.
+    assert abs(_height(env) - h0) < (2e-4 if env.config.physics == "default" else 5e-4)
     assert env.screw.turns() == pytest.approx(0.0, abs=1e-3)
 
 

@@ -126,3 +126,42 @@ def test_fast_profile_expert_succeeds() -> None:
             assert info["success"], (seed, info)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("profile", list(PHYSICS_PROFILES))
+def test_every_profile_holds_a_grasped_leg_through_expert_speed_moves(profile: str) -> None:
+    """Close across a lying leg's square body, lift it 15 cm, then jump the hand up to 3 cm per step
+    (the expert's free-space speed) for 2 s: the leg moves less than 1 mm / 1 deg in the hand."""
+    env = OneLegEnv(physics=profile, cameras=(), tactile=False)
+    try:
+        for seed in (0, 4):
+            obs, _ = env.reset(seed=seed)
+            parts = obs[names.PARTS_POSES].astype(np.float64)
+            leg, axis = parts[7:10], quat_to_matrix(parts[10:14])[:, 2]
+            x = np.array([axis[0], axis[1], 0.0]) / np.hypot(axis[0], axis[1])  # hand x along the leg
+            rot = np.stack([x, np.cross([0.0, 0.0, -1.0], x), [0.0, 0.0, -1.0]], axis=1)
+            for pos, width, n in ((leg + [0, 0, 0.1], 0.065, 10), (leg, 0.065, 10), (leg, 0.0, 8)):
+                for _ in range(n):
+                    env.step(_hand_action(pos, rot, width))
+            for _ in range(10):
+                env.step(_hand_action(leg + [0, 0, 0.15], rot, 0.0))
+            start = _leg_in_hand(env)
+            rng = np.random.default_rng(seed)
+            for _ in range(20):
+                env.step(_hand_action(leg + [0, 0, 0.15] + rng.uniform(-0.03, 0.03, size=3), rot, 0.0))
+                pos, rel = _leg_in_hand(env)
+                assert np.linalg.norm(pos - start[0]) < 1e-3, (seed, pos - start[0])
+                assert np.trace(start[1].T @ rel) > 1.0 + 2.0 * np.cos(np.radians(1.0)), seed
+    finally:
+        env.close()
+
+
+def _hand_action(pos: np.ndarray, rot: np.ndarray, width: float) -> np.ndarray:
+    return np.concatenate([pos, rot[:2].ravel(), [width]]).astype(np.float32)
+
+
+def _leg_in_hand(env: OneLegEnv) -> tuple[np.ndarray, np.ndarray]:
+    hand_pos, hand_quat = env.robot.hand_pose()
+    leg_pos, leg_quat = env.sim.base_pose(env.legs[0])
+    r = quat_to_matrix(hand_quat)
+    return r.T @ (leg_pos - hand_pos), r.T @ quat_to_matrix(leg_quat)
