@@ -71,6 +71,9 @@ class StudyBudget:
     # train the hierarchies' skills side by side, one process and one thread each: on a 2-core CPU two
     # single-thread trainings make more steps per second together than one on two threads
     concurrent_skills: bool = False
+    # torch threads of the base and flat trainings (None = torch's default): one thread keeps its speed
+    # when anything else runs on the machine, where two threads wait on each other (docs/results, q9)
+    train_threads: int | None = None
 
 
 BUDGETS: dict[str, StudyBudget] = {
@@ -94,7 +97,13 @@ BUDGETS: dict[str, StudyBudget] = {
     ),
     # The default: the `cpu` preset's model and steps on 50 demos, then half as many again per arm.
     "cpu": StudyBudget(
-        demos=50, image_size=96, preset="cpu", base_steps=None, extra_steps=None, concurrent_skills=True
+        demos=50,
+        image_size=96,
+        preset="cpu",
+        base_steps=None,
+        extra_steps=None,
+        concurrent_skills=True,
+        train_threads=1,
     ),
     # The paper's network sizes and 1.2 M steps per arm (800 k base + 400 k): weeks on a CPU; use a GPU.
     "paper": StudyBudget(demos=50, image_size=96, preset="paper", base_steps=800_000, extra_steps=400_000),
@@ -241,6 +250,7 @@ def _train_config(s: Study, out: Path, steps: int) -> Any:
         out=str(out),
         resume=out.exists(),
         policy=dict(b.policy),
+        threads=b.train_threads,
         **b.train_options,
     )
 
