@@ -6,6 +6,7 @@ import typer
 
 from cli.app import app, option
 from cmaskill.attention import AttendConfig, run_attend
+from cmaskill.segment.config import SegmentConfig
 
 
 @app.command()
@@ -53,28 +54,18 @@ def attend(
 
 @app.command()
 def segment(
-    attention: str = typer.Option("attention.h5", help="Attention file from `cmaskill attend`."),
-    k: int = typer.Option(6, help="Number of skills to find."),
-    features: str = typer.Option("all", help="embedding, attention, both, proprio, a comma list, or all."),
-    method: str = typer.Option(
-        "all", help="kmeans, tw_kmeans, temporal, changepoint, ordered, a comma list, or all."
-    ),
-    out: str = typer.Option(
-        "segments.h5", help="Segment-label file for the best method (train-skills --labels)."
-    ),
-    figures: str = typer.Option(
-        None, help="Folder for tables and figures (default: <out folder>/segment_report)."
-    ),
-    data: str = typer.Option(
-        None, help="Demo file to check the attention file against (refused if another)."
-    ),
-    tsne_points: int = typer.Option(1500, help="Frames subsampled for the t-SNE figure (0: no t-SNE)."),
-    seed: int = typer.Option(0, help="Seed of k-means, PCA and t-SNE."),
+    attention: str = option(SegmentConfig, "attention"),
+    k: int = option(SegmentConfig, "k"),
+    features: str = option(SegmentConfig, "features"),
+    method: str = option(SegmentConfig, "method"),
+    out: str = option(SegmentConfig, "out"),
+    figures: str | None = option(SegmentConfig, "figures"),
+    data: str | None = option(SegmentConfig, "data"),
+    tsne_points: int = option(SegmentConfig, "tsne_points"),
+    seed: int = option(SegmentConfig, "seed"),
 ) -> None:
     """Segment demos into skills without labels; score against the expert's primitives."""
-    # imported when the command runs: scikit-learn is slow to import, and every command would pay
-    # for it at start-up (the options above are this command's own, not SegmentConfig's)
-    from cmaskill.segment.run import SegmentConfig
+    # scikit-learn: slow to import, so only when the command runs (SegmentConfig itself is light)
     from cmaskill.segment.run import segment as run_segment
 
     res = run_segment(

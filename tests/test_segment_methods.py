@@ -130,3 +130,11 @@ def test_bad_k_and_method_are_user_errors() -> None:
     with pytest.raises(UserError, match="kmeans") as err:
         methods.fit("no_such_method", x, 3)
     assert "ordered" in str(err.value)
+
+
+def test_the_config_lists_the_registered_methods() -> None:
+    """SegmentConfig (light, read by the CLI at start-up) names the methods the registry holds."""
+    from cmaskill.segment.config import METHOD_NAMES
+    from cmaskill.segment.methods import method_names
+
+    assert list(METHOD_NAMES) == method_names()

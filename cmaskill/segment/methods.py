@@ -35,6 +35,7 @@ from sklearn.decomposition import PCA
 from threadpoolctl import threadpool_limits
 
 from cmaskill.errors import UserError
+from cmaskill.segment.config import DEFAULT_PCA_DIM
 
 Labels = list[np.ndarray]
 MethodFn = Callable[[list[np.ndarray], int, int], Labels]
@@ -44,7 +45,6 @@ TIME_WEIGHT = 0.5
 # BLAS/OpenMP threads inside fit/select_k: the calls are small (see SegmentConfig.threads).
 SKLEARN_THREADS = 1
 # PCA dimensions kept by default: enough for 6-12 skills, and keeps every method fast on 20k frames.
-DEFAULT_PCA_DIM = 32
 
 
 @dataclass(frozen=True)

@@ -16,70 +16,10 @@ import numpy as np
 
 from cmaskill.errors import UserError
 from cmaskill.segment import io, methods, metrics
+from cmaskill.segment.config import BASELINE_FEATURES, FEATURE_SETS, SegmentConfig
 from cmaskill_sim import names
 
-# Feature sets: name -> attention-file fields concatenated as separately weighted blocks.
-FEATURE_SETS: dict[str, tuple[str, ...]] = {
-    "embedding": ("embedding",),
-    "attention": ("attention",),
-    "both": ("embedding", "attention"),
-    "proprio": ("proprio",),
-}
-BASELINE_FEATURES = "proprio"  # raw proprioception: the baseline the CMA features must beat
 SCREW = names.PRIMITIVES.index("screw")
-
-
-def _parse_list(value: str, valid: Sequence[str], what: str) -> list[str]:
-    if value == "all":
-        return list(valid)
-    items = [v.strip() for v in value.split(",") if v.strip()]
-    bad = [v for v in items if v not in valid]
-    if bad or not items:
-        raise UserError(f"unknown {what} {bad or value!r}; valid: {', '.join(valid)} or 'all'")
-    return items
-
-
-@dataclass
-class SegmentConfig:
-    """Settings of one ``cmaskill segment`` run (JSON-able)."""
-
-    attention: str  # attention file from `cmaskill attend`
-    k: int = 6  # number of skills
-    features: str = "all"  # embedding|attention|both|proprio, a comma list, or all
-    method: str = "all"  # a name from methods.METHODS, a comma list, or all
-    out: str = "segments.h5"  # segment-label file written for the best method
-    figures: str | None = None  # folder for tables and figures (default: <out folder>/segment_report)
-    data: str | None = None  # optional demo file: refuse an attention file made from another one
-    pca_dim: int = methods.DEFAULT_PCA_DIM  # PCA dimensions kept per feature block
-    seed: int = 0
-    select_ks: tuple[int, ...] = tuple(range(2, 13))  # k values tried by model selection ([] = skip)
-    split_ks: tuple[int, ...] = (7, 8)  # k values for the Screw split analysis (frame-wise k-means)
-    tolerance: int = 5  # boundary precision/recall tolerance, steps
-    tsne_points: int = 1500  # frames subsampled for t-SNE (0 = no t-SNE); its cost grows ~linearly
-    tsne_iter: int = 500  # t-SNE iterations (>= 250, of which the first 250 are early exaggeration)
-    # BLAS/OpenMP threads for scikit-learn/numpy. 1 by default: every call here is small (k-means on
-    # <= 20k x 32), where more threads only add synchronisation cost on a loaded machine.
-    threads: int | None = 1
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.k, int) or self.k < 2:
-            raise UserError(f"k={self.k!r} is invalid: need at least 2 segments (e.g. --k 6)")
-        self.feature_list = _parse_list(self.features, list(FEATURE_SETS), "feature set")
-        self.method_list = _parse_list(self.method, methods.method_names(), "segmentation method")
-        if self.pca_dim < 1:
-            raise UserError(f"pca_dim={self.pca_dim} must be >= 1")
-        if self.tolerance < 0:
-            raise UserError(f"tolerance={self.tolerance} must be >= 0")
-        if self.tsne_points < 0:
-            raise UserError(f"tsne_points={self.tsne_points} must be >= 0")
-        if self.tsne_iter < 250:
-            raise UserError(f"tsne_iter={self.tsne_iter} must be >= 250 (scikit-learn's minimum)")
-        self.select_ks = tuple(int(k) for k in self.select_ks)
-        self.split_ks = tuple(int(k) for k in self.split_ks)
-
-    def to_dict(self) -> dict[str, object]:
-        d = asdict(self)
-        return {k: v for k, v in d.items() if k not in ("feature_list", "method_list")}
 
 
 @dataclass
