@@ -48,6 +48,7 @@ def rollout(
     plan_samples: int = option(PolicyArgs, "plan_samples"),
     env_options: str = option(RolloutConfig, "env_options", to_cli=_json_or_none),
     switch_rule: str = option(PolicyArgs, "switch_rule"),
+    mask: str = option(PolicyArgs, "mask"),
 ) -> None:
     """Run episodes, print a summary table, optionally write JSON and videos."""
     switch = _json_object(switch_rule, "--switch-rule")
@@ -59,6 +60,7 @@ def rollout(
         action_steps=action_steps,
         plan_samples=plan_samples,
         switch_rule=switch,
+        mask=mask,
     ).spec()
     config = RolloutConfig(
         policy=spec,

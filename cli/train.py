@@ -62,6 +62,12 @@ def train_cmd(
         help="Steps of a deliberate mistake (collect --recovery): keep (imitate them like any step) or "
         "skip (no training window whose executed actions include one: learn the recovery, not the miss).",
     ),
+    modality_dropout: float = typer.Option(
+        0.0,
+        help="Drop each modality of each training window with this probability (never all), its tokens "
+        "replaced by a learned absent token, so the policy can run with modalities masked (rollout "
+        "--mask, importance). 0 = off.",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the multi-modal CMA diffusion policy (works under `torchrun --nproc_per_node N` too)."""
@@ -89,6 +95,7 @@ def train_cmd(
         primitive_balance=primitive_balance,
         end_windows=end_windows,
         deliberate=deliberate,
+        modality_dropout=modality_dropout,
     )
     result = train(cfg, progress=progress)
     if result.world_size == 1 or os.environ.get("RANK", "0") == "0":

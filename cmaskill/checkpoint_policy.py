@@ -4,7 +4,7 @@
 rebuilds the env the policy was trained on (from the dataset's ``env_args`` saved in the checkpoint),
 rendering only the cameras the policy reads; ``training_seeds`` lists the env seeds of the training demos
 so a rollout can warn when its seeds overlap them; ``effective_sampler`` gives the sampler settings a
-policy runs with.
+policy runs with; ``split_mask`` and ``flat_mask`` read the spec's ``--mask`` (cmaskill.episodes.parse_mask).
 """
 
 from __future__ import annotations
@@ -18,8 +18,16 @@ import torch
 
 from cmaskill.data import schema
 from cmaskill.data.provenance import env_kwargs_from_args
+from cmaskill.episodes import MASK_OPTION
 from cmaskill.errors import UserError
-from cmaskill.policy import SAMPLER_FIELDS, DiffusionPolicy, PolicyConfig, read_policy_config, with_sampler
+from cmaskill.policy import (
+    SAMPLER_FIELDS,
+    DiffusionPolicy,
+    PolicyConfig,
+    check_mask,
+    read_policy_config,
+    with_sampler,
+)
 from cmaskill_sim import names
 
 
@@ -31,9 +39,27 @@ def spec_device(spec: Any) -> str:
     return device
 
 
+def split_mask(options: Mapping[str, Any] | None) -> tuple[dict[str, Any], Any]:
+    """A learned policy spec's options as (the rest, its ``--mask`` or None)."""
+    rest = dict(options or {})
+    return rest, rest.pop(MASK_OPTION, None)
+
+
 def make_checkpoint_policy(spec: Any) -> Any:
     """Runner factory (kind "checkpoint"): ``spec.path`` is a `cmaskill train --out` dir or its policy/."""
-    return load_with_sampler(spec.path, spec_device(spec), getattr(spec, "options", None))
+    options, mask = split_mask(getattr(spec, "options", None))
+    policy = load_with_sampler(spec.path, spec_device(spec), options)
+    return policy.set_mask(flat_mask(mask)) if mask else policy
+
+
+def flat_mask(mask: Any) -> list[str]:
+    """The modalities a flat policy's ``--mask`` names (UserError for the per-skill form)."""
+    if isinstance(mask, Mapping):
+        raise UserError(
+            f"--mask per skill ({';'.join(mask)}) applies to a skills run with --hierarchical; a flat "
+            "policy takes a comma list of modalities"
+        )
+    return list(mask or [])
 
 
 def load_with_sampler(path: Any, device: str, options: Mapping[str, Any] | None) -> Any:
@@ -62,7 +88,10 @@ def checkpoint_env_kwargs(spec: Any) -> dict[str, Any]:
     tactile, or a camera the policy reads is missing from the recorded settings).
     """
     doc = _read(spec)
-    modalities = list(doc["policy"].get("modalities", []))
+    # masked cameras are not read, so not rendered (a flat policy's --mask)
+    _, mask = split_mask(getattr(spec, "options", None))
+    masked = set(flat_mask(mask)) if not isinstance(mask, Mapping) else set()
+    modalities = [m for m in doc["policy"].get("modalities", []) if m not in masked]
     env_args = doc.get("metadata", {}).get("env_args") or {}
     kwargs = env_kwargs_from_env_args(env_args)
     kwargs["cameras"] = tuple(m for m in names.CAMERAS if m in modalities)
@@ -124,14 +153,23 @@ def effective_sampler(dirs: Sequence[str | Path], sampler: Mapping[str, int] | N
 
 
 def check_checkpoint_spec(spec: Any) -> None:
-    """Runner hook (kind "checkpoint"): the spec's sampler settings fit the checkpoint (UserError)."""
-    if spec.options:
-        effective_sampler([spec.path], spec.options)
+    """Runner hook (kind "checkpoint"): the spec's sampler settings and mask fit the checkpoint
+    (UserError)."""
+    options, mask = split_mask(spec.options)
+    if options:
+        effective_sampler([spec.path], options)
+    if mask:
+        check_mask(PolicyConfig.from_dict(_read(spec)["policy"]), flat_mask(mask))
 
 
 def describe_checkpoint_spec(spec: Any) -> dict[str, Any]:
-    """Runner hook (kind "checkpoint"): the sampler settings the policy runs with, for the result."""
-    return {"sampler": effective_sampler([spec.path], spec.options)}
+    """Runner hook (kind "checkpoint"): the sampler settings the policy runs with, and the modalities it
+    runs masked (``rollout --mask``), for the result."""
+    options, mask = split_mask(spec.options)
+    out: dict[str, Any] = {"sampler": effective_sampler([spec.path], options)}
+    if mask:
+        out["mask"] = list(check_mask(PolicyConfig.from_dict(_read(spec)["policy"]), flat_mask(mask)))
+    return out
 
 
 def checkpoint_training_seeds(spec: Any) -> set[int] | None:

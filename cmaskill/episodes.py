@@ -94,6 +94,35 @@ class PolicySpec:
         return asdict(self)
 
 
+MASK_OPTION = "mask"  # the spec option of ``rollout --mask``: a list (every policy) or {skill: list}
+
+
+def parse_mask(text: str | None) -> list[str] | dict[str, list[str]] | None:
+    """``rollout --mask``: "m1,m2" (a list: the flat policy, or every skill of a hierarchy) or
+    "skill:m1,m2;skill:m3" (per skill of a hierarchy, by name). None or "" = no mask. Only the syntax
+    is checked here; which modalities and skills exist, the policy's check does."""
+    if not text or not text.strip():
+        return None
+    if ":" not in text:
+        mods = [m.strip() for m in text.split(",") if m.strip()]
+        if not mods:
+            raise UserError(f"--mask {text!r} names no modality; give a comma list like front_rgb,tactile")
+        return mods
+    out: dict[str, list[str]] = {}
+    for part in (p.strip() for p in text.split(";")):
+        if not part:
+            continue
+        skill, sep, mods_text = part.partition(":")
+        mods = [m.strip() for m in mods_text.split(",") if m.strip()]
+        if not sep or not skill.strip() or not mods or skill.strip() in out:
+            raise UserError(
+                f"--mask {text!r}: write 'SKILL:m1,m2;SKILL:m3' with each skill once and at least one "
+                "modality per skill (or a plain comma list of modalities)"
+            )
+        out[skill.strip()] = mods
+    return out
+
+
 @dataclass(frozen=True)
 class PolicyKind:
     """What a kind of policy knows about itself: import strings "module:function", all but ``make``

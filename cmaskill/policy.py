@@ -77,6 +77,10 @@ class PolicyConfig:
     # bfloat16 (matmuls and convolutions in bf16; weights, optimiser and loss in fp32). Off by default
     # until closed-loop success on paired seeds says otherwise; sampling is unaffected
     train_bf16: bool = False
+    # a learned "absent" token per modality (PolicyNetwork.absent_tokens) that stands in for a masked
+    # modality's encoder output: what training with modality dropout learns (TrainConfig.modality_dropout)
+    # and what lets a trained policy run with modalities masked (DiffusionPolicy.set_mask)
+    mask_tokens: bool = False
 
     def __post_init__(self) -> None:
         self.modalities = tuple(self.modalities)
@@ -127,8 +131,9 @@ class PolicyConfig:
             )
         if self.conv_width < 4 or self.conv_width % 4:
             raise UserError(f"PolicyConfig.conv_width={self.conv_width} must be a positive multiple of 4")
-        if not isinstance(self.train_bf16, bool):
-            raise UserError(f"PolicyConfig.train_bf16={self.train_bf16!r} must be true or false")
+        for name in ("train_bf16", "mask_tokens"):
+            if not isinstance(getattr(self, name), bool):
+                raise UserError(f"PolicyConfig.{name}={getattr(self, name)!r} must be true or false")
         if not 0.5 <= self.crop_ratio <= 1.0:
             raise UserError(f"PolicyConfig.crop_ratio={self.crop_ratio} must be in [0.5, 1]")
         if self.num_inference_steps > self.num_train_timesteps:
@@ -149,6 +154,51 @@ class PolicyConfig:
         if extra:
             raise UserError(f"unknown PolicyConfig fields {extra}")
         return cls(**dict(d))
+
+
+def check_mask(config: PolicyConfig, modalities: Sequence[str], allow_all: bool = False) -> tuple[str, ...]:
+    """The modalities a policy of ``config`` may run with masked, in canonical order (UserError for a
+    modality it does not use, for all of them unless ``allow_all``, and for a policy without absent
+    tokens, i.e. trained without modality dropout). Reads the config only, no weights."""
+    mods = list(config.modalities)
+    wanted = list(dict.fromkeys(modalities))
+    unknown = [m for m in wanted if m not in mods]
+    if unknown:
+        raise UserError(f"cannot mask {unknown}: the policy uses {mods}; mask a subset of those")
+    if not wanted:
+        return ()
+    if not config.mask_tokens:
+        raise UserError(
+            "the policy was trained without modality dropout, so it has no learned absent tokens to mask "
+            f"{wanted} with (its outputs would be out of distribution); train it with --modality-dropout P "
+            "(e.g. 0.25)"
+        )
+    if len(wanted) == len(mods) and not allow_all:
+        raise UserError(f"cannot mask every modality of the policy ({mods}); leave at least one unmasked")
+    return tuple(m for m in mods if m in wanted)
+
+
+def dropout_mask(
+    batch: int,
+    modalities: int,
+    p: float,
+    generator: torch.Generator | None = None,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """(batch, modalities) bool, True = dropped: each modality of each sample dropped independently with
+    probability ``p``, never all of a sample's (a row that would drop all is drawn again, so the
+    masks are i.i.d. Bernoulli(p) conditioned on keeping at least one). Draws from ``generator`` (None:
+    torch's global generator of ``device``, which training checkpoints save)."""
+    if not 0.0 <= p < 1.0:
+        raise UserError(f"modality dropout p={p} must be in [0, 1)")
+    if modalities < 2:
+        raise UserError("modality dropout needs a policy with at least 2 modalities (one is never dropped)")
+    drop = torch.rand((batch, modalities), generator=generator, device=device) < p
+    redo = drop.all(dim=1)
+    while bool(redo.any()):  # expected draws per row 1 / (1 - p^N): about 1.004 at p = 0.25, N = 4
+        drop[redo] = torch.rand((int(redo.sum()), modalities), generator=generator, device=device) < p
+        redo = drop.all(dim=1)
+    return drop
 
 
 def with_sampler(config: PolicyConfig, **settings: int) -> PolicyConfig:
@@ -219,30 +269,57 @@ class PolicyNetwork(nn.Module):
             n_groups=config.n_groups,
             film_scale=config.film_scale,
         )
+        if config.mask_tokens:
+            # made last, so the other modules start from the same weights with or without them
+            self.absent_tokens = nn.ParameterDict(
+                {m: nn.Parameter(0.02 * torch.randn(d)) for m in config.modalities}
+            )
 
     def encode(
-        self, obs: Mapping[str, torch.Tensor]
+        self, obs: Mapping[str, torch.Tensor], masked: Sequence[str] = ()
     ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
         """obs window -> (global condition (B, L*D), CMA tokens (B, L, D), per-layer weights).
 
-        In eval mode without grad on CPU, after a few calls at one input signature, a TorchScript
-        replay of this function (bit-identical outputs; see cmaskill.models.tracing)."""
-        inputs = [obs[m] for m in self.config.modalities]
-        if self.deterministic() and tracing.traceable(*inputs):
-            key = ("encode", *((tuple(x.shape), x.dtype) for x in inputs))
-            replay = tracing.replay(self, key, lambda: _EncodeInputs(self))
+        ``masked``: modalities whose tokens are their learned absent tokens (their encoders are not
+        run; ``obs`` need not hold them unless every modality is masked, when one tensor gives B, To).
+        In eval mode without grad on CPU, after a few calls at one input signature (masked
+        modalities included), a TorchScript replay of this function (bit-identical outputs; see
+        cmaskill.models.tracing)."""
+        masked = tuple(m for m in self.config.modalities if m in masked)
+        present = [m for m in self.config.modalities if m not in masked]
+        inputs = [obs[m] for m in present]
+        if inputs and self.deterministic() and tracing.traceable(*inputs):
+            key = ("encode", masked, *((tuple(x.shape), x.dtype) for x in inputs))
+            replay = tracing.replay(self, key, lambda: _EncodeInputs(self, masked))
             if replay is not None:
                 cond, tokens, weights = replay(*inputs)
                 return cond, tokens, list(weights)
-        return self.encode_eager(dict(zip(self.config.modalities, inputs, strict=True)))
+        return self.encode_eager(obs, masked)
 
     def encode_eager(
-        self, obs: Mapping[str, torch.Tensor]
+        self,
+        obs: Mapping[str, torch.Tensor],
+        masked: Sequence[str] = (),
+        drop: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-        """``encode`` computed op by op (what a replay of it replays)."""
+        """``encode`` computed op by op (what a replay of it replays). ``drop`` (B, N) bool (training
+        with modality dropout): per sample, the modalities whose tokens become absent tokens."""
+        mods = self.config.modalities
+        if (masked or drop is not None) and not self.config.mask_tokens:
+            raise UserError(
+                "this policy has no absent tokens (it was trained without --modality-dropout); it cannot mask"
+            )
+        lead = tuple(next(iter(obs.values())).shape[:2])  # (B, To)
         tokens = torch.stack(
-            [self.encoders[m](obs[m]) for m in self.config.modalities], dim=2
+            [
+                self.absent_tokens[m].expand(*lead, -1) if m in masked else self.encoders[m](obs[m])
+                for m in mods
+            ],
+            dim=2,
         )  # (B, To, N, D)
+        if drop is not None:
+            absent = torch.stack([self.absent_tokens[m] for m in mods]).to(tokens.dtype)  # (N, D)
+            tokens = torch.where(drop[:, None, :, None], absent, tokens)
         out, weights = self.cma(tokens)
         return out.flatten(1), out, weights
 
@@ -252,21 +329,31 @@ class PolicyNetwork(nn.Module):
         return not (self.training or self.cma.training or any(e.training for e in self.encoders.values()))
 
     def forward(
-        self, obs: Mapping[str, torch.Tensor], noisy_actions: torch.Tensor, steps: torch.Tensor
+        self,
+        obs: Mapping[str, torch.Tensor],
+        noisy_actions: torch.Tensor,
+        steps: torch.Tensor,
+        masked: Sequence[str] = (),
+        drop: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        cond, _, _ = self.encode(obs)
+        if drop is not None:  # training: per-sample masks, never a replay
+            cond, _, _ = self.encode_eager(obs, masked, drop)
+        else:
+            cond, _, _ = self.encode(obs, masked)
         return self.unet(noisy_actions, steps, cond)
 
 
 class _EncodeInputs(nn.Module):
-    """encode as a function of the modality tensors in config order: the form a trace takes."""
+    """encode as a function of the unmasked modality tensors in config order: the form a trace takes."""
 
-    def __init__(self, net: PolicyNetwork) -> None:
+    def __init__(self, net: PolicyNetwork, masked: tuple[str, ...] = ()) -> None:
         super().__init__()
         self.net = net
+        self.masked = masked
+        self.present = [m for m in net.config.modalities if m not in masked]
 
     def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-        return self.net.encode_eager(dict(zip(self.net.config.modalities, inputs, strict=True)))
+        return self.net.encode_eager(dict(zip(self.present, inputs, strict=True)), self.masked)
 
 
 def ema_decay(step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:
@@ -365,6 +452,7 @@ class DiffusionPolicy(nn.Module):
         self._ddim: dict[int, list[DDIMStep]] = {}  # DDIM updates per number of inference steps
         self.primitive: str | None = None
         self.last_attention: dict[str, float] | None = None
+        self.mask: tuple[str, ...] = ()  # modalities run masked (set_mask); not saved with the weights
         self.reset()
 
     # ---- setup ----------------------------------------------------------------------------------
@@ -409,14 +497,20 @@ class DiffusionPolicy(nn.Module):
 
     # ---- tensors in -----------------------------------------------------------------------------
     def _prepare_obs(self, obs: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """Window dict -> tensors on the policy's device; low-dim modalities normalised."""
+        """Window dict -> tensors on the policy's device; low-dim modalities normalised. A masked
+        modality may be missing; when given, it is passed on as it is (only its shape is read)."""
         out: dict[str, torch.Tensor] = {}
         for m in self.config.modalities:
             if m not in obs:
+                if m in self.mask:
+                    continue
                 raise UserError(
                     f"observation lacks modality {m!r} that the policy uses; it has {sorted(obs)}"
                 )
             x = torch.as_tensor(obs[m], device=self.device)
+            if m in self.mask:
+                out[m] = x
+                continue
             if m in names.LOW_DIM_MODALITIES:
                 x = self.normalizer.normalize(m, x.float())
             elif x.dtype != torch.uint8:
@@ -431,12 +525,16 @@ class DiffusionPolicy(nn.Module):
         net: nn.Module | None = None,
         generator: torch.Generator | None = None,
         reduction: str = "mean",
+        modality_dropout: float = 0.0,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """Epsilon-prediction MSE on one batch {"obs": window, "action": (B, H, A)}.
 
         ``net`` overrides the module called (e.g. its DDP wrapper); ``generator`` fixes the noise and
         diffusion steps (validation at fixed seeds). Returns (loss, {"loss": float}): the scalar mean,
         or with ``reduction="none"`` one loss per window (B,), for paired per-window comparisons.
+        ``modality_dropout`` p > 0 (training): each window's modalities are replaced by their absent
+        tokens independently with probability p, never all (``dropout_mask``, drawn from ``generator``
+        after the noise and steps). The modalities of ``set_mask`` are masked in every window.
         """
         net = self.net if net is None else net
         obs = self._prepare_obs(batch["obs"])
@@ -449,8 +547,12 @@ class DiffusionPolicy(nn.Module):
             0, self.config.num_train_timesteps, (b,), generator=generator, device=self.device
         )
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
+        extra: dict[str, Any] = {"masked": self.mask} if self.mask else {}
+        if modality_dropout > 0:
+            n = len(self.config.modalities)
+            extra["drop"] = dropout_mask(b, n, modality_dropout, generator, self.device)
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.train_bf16):
-            pred = net(obs, noisy, steps)
+            pred = net(obs, noisy, steps, **extra)
         pred = pred.float()
         if reduction == "none":
             per_window = (pred - noise).square().flatten(1).mean(1)
@@ -485,7 +587,7 @@ class DiffusionPolicy(nn.Module):
         num_inference_steps: int | None,
     ) -> tuple[torch.Tensor, AttentionOutput]:
         net = self.ema_net if use_ema else self.net
-        cond, tokens, weights = net.encode(self._prepare_obs(obs_window))
+        cond, tokens, weights = net.encode(self._prepare_obs(obs_window), self.mask)
         n_steps = num_inference_steps or self.config.num_inference_steps
         if n_steps not in self._ddim:
             self._ddim[n_steps] = ddim_steps(self.sample_scheduler, n_steps)
@@ -520,7 +622,7 @@ class DiffusionPolicy(nn.Module):
     def attention(self, obs_window: Mapping[str, Any], use_ema: bool = True) -> AttentionOutput:
         """CMA attention and embeddings for a batch of windows (see AttentionOutput)."""
         net = self.ema_net if use_ema else self.net
-        _, tokens, weights = net.encode(self._prepare_obs(obs_window))
+        _, tokens, weights = net.encode(self._prepare_obs(obs_window), self.mask)
         return AttentionOutput(
             weights=weights[-1].mean(dim=1),
             embedding=tokens,
@@ -528,6 +630,16 @@ class DiffusionPolicy(nn.Module):
             token_steps=net.cma.token_steps,
             layer_weights=weights,
         )
+
+    def set_mask(self, modalities: Sequence[str] = (), allow_all: bool = False) -> DiffusionPolicy:
+        """Run with ``modalities`` masked from now on (sampling, attention and loss): their tokens are
+        the learned absent tokens and their encoders are not run; ``()`` unmasks. Only a policy trained
+        with modality dropout has absent tokens (UserError otherwise, see ``check_mask``).
+        ``allow_all``: masking every modality is allowed (the empty coalition of an importance
+        analysis; training never drops all, so that input is out of distribution). Returns ``self``."""
+        self.mask = check_mask(self.config, modalities, allow_all)
+        self.reset()
+        return self
 
     def set_sampler(self, **settings: int) -> DiffusionPolicy:
         """Change inference-only settings of a trained policy in place (see ``with_sampler``); the
@@ -556,6 +668,8 @@ class DiffusionPolicy(nn.Module):
         """Append one observation to the history (the first one fills it, as the dataset pads)."""
         frame = {}
         for m in self.config.modalities:
+            if m in self.mask:  # not read: a masked camera need not even be rendered
+                continue
             if m not in obs:
                 raise UserError(
                     f"observation lacks modality {m!r} that the policy uses; it has {sorted(obs)}"
@@ -576,7 +690,11 @@ class DiffusionPolicy(nn.Module):
         """
         self._remember(obs)
         if not self._action_queue:
-            window = {m: np.stack([f[m] for f in self._obs_history])[None] for m in self.config.modalities}
+            window = {
+                m: np.stack([f[m] for f in self._obs_history])[None]
+                for m in self.config.modalities
+                if m not in self.mask
+            }
             chunk, attention = self._sample(window, generator, True, None)
             chunk_np = chunk[0].cpu().numpy().astype(np.float32)
             start = self.config.obs_steps - 1
@@ -664,6 +782,8 @@ def state_dict_for_modalities(policy: DiffusionPolicy, keep: Sequence[str]) -> d
             continue
         if parts[0] == "normalizer" and parts[1].rsplit("_", 1)[0] in dropped:
             continue
+        if parts[1] == "absent_tokens" and parts[2] in dropped:
+            continue
         if key.endswith("cma.modality_embed"):
             value = value[kept]
         elif ".unet." in key and key.endswith("cond_proj.1.weight"):
@@ -715,7 +835,9 @@ __all__ = [
     "DiffusionPolicy",
     "PolicyConfig",
     "PolicyNetwork",
+    "check_mask",
     "count_parameters",
+    "dropout_mask",
     "ema_decay",
     "read_policy_config",
     "resolve_policy_dir",

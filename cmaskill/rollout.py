@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from cmaskill.episodes import (
     DEFAULT_ENV_FACTORY,
+    MASK_OPTION,
     UNSEEN_SEED_BASE,
     InsertionApproach,
     Policy,
@@ -36,6 +37,7 @@ from cmaskill.episodes import (
     describe_policy_spec,
     episode_env,
     make_pool,
+    parse_mask,
     policy_env_kwargs,
     policy_kind,
     policy_training_seeds,
@@ -56,17 +58,24 @@ def policy_spec_from_arg(
     device: str = "cpu",
     sampler: Mapping[str, int] | None = None,
     switch: Mapping[str, Any] | None = None,
+    mask: str | None = None,
 ) -> PolicySpec:
     """The CLI's ``--policy`` value as a spec: "expert", or a path to a run/checkpoint (learned kinds).
 
     ``sampler``: inference settings for learned policies (``cmaskill.policy.SAMPLER_FIELDS``).
-    ``switch``: switching-rule fields replacing a skills run's own (``--hierarchical`` only)."""
+    ``switch``: switching-rule fields replacing a skills run's own (``--hierarchical`` only).
+    ``mask``: ``--mask`` text, modalities run masked (``checkpoint_policy.parse_mask``)."""
     sampler = {k: v for k, v in (sampler or {}).items() if v is not None}
     if switch and not hierarchical:
         raise UserError(
             "--switch-rule applies to a skills run with --hierarchical; add --hierarchical or drop it"
         )
+    masked = parse_mask(mask)
     if policy == "expert":
+        if masked:
+            raise UserError(
+                "--mask applies to learned policies trained with --modality-dropout, not 'expert'"
+            )
         if hierarchical:
             raise UserError("--hierarchical needs --policy PATH (a trained skills run), not 'expert'")
         if sampler:
@@ -80,6 +89,8 @@ def policy_spec_from_arg(
     options: dict[str, Any] = dict(sampler)
     if switch:
         options["switch"] = dict(switch)
+    if masked:
+        options[MASK_OPTION] = masked
     spec = PolicySpec(kind=kind, path=policy, device=device, options=options)
     # a sampler or switching-rule value that does not fit the run: one line now, not in every worker
     check_policy_spec(spec)
@@ -450,6 +461,12 @@ class PolicyArgs:
         help="--hierarchical: switching-rule fields replacing the run's own, as a JSON object, e.g. "
         '\'{"regress_window": 10, "regress_after": 6}\' (SwitchRule fields).',
     )
+    mask: str | None = helped(
+        None,
+        help="Modalities to run masked (their learned absent tokens stand in; policies trained with "
+        "--modality-dropout): a comma list, e.g. front_rgb,wrist_rgb; with --hierarchical also per "
+        "skill, e.g. 'insert:front_rgb,wrist_rgb;screw:tactile' (a plain list masks every skill).",
+    )
 
     def spec(self) -> PolicySpec:
         """The spec (checked: UserError for a value that does not fit the policy)."""
@@ -459,7 +476,12 @@ class PolicyArgs:
             "plan_samples": self.plan_samples,
         }
         return policy_spec_from_arg(
-            self.policy, self.hierarchical, self.device, sampler=sampler, switch=self.switch_rule
+            self.policy,
+            self.hierarchical,
+            self.device,
+            sampler=sampler,
+            switch=self.switch_rule,
+            mask=self.mask,
         )
 
 

@@ -140,6 +140,10 @@ class TrainConfig:
     # training window whose executed actions include one (the policy learns the recovery, not the miss).
     # Validation windows are the same either way.
     deliberate: str = "skip"
+    # each training window drops each modality independently with this probability (never all of them:
+    # a window that would drop all is drawn again), its tokens replaced by learned absent tokens, so the
+    # trained policy can run with any subset masked (rollout --mask, cmaskill importance). 0 = off
+    modality_dropout: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.modalities, (list, tuple)):
@@ -193,7 +197,19 @@ class TrainConfig:
         unknown = sorted(set(self.policy) - {f.name for f in fields(PolicyConfig)})
         if unknown:
             raise UserError(f"TrainConfig.policy has unknown PolicyConfig fields {unknown}")
-        self.resolved_modalities()
+        mods = self.resolved_modalities()
+        p = self.modality_dropout
+        if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 <= p < 1.0:
+            raise UserError(f"--modality-dropout {p!r} must be a probability in [0, 1) (e.g. 0.25; 0 = off)")
+        if p > 0 and len(mods) < 2:
+            raise UserError(
+                f"--modality-dropout {p} needs at least 2 modalities (one is never dropped); "
+                f"this run has {list(mods)}"
+            )
+        if p > 0 and self.policy.get("mask_tokens") is False:
+            raise UserError(
+                "--modality-dropout needs the absent tokens: drop policy option mask_tokens=false"
+            )
 
     def resolved_modalities(self) -> tuple[str, ...]:
         """The modality tuple in canonical order ("all" = names.MODALITIES)."""
@@ -227,6 +243,8 @@ class TrainConfig:
         values.update(self.policy)
         values["modalities"] = self.resolved_modalities()
         values["image_encoder"] = self.resolved_image_encoder()
+        if self.modality_dropout > 0:
+            values["mask_tokens"] = True
         if values["image_encoder"] == "r3m" and self.r3m_input_size is not None:
             values["r3m_input_size"] = self.r3m_input_size
         return PolicyConfig(**values)
@@ -538,16 +556,19 @@ def _pick_device(device: str, local_rank: int) -> torch.device:
 # ---- weights from another run ---------------------------------------------------------------------
 
 
-def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | None:
+def _network_mismatch(
+    doc: Mapping[str, Any], policy: DiffusionPolicy, loose: Sequence[str] = ()
+) -> str | None:
     """How a saved policy's config.json (``doc``) differs from ``policy``: None (the weights fit),
     "config" (another network), "subset" (``policy`` is the same network on a strict subset of the
     saved modalities, with their input shapes: the weights fit after ``state_dict_for_modalities``) or
     "modalities" (other modalities or input shapes). Sampler settings do not count: they change no
-    weight, and configs saved before a sampler setting existed lack it."""
+    weight, and configs saved before a sampler setting existed lack it; nor do the fields ``loose``."""
+    ignored = {*SAMPLER_FIELDS, "modalities", *loose}
 
     def network(config: Mapping[str, Any]) -> dict[str, Any]:
         full = PolicyConfig.from_dict(config).to_dict()  # fills fields an older config lacks
-        return {k: v for k, v in full.items() if k not in SAMPLER_FIELDS and k != "modalities"}
+        return {k: v for k, v in full.items() if k not in ignored}
 
     saved, ours = doc["policy"].get("modalities") or [], list(policy.config.modalities)
     same_rest = network(doc["policy"]) == network(policy.config.to_dict())
@@ -563,12 +584,17 @@ def _network_mismatch(doc: Mapping[str, Any], policy: DiffusionPolicy) -> str | 
 
 
 def _check_weights_fit(
-    doc: Mapping[str, Any], policy: DiffusionPolicy, source: str, fixes: tuple[str, str], subset_ok: bool
+    doc: Mapping[str, Any],
+    policy: DiffusionPolicy,
+    source: str,
+    fixes: tuple[str, str],
+    subset_ok: bool,
+    loose: Sequence[str] = (),
 ) -> str | None:
     """``_network_mismatch``, with a UserError naming ``source`` (``--resume: the checkpoint in X`` or
     ``--init-from X``) and the fix (``fixes`` = for other modalities, for another network) when the
     saved weights do not fit ``policy``."""
-    mismatch = _network_mismatch(doc, policy)
+    mismatch = _network_mismatch(doc, policy, loose)
     if mismatch == "modalities" or (mismatch == "subset" and not subset_ok):
         raise UserError(
             f"{source} was trained on modalities {doc['policy'].get('modalities')} with shapes "
@@ -585,19 +611,26 @@ def init_weights(policy: DiffusionPolicy, init_from: str | Path, device: torch.d
     weights as the starting point of both the trained and the EMA copy (the EMA net is the policy that
     was evaluated). The two must have the same policy config and input shapes; ``policy`` may use a
     subset of the source's modalities (the others' weights are dropped: ``state_dict_for_modalities``).
+    Absent tokens (modality dropout) need not match: a source without them leaves ``policy``'s own
+    initial ones, a source's are dropped when ``policy`` has none.
     Returns the steps the source was trained for (0 when it does not say)."""
     doc = read_policy_config(init_from)
     fixes = (
         "initialise from a run with the same modalities (or a superset, same network) or drop --init-from",
         "use the same --preset/options as that run or drop --init-from",
     )
-    mismatch = _check_weights_fit(doc, policy, f"--init-from {init_from}", fixes, subset_ok=True)
+    mismatch = _check_weights_fit(
+        doc, policy, f"--init-from {init_from}", fixes, subset_ok=True, loose=("mask_tokens",)
+    )
     source = DiffusionPolicy.load(init_from, device)
     weights = (
         state_dict_for_modalities(source, policy.config.modalities)
         if mismatch == "subset"
         else source.state_dict()
     )
+    own = policy.state_dict()
+    weights = {k: v for k, v in weights.items() if k in own or ".absent_tokens." not in k}
+    weights.update({k: v for k, v in own.items() if k not in weights and ".absent_tokens." in k})
     policy.load_state_dict(weights)
     policy.net.load_state_dict(policy.ema_net.state_dict())
     return int(doc.get("metadata", {}).get("steps_trained") or 0)
@@ -1146,7 +1179,7 @@ def train(
         lr = lr_at(step, sched.lr, sched.warmup, sched.steps)
         for group in opt.param_groups:
             group["lr"] = lr
-        loss, _ = policy.compute_loss(next(batches), net=net)
+        loss, _ = policy.compute_loss(next(batches), net=net, modality_dropout=cfg.modality_dropout)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

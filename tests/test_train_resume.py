@@ -113,6 +113,8 @@ CASES = {
     "balanced, epoch end": ({"primitive_balance": 0.5, "checkpoint_every": 11, "steps": 14}, 12),
     # two DataLoader workers make the items (and their draws); the parent dies part-way
     "two workers": ({"primitive_balance": 0.0, "num_workers": 2}, 8),
+    # modality dropout draws its masks from torch's generator, which the checkpoint saves
+    "modality dropout": ({"primitive_balance": 0.0, "modality_dropout": 0.5}, 6),
 }
 
 

@@ -26,10 +26,11 @@ from cmaskill.checkpoint_policy import (
     effective_sampler,
     load_with_sampler,
     spec_device,
+    split_mask,
     training_seeds,
 )
 from cmaskill.errors import UserError
-from cmaskill.policy import DiffusionPolicy
+from cmaskill.policy import DiffusionPolicy, PolicyConfig, check_mask, read_policy_config
 from cmaskill.skills.selector import SkillSelector
 from cmaskill.skills.switching import SkillSwitcher, SwitchRule
 from cmaskill_sim import names
@@ -131,15 +132,18 @@ class HierarchicalPolicy:
         device: str = "cpu",
         policy_loader: Callable[[Path, str], Any] | None = None,
         switch: Mapping[str, Any] | None = None,
+        mask: Sequence[str] | Mapping[str, Sequence[str]] | None = None,
     ) -> HierarchicalPolicy:
         """Load a ``train-skills`` run dir (``skills.json`` + skill policy dirs + ``selector/``).
 
         ``policy_loader(path, device)`` defaults to ``DiffusionPolicy.load``. Each skill policy must
         use exactly the modalities the manifest records for it (the attention selection). ``switch``:
-        SwitchRule fields that replace the run's own (see ``switch_rule``).
+        SwitchRule fields that replace the run's own (see ``switch_rule``). ``mask``: modalities the
+        skill policies run masked (``rollout --mask``; see ``skill_masks``).
         """
         root = Path(directory)
         manifest = read_manifest(root)
+        masks = skill_masks(manifest, mask)
         if policy_loader is None:
             policy_loader = DiffusionPolicy.load
         selector = SkillSelector.load(root / manifest["selector"])
@@ -155,9 +159,27 @@ class HierarchicalPolicy:
                     f"skill {skill['name']} in {pdir} uses modalities {mods} but {MANIFEST_FILE} "
                     f"selected {skill['modalities']}; the run dir is inconsistent"
                 )
+            if masks.get(skill["name"]):
+                pol.set_mask(masks[skill["name"]])
             policies.append(pol)
         rule = switch_rule(root, manifest, switch)
         return cls(selector, policies, [s["name"] for s in manifest["skills"]], rule)
+
+
+def skill_masks(
+    manifest: Mapping[str, Any], mask: Sequence[str] | Mapping[str, Sequence[str]] | None
+) -> dict[str, list[str]]:
+    """{skill name: modalities it runs masked} for ``rollout --hierarchical --mask``: a list masks
+    those modalities in every skill, a mapping names skills (UserError for a name not in the run)."""
+    skill_names = [s["name"] for s in manifest["skills"]]
+    if not mask:
+        return {}
+    if not isinstance(mask, Mapping):
+        return {name: list(mask) for name in skill_names}
+    unknown = [name for name in mask if name not in skill_names]
+    if unknown:
+        raise UserError(f"--mask names skills {unknown} that the run lacks; its skills are {skill_names}")
+    return {name: list(mods) for name, mods in mask.items()}
 
 
 def switch_rule(
@@ -212,15 +234,24 @@ def read_manifest(root: str | Path) -> dict:
 # ---- the evaluation runner's "hierarchical" kind ----------------------------------------------------
 def make_hierarchical_policy(spec: Any) -> HierarchicalPolicy:
     """Runner factory (kind "hierarchical"): ``spec.path`` is a train-skills run dir."""
-    options, switch = split_options(getattr(spec, "options", None))
+    rest, mask = split_mask(getattr(spec, "options", None))
+    options, switch = split_options(rest)
     return HierarchicalPolicy.load(
-        spec.path, spec_device(spec), lambda p, d: load_with_sampler(p, d, options), switch=switch
+        spec.path,
+        spec_device(spec),
+        lambda p, d: load_with_sampler(p, d, options),
+        switch=switch,
+        mask=mask,
     )
 
 
-def needed_modalities(manifest: Mapping[str, Any], root: str | Path) -> list[str]:
-    """Every observation modality the skill policies and the selector of run ``root`` read."""
-    used = {m for s in manifest["skills"] for m in s["modalities"]}
+def needed_modalities(
+    manifest: Mapping[str, Any], root: str | Path, masks: Mapping[str, Sequence[str]] | None = None
+) -> list[str]:
+    """Every observation modality the skill policies (less what ``masks`` masks per skill name) and
+    the selector of run ``root`` read."""
+    masks = masks or {}
+    used = {m for s in manifest["skills"] for m in s["modalities"] if m not in masks.get(s["name"], ())}
     used |= set((_selector_config(manifest, root) or {}).get("features", []))
     return [m for m in names.MODALITIES if m in used]
 
@@ -236,6 +267,7 @@ def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
     union of the cameras the skills and the selector read, one image size, tactile when any reads it."""
     root = Path(spec.path)
     manifest = read_manifest(root)
+    masks = skill_masks(manifest, split_mask(getattr(spec, "options", None))[1])
     merged: dict[str, Any] = {}
     cameras: set[str] = set()
     for skill in manifest["skills"]:
@@ -249,11 +281,12 @@ def hierarchical_env_kwargs(spec: Any) -> dict[str, Any]:
         tactile = merged.get("tactile", False) or kw.get("tactile", False)
         merged.update(kw)
         merged["tactile"] = bool(tactile)
-    mods = needed_modalities(manifest, root)
+    mods = needed_modalities(manifest, root, masks)
     cameras |= {m for m in mods if m in names.CAMERAS}
     if names.TACTILE in mods:
         merged["tactile"] = True
-    merged["cameras"] = tuple(m for m in names.CAMERAS if m in cameras)
+    # a camera that every skill reading it runs masked (and the selector does not read) is not rendered
+    merged["cameras"] = tuple(m for m in names.CAMERAS if m in cameras and (not masks or m in mods))
     merged.pop("randomness", None)  # the rollout's --randomness decides
     return merged
 
@@ -262,24 +295,48 @@ def _skill_dirs(root: str | Path) -> list[Path]:
     return [Path(root) / skill["dir"] for skill in read_manifest(root)["skills"]]
 
 
+def checked_masks(root: str | Path, mask: Any) -> dict[str, list[str]]:
+    """``skill_masks`` of run ``root``, each checked against its skill policy's config (``check_mask``:
+    modalities it uses, not all of them, trained with modality dropout), in canonical order."""
+    manifest = read_manifest(root)
+    out = {}
+    for skill in manifest["skills"]:
+        wanted = skill_masks(manifest, mask).get(skill["name"])
+        if wanted:
+            config = PolicyConfig.from_dict(read_policy_config(Path(root) / skill["dir"])["policy"])
+            try:
+                out[skill["name"]] = list(check_mask(config, wanted))
+            except UserError as exc:
+                raise UserError(f"--mask for skill {skill['name']}: {exc}") from None
+    return out
+
+
 def check_hierarchical_spec(spec: Any) -> None:
-    """Runner hook (kind "hierarchical"): the spec's sampler settings fit every skill policy and its
-    switching-rule fields are valid (UserError)."""
-    sampler, switch = split_options(spec.options)
+    """Runner hook (kind "hierarchical"): the spec's sampler settings fit every skill policy, its
+    switching-rule fields are valid and its mask fits the skills it names (UserError)."""
+    rest, mask = split_mask(spec.options)
+    sampler, switch = split_options(rest)
     if sampler:
         effective_sampler(_skill_dirs(spec.path), sampler)
     if switch:
         switch_rule(spec.path, override=switch)
+    if mask:
+        checked_masks(spec.path, mask)
 
 
 def describe_hierarchical_spec(spec: Any) -> dict[str, Any]:
     """Runner hook (kind "hierarchical"): the sampler settings (one value per setting when all skills
-    agree, else the skills' list) and the switching rule that ran, for the result."""
-    sampler, switch = split_options(spec.options)
-    return {
+    agree, else the skills' list), the switching rule that ran and the modalities each skill ran
+    masked (``--mask``), for the result."""
+    rest, mask = split_mask(spec.options)
+    sampler, switch = split_options(rest)
+    out = {
         "sampler": effective_sampler(_skill_dirs(spec.path), sampler),
         "switch": switch_rule(spec.path, override=switch).to_dict(),
     }
+    if mask:
+        out["mask"] = checked_masks(spec.path, mask)
+    return out
 
 
 def hierarchical_training_seeds(spec: Any) -> set[int] | None:
