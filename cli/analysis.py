@@ -1,4 +1,5 @@
-"""`cmaskill attend` and `cmaskill segment`: attention analysis and unsupervised skill segmentation."""
+"""`cmaskill attend`, `cmaskill importance` and `cmaskill segment`: attention analysis, modality importance
+measured by masking, and unsupervised skill segmentation."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import typer
 
 from cli.app import app, option
 from cmaskill.attention import AttendConfig, run_attend
+from cmaskill.importance import ALL, ImportanceConfig, run_importance
 
 
 @app.command()
@@ -49,6 +51,50 @@ def attend(
         if "accuracy_attention_untrained" in c:
             typer.echo(f"same from an untrained copy of the policy: {c['accuracy_attention_untrained']:.3f}")
     typer.echo(f"tables and figures: {res.files.get('table_md', '')}")
+
+
+@app.command()
+def importance(
+    policy: str = option(ImportanceConfig, "policy"),
+    data: str = option(ImportanceConfig, "data"),
+    labels: str = option(ImportanceConfig, "labels"),
+    json_path: str = option(ImportanceConfig, "json_path", "--json"),
+    figures: str = option(ImportanceConfig, "figures"),
+    windows: int = option(ImportanceConfig, "windows"),
+    draws: int = option(ImportanceConfig, "draws"),
+    seed: int = option(ImportanceConfig, "seed"),
+    device: str = option(ImportanceConfig, "device"),
+    untrained_control: bool = option(
+        ImportanceConfig, "untrained_control", "--untrained-control/--no-untrained-control"
+    ),
+) -> None:
+    """Per skill and modality: exact Shapley values of the loss reduction over every coalition of masked
+    modalities, the loss with each modality masked, the CMA attention share, an untrained control, and
+    their rank agreement (a policy trained with --modality-dropout)."""
+    doc = run_importance(
+        ImportanceConfig(
+            policy=policy,
+            data=data,
+            labels=labels,
+            json_path=json_path,
+            figures=figures,
+            windows=windows,
+            draws=draws,
+            seed=seed,
+            device=device,
+            untrained_control=untrained_control,
+        )
+    )
+    whole = doc["skills"][ALL]
+    ranked = sorted(whole["shapley"], key=whole["shapley"].get, reverse=True)
+    typer.echo(
+        f"all frames: loss {whole['loss_all']:.4f} with every modality, {whole['loss_none']:.4f} with none; "
+        "Shapley order " + " > ".join(ranked)
+    )
+    typer.echo(
+        f"wrote {doc['files']['json']}, {doc['files']['table']} and {doc['files']['figure']} "
+        f"({doc['settings']['seconds']:.1f} s)"
+    )
 
 
 @app.command()

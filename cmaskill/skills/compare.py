@@ -5,7 +5,7 @@ For every validation window (one per demo step, mask/valid) we know its expert p
 skill label l (equal to p with expert labels). The skill side of the comparison is the policy of skill l
 (the policy a perfect selector would run there), the baseline side is the one flat policy. Windows are
 grouped by (p, l) and batched identically for both; each batch and noise draw has its own seeded
-generator (``_window_losses``), so both policies are scored on identical noisy inputs. The EMA
+generator (``window_losses``), so both policies are scored on identical noisy inputs. The EMA
 weights (the ones used at inference) are scored. At most ``compare_windows`` windows are
 used per (primitive, skill) group, evenly spaced, each scored with ``compare_draws`` noise draws
 (the diffusion loss of one window varies a lot with its noise and step; several draws make the
@@ -63,16 +63,18 @@ def _groups(data: str, lab: SkillLabels) -> tuple[list[tuple[int, int]], list[st
     return sorted(pairs), prim_names
 
 
-def _spaced_batches(ds, at_most: int) -> list[dict]:
-    """At most ``at_most`` evenly spaced windows of ``ds``, in order, as batches of ``BATCH``."""
+def spaced_batches(ds, at_most: int) -> list[dict]:
+    """At most ``at_most`` evenly spaced windows of ``ds``, in order, as batches of ``BATCH`` (also the
+    windows of ``cmaskill importance``)."""
     idx = sorted(set(np.linspace(0, len(ds) - 1, min(at_most, len(ds))).round().astype(int).tolist()))
     return list(DataLoader(Subset(ds, idx), batch_size=BATCH, shuffle=False, num_workers=0))
 
 
 @torch.no_grad()
-def _window_losses(policy, batches: Sequence[dict], seed: int, draws: int) -> np.ndarray:
+def window_losses(policy, batches: Sequence[dict], seed: int, draws: int) -> np.ndarray:
     """Loss of every window, averaged over ``draws`` noise draws; draw r of batch b is seeded
-    ``seed + r * len(batches) + b`` so two policies given the same seed see identical noise."""
+    ``seed + r * len(batches) + b`` so two policies (or one policy under two masks) given the same
+    seed see identical noise."""
     out = np.zeros(sum(len(b["action"]) for b in batches))
     for r in range(draws):
         at = 0
@@ -146,10 +148,10 @@ def score_policies(
         )
         if len(ds) == 0:
             continue
-        batches = _spaced_batches(ds, per_group)
+        batches = spaced_batches(ds, per_group)
         demo = np.concatenate([np.asarray(b["demo_index"]) for b in batches])
-        base = _window_losses(baseline, batches, batch_seed, draws)
-        skill = _window_losses(skill_policies[lbl], batches, batch_seed, draws)
+        base = window_losses(baseline, batches, batch_seed, draws)
+        skill = window_losses(skill_policies[lbl], batches, batch_seed, draws)
         batch_seed += len(batches) * draws
         for key in (f"p:{prim_names[p]}", f"s:{lab.skill_names[lbl]}"):
             acc[key].append((base, skill, demo))
