@@ -28,13 +28,23 @@ def train_skills_cmd(
         "whole-trajectory run spends on each skill's frames.",
     ),
     modalities: str = typer.Option(
-        "all", help="all | attention | a comma list (e.g. proprio,tactile) for every skill."
+        "all",
+        help="all | attention | importance | a comma list (e.g. proprio,tactile) for every skill.",
     ),
     attention: str = typer.Option(
         None, help="attention.h5 from `cmaskill attend` (for --modalities attention)."
     ),
     threshold: float = typer.Option(
         None, help="Keep modalities with mean importance >= T in a skill (default 1/(2N))."
+    ),
+    importance: str = typer.Option(
+        None,
+        help="importance.json from `cmaskill importance` on the same data and labels (for --modalities importance).",
+    ),
+    tolerance: float = typer.Option(
+        None,
+        help="--modalities importance: drop a modality when masking it (and the ones dropped with it) "
+        "costs less than this fraction of the skill's loss (default 0.02).",
     ),
     baseline: str = typer.Option(None, help="Run dir of the whole-trajectory policy to compare against."),
     init_from: str = typer.Option(
@@ -106,6 +116,8 @@ def train_skills_cmd(
         modalities=modalities,
         attention=attention,
         threshold=threshold,
+        importance=importance,
+        tolerance=tolerance,
         baseline=baseline,
         init_from=init_from,
         out=out,

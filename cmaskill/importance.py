@@ -230,6 +230,7 @@ def _skill_windows(cfg: ImportanceConfig, policy: Any) -> tuple[list[_Skill], di
     from torch.utils.data import Subset  # torch: loaded only when losses are computed
 
     from cmaskill.data.dataset import WindowDataset
+    from cmaskill.segment.io import dataset_fingerprint
     from cmaskill.skills.compare import deliberate_skip_steps, spaced_batches
     from cmaskill.skills.labels import open_demo_file, resolve_labels
 
@@ -260,6 +261,8 @@ def _skill_windows(cfg: ImportanceConfig, policy: Any) -> tuple[list[_Skill], di
     if not skills:
         raise UserError(f"{cfg.data} has no validation windows with a skill label; it needs mask/valid demos")
     info = {
+        "data": str(Path(cfg.data).resolve()),
+        "data_fingerprint": dataset_fingerprint(cfg.data),  # demos and env settings of the file
         "labels": lab.source,
         "label_method": lab.method,
         "skills_without_validation_windows": empty,

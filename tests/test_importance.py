@@ -249,3 +249,81 @@ def test_the_measures_are_ranked_per_pair_of_measures() -> None:
     flat = {**e, "attention": {"a": 1.0, "b": 1.0, "c": 1.0}}
     assert rank_agreement(flat, None)["shapley~attention"] is None
     assert list(itertools.islice(coalitions(["x", "y"]), 4)) == [(), ("x",), ("y",), ("x", "y")]
+
+
+# ---- selection from it (train-skills --modalities importance) --------------------------------------
+
+
+def synthetic_doc(masked: dict[str, float], joint: dict[str, float], loss_all: float = 1.0) -> dict:
+    """One skill "s" over three modalities: masked losses and the losses of some kept coalitions."""
+    mods = ["wrist_rgb", "proprio", "tactile"]
+    entry = {
+        "shapley": dict.fromkeys(mods, 0.0),
+        "masked_loss": masked,
+        "attention": dict.fromkeys(mods, 1 / 3),
+        "loss_all": loss_all,
+        "loss_none": 2.0,
+    }
+    return {
+        "skills": {"s": entry},
+        "windows": {"s": 10},
+        "coalition_loss": {"policy": {"s": joint}},
+        "settings": {"modalities": mods},
+    }
+
+
+def test_the_importance_rule_drops_cheap_modalities_while_their_joint_cost_stays_small() -> None:
+    from cmaskill.skills.selection import select_from_importance
+
+    masked = {"wrist_rgb": 1.005, "proprio": 1.5, "tactile": 1.01}
+    # wrist and tactile each cost < 2 %, but together 5 %: only the cheaper one goes
+    doc = synthetic_doc(masked, {"proprio+tactile": 1.005, "proprio": 1.05})
+    (sel,) = select_from_importance(doc, ["s"], 0.02)
+    assert sel.modalities == ["proprio", "tactile"] and sel.measure == "importance"
+    assert sel.mean_importance["proprio"] == pytest.approx(0.5) and sel.dropped_cost == pytest.approx(0.005)
+    # together 1.5 %: both go; proprio costs 50 % and stays
+    doc = synthetic_doc(masked, {"proprio+tactile": 1.005, "proprio": 1.015})
+    assert select_from_importance(doc, ["s"], 0.02)[0].modalities == ["proprio"]
+    # a larger tolerance never drops the last modality
+    assert select_from_importance(doc, ["s"], 0.9)[0].modalities == ["proprio"]
+    # nothing below the tolerance: all kept, no cost recorded
+    (kept,) = select_from_importance(doc, ["s"], 0.001)
+    assert kept.modalities == ["wrist_rgb", "proprio", "tactile"] and kept.dropped_cost is None
+
+
+def test_the_importance_rule_refuses_skills_it_has_no_entry_for_and_bad_tolerances() -> None:
+    from cmaskill.skills.selection import select_from_importance
+
+    doc = synthetic_doc({"wrist_rgb": 1.0, "proprio": 1.0, "tactile": 1.0}, {})
+    with pytest.raises(UserError, match="no entry for skills \\['insert'\\]"):
+        select_from_importance(doc, ["s", "insert"])
+    for bad in (0.0, 1.0, -0.1):
+        with pytest.raises(UserError, match="--tolerance"):
+            select_from_importance(doc, ["s"], bad)
+
+
+def test_train_skills_plans_from_an_importance_file(
+    root: Path, doc: dict, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from cmaskill.skills.selection import select_from_importance
+    from cmaskill.skills.train_skills import TrainSkillsConfig, plan_skills
+
+    path = tmp_path / "imp.json"
+    path.write_text(json.dumps(doc))
+    data = str(root / "demo.h5")
+    cfg = TrainSkillsConfig(
+        data=data, modalities="importance", importance=str(path), tolerance=0.05, total_steps=60
+    )
+    plans, _, _ = plan_skills(cfg)
+    want = select_from_importance(doc, list(names.PRIMITIVES), 0.05)
+    assert [p.modalities for p in plans] == [s.modalities for s in want]
+    assert all(p.selection["measure"] == "importance" and p.selection["threshold"] == 0.05 for p in plans)
+    args = ["train-skills", "--data", data, "--modalities", "importance", "--importance", str(path)]
+    assert run([*args, "--total-steps", "60", "--plan"]) == 0
+    assert "(importance)" in capsys.readouterr().out
+    # measured on other data: refused
+    other = write_demo_file(tmp_path / "other.h5", n_demos=5, modalities=MODS)
+    assert run(["train-skills", "--data", str(other), *args[3:], "--plan"]) == 2
+    assert "was measured on" in capsys.readouterr().err
+    with pytest.raises(UserError, match="needs --importance"):
+        TrainSkillsConfig(data=data, modalities="importance")

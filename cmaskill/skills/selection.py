@@ -1,6 +1,6 @@
-"""Per-skill modality selection from CMA attention.
+"""Per-skill modality selection: from CMA attention, or from the importance measured by masking.
 
-Rule (stated in the README and saved in each skill's config): for each skill, average the per-step
+Attention rule (stated in the README and saved in each skill's config): for each skill, average the per-step
 per-modality importance over every frame labelled with that skill (importance per step sums to 1 over
 the modalities, as ``cmaskill attend`` writes it), renormalise, and keep every modality whose mean
 importance is at least the threshold ``T``.
@@ -11,6 +11,13 @@ importances sum to 1, the largest is always >= 1/N > T, so the default can never
 modality; a larger user threshold that does is refused with a UserError naming the skill and the
 largest value that would work (we do not silently fall back to the top modality, so what is saved is
 exactly what the rule says).
+
+Importance rule (``select_from_importance``, from a ``cmaskill importance`` file of a policy trained
+with modality dropout): a skill keeps a modality unless masking it costs less than the tolerance
+``eps`` of the skill's loss, ``(masked_loss[m] - loss_all) / loss_all < eps``. The cheapest
+candidates are dropped first, and only while the modalities dropped together also cost less than
+``eps`` (the file's loss of the coalition that is kept): costs measured one modality at a time need
+not add up. At least one modality is always kept. Default ``eps = 0.02``.
 """
 
 from __future__ import annotations
@@ -21,7 +28,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from cmaskill.errors import UserError
+from cmaskill.importance import coalition_name
 from cmaskill_sim import names
+
+DEFAULT_TOLERANCE = 0.02  # the importance rule's eps: masking a modality costs < 2 % of the skill's loss
 
 
 def default_threshold(n_modalities: int) -> float:
@@ -50,7 +60,10 @@ class SelectionRule:
 @dataclass
 class SkillSelection:
     """The outcome for one skill: mean importance per modality and the kept modalities (in
-    names.MODALITIES order)."""
+    names.MODALITIES order). ``measure`` "attention": importance = mean attention share, kept when >=
+    ``threshold``; "importance": importance = the loss increase with the modality alone masked as a
+    fraction of the skill's loss, dropped when < ``threshold`` (the tolerance) and ``dropped_cost``
+    (the increase with every dropped modality masked together) stays below it too."""
 
     skill: int
     name: str
@@ -58,6 +71,8 @@ class SkillSelection:
     mean_importance: dict[str, float]
     threshold: float
     modalities: list[str] = field(default_factory=list)
+    measure: str = "attention"
+    dropped_cost: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -132,6 +147,59 @@ def select_modalities(
                 mean_importance={mod: float(v) for mod, v in zip(modalities, mean, strict=True)},
                 threshold=thr,
                 modalities=kept,
+            )
+        )
+    return out
+
+
+def select_from_importance(
+    doc: Mapping, skill_names: Sequence[str], tolerance: float | None = None
+) -> list[SkillSelection]:
+    """Select modalities per skill from a ``cmaskill importance`` document (the importance rule of
+    the module docstring); ``skill_names`` are the run's skills, each of which the document must hold."""
+    eps = DEFAULT_TOLERANCE if tolerance is None else float(tolerance)
+    if not 0.0 < eps < 1.0:
+        raise UserError(f"--tolerance {tolerance} must be in (0, 1): a fraction of the skill's loss")
+    skills = doc["skills"]
+    mods = list(doc.get("settings", {}).get("modalities") or next(iter(skills.values()))["masked_loss"])
+    table = doc.get("coalition_loss", {}).get("policy", {})
+    missing = [n for n in skill_names if n not in skills]
+    if missing:
+        raise UserError(
+            f"the importance file has no entry for skills {missing} (it has {sorted(skills)}); run "
+            "`cmaskill importance` with the same --labels as train-skills"
+        )
+    out = []
+    for i, name in enumerate(skill_names):
+        e = skills[name]
+        base = float(e["loss_all"])
+        if not base > 0:
+            raise UserError(
+                f"the importance file gives skill {name} a loss of {base}; cannot take shares of it"
+            )
+        cost = {m: (float(e["masked_loss"][m]) - base) / base for m in mods}
+        coalition = table.get(name, {})  # mean loss per kept coalition
+        dropped: list[str] = []
+        dropped_cost = 0.0
+        for m in sorted(mods, key=cost.__getitem__):
+            if cost[m] >= eps or len(dropped) + 1 == len(mods):
+                break
+            key = coalition_name([x for x in mods if x not in (*dropped, m)])
+            together = (float(coalition[key]) - base) / base if key in coalition else cost[m]
+            if together >= eps:
+                break
+            dropped.append(m)
+            dropped_cost = together
+        out.append(
+            SkillSelection(
+                skill=i,
+                name=str(name),
+                frames=int(doc.get("windows", {}).get(name, 0)),
+                mean_importance=cost,
+                threshold=eps,
+                modalities=[m for m in names.MODALITIES if m in mods and m not in dropped],
+                measure="importance",
+                dropped_cost=dropped_cost if dropped else None,
             )
         )
     return out

@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 
 from cmaskill.errors import UserError
+from cmaskill.importance import read_importance
+from cmaskill.segment.io import dataset_fingerprint
 from cmaskill.skills.budget import BUDGET_MODES, matched_exposure, split_budget
 from cmaskill.skills.hierarchical import MANIFEST_FILE, MANIFEST_VERSION
 from cmaskill.skills.labels import (
@@ -37,17 +39,31 @@ from cmaskill.skills.labels import (
     read_arrays,
     resolve_labels,
 )
-from cmaskill.skills.selection import SelectionRule, SkillSelection, select_modalities
+from cmaskill.skills.selection import (
+    SelectionRule,
+    SkillSelection,
+    select_from_importance,
+    select_modalities,
+)
 from cmaskill.skills.selector import SelectorConfig, train_selector
 from cmaskill_sim import names
 
-MODALITY_MODES: tuple[str, ...] = ("all", "attention")
+MODALITY_MODES: tuple[str, ...] = ("all", "attention", "importance")
 CONFIG_FILE = "train_skills.json"
 SKILL_FILE = "skill.json"  # in each skill dir: its plan (labels id, steps, modalities, selection)
 SELECTION_RULE = (
     "keep modalities whose mean attention importance within the skill >= threshold "
     "(default 1/(2N)); see cmaskill.skills.selection"
 )
+IMPORTANCE_RULE = (
+    "keep a modality unless masking it (in a modality-dropout policy) costs less than the tolerance of the "
+    "skill's loss, and the dropped ones together too (default 0.02); see cmaskill.skills.selection"
+)
+
+
+def selection_rule(mode: str) -> str:
+    """The rule a ``--modalities`` mode selects with, as saved in the manifest and each skill's file."""
+    return IMPORTANCE_RULE if mode == "importance" else SELECTION_RULE
 
 
 @dataclass
@@ -61,10 +77,13 @@ class TrainSkillsConfig:
     budget: ``equal`` (paper) or ``matched`` to the share of updates the whole-trajectory run spends
         on each skill's frames (its primitive balance read from --baseline, else --init-from, else the
         preset; cmaskill.skills.budget).
-    modalities: ``all`` (every policy modality in the file), a comma list used for every skill, or
-        ``attention`` (per-skill selection from ``attention``, rule in cmaskill.skills.selection).
+    modalities: ``all`` (every policy modality in the file), a comma list used for every skill,
+        ``attention`` (per-skill selection from ``attention``) or ``importance`` (per-skill selection
+        from ``importance``); the rules are in cmaskill.skills.selection.
     attention: attention file from ``cmaskill attend`` (needed for ``modalities=attention``).
     threshold: selection threshold (None = 1/(2N)).
+    importance: importance file from ``cmaskill importance`` (needed for ``modalities=importance``).
+    tolerance: the importance rule's eps, a fraction of each skill's loss (None = 0.02).
     baseline: run dir of the whole-trajectory policy to compare against (optional).
     init_from: a finished run every skill policy starts from instead of random weights ("pretrain,
         then specialise"); its steps count in the budget, so by default the skills share the
@@ -87,6 +106,8 @@ class TrainSkillsConfig:
     modalities: str = "all"
     attention: str | None = None
     threshold: float | None = None
+    importance: str | None = None
+    tolerance: float | None = None
     baseline: str | None = None
     init_from: str | None = None
     out: str = "runs/skills"
@@ -121,6 +142,12 @@ class TrainSkillsConfig:
                 )
         if self.modalities == "attention" and not self.attention:
             raise UserError("modalities=attention needs --attention attention.h5 (from `cmaskill attend`)")
+        if self.modalities == "importance" and not self.importance:
+            raise UserError(
+                "modalities=importance needs --importance importance.json (from `cmaskill importance`)"
+            )
+        if self.tolerance is not None and not 0.0 < float(self.tolerance) < 1.0:
+            raise UserError(f"--tolerance {self.tolerance} must be in (0, 1): a fraction of the skill's loss")
         SelectionRule(self.threshold)  # validates the threshold
         if int(self.compare_windows) < 1:
             raise UserError(f"compare_windows={self.compare_windows} must be >= 1")
@@ -300,6 +327,9 @@ def _plan(
     elif cfg.modalities == "attention":
         selections = _select_from_attention(cfg, lab)
         per_skill = [s.modalities for s in selections]
+    elif cfg.modalities == "importance":
+        selections = _select_from_importance(cfg, lab)
+        per_skill = [s.modalities for s in selections]
     else:
         per_skill = [[m for m in names.MODALITIES if m in cfg.modalities.split(",")]] * lab.k
     if cfg.init_from:
@@ -420,9 +450,14 @@ def format_plan(plans: Sequence[SkillPlan], total: int, init_steps: int = 0) -> 
             f"  {p.index} {p.name:<16} {p.steps:>7} {p.train_frames:>6} {p.valid_frames:>6}  {cells}  "
             + ",".join(p.modalities)
         )
-    threshold = next((p.selection["threshold"] for p in plans if p.selection), None)
-    if threshold is not None:
-        lines.append(f"kept: mean importance >= {threshold:.3f} within the skill (attention)")
+    chosen = next((p.selection for p in plans if p.selection), None)
+    if chosen is not None and chosen.get("measure") == "importance":
+        lines.append(
+            f"shown: loss increase with the modality alone masked, as a fraction of the skill's loss; kept "
+            f"unless < {chosen['threshold']:.3f} (importance)"
+        )
+    elif chosen is not None:
+        lines.append(f"kept: mean importance >= {chosen['threshold']:.3f} within the skill (attention)")
     return "\n".join(lines)
 
 
@@ -471,6 +506,23 @@ def _select_from_attention(cfg: TrainSkillsConfig, lab: SkillLabels) -> list[Ski
     return select_modalities(
         importance, lab.labels, att.modalities, lab.skill_names, SelectionRule(cfg.threshold)
     )
+
+
+def _select_from_importance(cfg: TrainSkillsConfig, lab: SkillLabels) -> list[SkillSelection]:
+    """The importance rule on ``cfg.importance``, which must come from the same data and labels."""
+    doc = read_importance(cfg.importance)
+    settings = doc.get("settings", {})
+    if settings.get("data_fingerprint") != dataset_fingerprint(cfg.data):
+        raise UserError(
+            f"--importance {cfg.importance} was measured on {settings.get('data')}, not on {cfg.data} "
+            "(other demos or env settings); run `cmaskill importance --data` on the training data"
+        )
+    if settings.get("labels") not in (None, lab.source):
+        raise UserError(
+            f"--importance {cfg.importance} was measured per {settings['labels']} labels, but this run's "
+            f"labels are {lab.source}; use the same --labels"
+        )
+    return select_from_importance(doc, lab.skill_names, cfg.tolerance)
 
 
 def _selector_data(f, lab: SkillLabels, demos: Sequence[str], features: Sequence[str]) -> list:
@@ -525,7 +577,8 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
             print(f"== skill {p.index}/{len(plans)} {p.name}")
         results.append(_train_skill(cfg, p, labels_arg, out / p.dir, progress, lr))
         if is_main:  # the skill's own record of what it was trained on (after train(): it wants an empty dir)
-            (out / p.dir / SKILL_FILE).write_text(json.dumps({**asdict(p), "rule": SELECTION_RULE}, indent=2))
+            record = {**asdict(p), "rule": selection_rule(cfg.modalities)}
+            (out / p.dir / SKILL_FILE).write_text(json.dumps(record, indent=2))
 
     if not is_main:
         return {"skills": [asdict(p) for p in plans], "rank": int(os.environ["RANK"])}
@@ -563,7 +616,7 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
         "budget": cfg.budget,
         "budget_primitive_balance": flat_primitive_balance(cfg) if cfg.budget == "matched" else None,
         "modalities_mode": cfg.modalities,
-        "selection_rule": SELECTION_RULE,
+        "selection_rule": selection_rule(cfg.modalities),
         "skills": [asdict(p) for p in plans],
         "selector": "selector",
         "selector_metrics": selector.metrics,
