@@ -470,6 +470,93 @@ def importance_table(doc: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# ---- validation against retraining ---------------------------------------------------------------
+
+
+def retrained_cost(full_run: str | Path, ablated_run: str | Path) -> dict[str, float]:
+    """What retraining without some modalities costs, as a fraction of the loss with all of them:
+    for two ``train-skills`` runs compared with the same ``--baseline`` (the same windows and noise),
+    per skill ``skills_loss(ablated) / skills_loss(full) - 1`` from their ``skills.json``; for two
+    ``cmaskill train`` runs, ``{"all": val_loss(ablated) / val_loss(full) - 1}`` from their
+    ``done.json`` (validation loss at fixed noise seeds)."""
+
+    def losses(run: Path) -> dict[str, float]:
+        manifest, done = run / "skills.json", run / "done.json"
+        if manifest.is_file():
+            comp = json.loads(manifest.read_text()).get("comparison") or {}
+            rows = comp.get("skills") or comp.get("primitives") or []
+            if not rows:
+                raise UserError(f"{manifest} holds no comparison; train the skills with --baseline")
+            return {r["name"]: float(r["skills_loss"]) for r in rows}
+        if done.is_file():
+            val = json.loads(done.read_text()).get("val_loss")
+            if val is None:
+                raise UserError(f"{done} records no validation loss (the data had no mask/valid)")
+            return {ALL: float(val)}
+        raise UserError(f"{run} is neither a finished train-skills run nor a finished train run")
+
+    full, ablated = losses(Path(full_run)), losses(Path(ablated_run))
+    common = [k for k in full if k in ablated]
+    if not common:
+        raise UserError(f"{full_run} and {ablated_run} share no skill; compare runs of the same labels")
+    return {k: ablated[k] / full[k] - 1.0 for k in common}
+
+
+def group_measures(doc: Mapping[str, Any], skill: str, group: Sequence[str]) -> dict[str, float]:
+    """The importance file's measures of a group of modalities in one skill, in the units of
+    ``retrained_cost``: the loss increase with the group masked (``masked``; from the coalition
+    losses), the group's Shapley value (``shapley``) and the control's, both as fractions of the
+    loss with every modality, and its attention share (``attention``)."""
+    e = doc["skills"][skill]
+    mods = list(e["attention"])
+    unknown = [m for m in group if m not in mods]
+    if unknown or not group:
+        raise UserError(f"group {list(group)} is not a non-empty set of the file's modalities {mods}")
+    kept = coalition_name([m for m in mods if m not in group])
+    table = doc.get("coalition_loss", {}).get("policy", {}).get(skill, {})
+    out = {
+        "masked": table[kept] / e["loss_all"] - 1.0 if kept in table else math.nan,
+        "shapley": sum(e["shapley"][m] for m in group) / e["loss_all"],
+        "attention": sum(e["attention"][m] for m in group),
+    }
+    control = (doc.get("control") or {}).get(skill)
+    if control:
+        out["control_shapley"] = sum(control["shapley"][m] for m in group) / control["loss_all"]
+    return out
+
+
+def retraining_agreement(
+    doc: Mapping[str, Any], retrained: Mapping[str, Mapping[str, float]], groups: Mapping[str, Sequence[str]]
+) -> dict[str, Any]:
+    """Kendall tau between each measure of the importance file and the retrained ablations: over the
+    skills for each group, and pooled over every (skill, group) pair that was retrained.
+    ``retrained``: {group name: {skill: cost}} (``retrained_cost``); ``groups``: {group name:
+    modalities}, e.g. {"cameras": ["front_rgb", "wrist_rgb"]}."""
+    pairs = []  # (group, skill, retrained cost, measures)
+    for g, costs in retrained.items():
+        if g not in groups:
+            raise UserError(f"retrained group {g!r} is not among the groups {sorted(groups)}")
+        for skill, cost in costs.items():
+            if skill in doc["skills"]:
+                pairs.append((g, skill, float(cost), group_measures(doc, skill, groups[g])))
+    if not pairs:
+        raise UserError("no retrained skill is in the importance file; use the same labels")
+    measures = list(pairs[0][3])
+
+    def tau(rows: list) -> dict[str, float | None]:
+        truth = {i: r[2] for i, r in enumerate(rows)}
+        return {m: kendall_tau({i: r[3][m] for i, r in enumerate(rows)}, truth) for m in measures}
+
+    per_group = {
+        g: tau([r for r in pairs if r[0] == g]) for g in retrained if sum(r[0] == g for r in pairs) >= 3
+    }
+    return {
+        "pooled": tau(pairs),
+        "per_group": per_group,
+        "pairs": [{"group": g, "skill": s, "retrained": c, **m} for g, s, c, m in pairs],
+    }
+
+
 def plot_importance(doc: Mapping[str, Any], path: Path) -> Path:
     """importance.png: one heatmap (skills x modalities) per measure: the attention share, the Shapley
     value and the loss increase with the modality alone masked (both in % of the skill's loss with

@@ -327,3 +327,53 @@ def test_train_skills_plans_from_an_importance_file(
     assert "was measured on" in capsys.readouterr().err
     with pytest.raises(UserError, match="needs --importance"):
         TrainSkillsConfig(data=data, modalities="importance")
+
+
+# ---- validation against retraining ----------------------------------------------------------------
+
+
+def test_retrained_costs_come_from_the_runs_comparisons_and_validation_losses(tmp_path: Path) -> None:
+    from cmaskill.importance import retrained_cost
+
+    def skills_run(name: str, losses: dict[str, float]) -> Path:
+        run = tmp_path / name
+        run.mkdir()
+        rows = [{"name": k, "skills_loss": v, "baseline_loss": 1.0} for k, v in losses.items()]
+        (run / "skills.json").write_text(json.dumps({"comparison": {"skills": rows, "primitives": rows}}))
+        return run
+
+    full = skills_run("full", {"insert": 0.2, "screw": 0.1})
+    blind = skills_run("blind", {"insert": 0.3, "screw": 0.1})
+    assert retrained_cost(full, blind) == pytest.approx({"insert": 0.5, "screw": 0.0})
+    for name, val in (("flat_all", 0.2), ("flat_blind", 0.25)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "done.json").write_text(json.dumps({"val_loss": val}))
+    assert retrained_cost(tmp_path / "flat_all", tmp_path / "flat_blind") == pytest.approx({ALL: 0.25})
+    with pytest.raises(UserError, match="neither"):
+        retrained_cost(full, tmp_path)
+
+
+def test_rank_agreement_with_retraining_per_group_and_pooled() -> None:
+    from cmaskill.importance import group_measures, retraining_agreement
+
+    mods = ["front_rgb", "wrist_rgb", "proprio"]
+    skills, table = {}, {}
+    for i, name in enumerate(["a", "b", "c", "d"]):
+        # the cameras matter more from skill a to d; attention says the opposite
+        skills[name] = {
+            "shapley": {"front_rgb": 0.1 * i, "wrist_rgb": 0.1 * i, "proprio": 0.05},
+            "masked_loss": dict.fromkeys(mods, 1.0),
+            "attention": {"front_rgb": 0.4 - 0.1 * i, "wrist_rgb": 0.2, "proprio": 0.4 + 0.1 * i},
+            "loss_all": 1.0,
+            "loss_none": 2.0,
+        }
+        table[name] = {"proprio": 1.0 + 0.2 * i}
+    doc = {"skills": skills, "coalition_loss": {"policy": table}}
+    cams = ["front_rgb", "wrist_rgb"]
+    assert group_measures(doc, "c", cams) == pytest.approx({"masked": 0.4, "shapley": 0.4, "attention": 0.4})
+    retrained = {"cameras": {"a": 0.0, "b": 0.1, "c": 0.3, "d": 0.35}}
+    agree = retraining_agreement(doc, retrained, {"cameras": cams})
+    assert agree["per_group"]["cameras"] == pytest.approx({"masked": 1.0, "shapley": 1.0, "attention": -1.0})
+    assert agree["pooled"] == agree["per_group"]["cameras"] and len(agree["pairs"]) == 4
+    with pytest.raises(UserError, match="not among the groups"):
+        retraining_agreement(doc, {"touch": {"a": 0.1}}, {"cameras": cams})

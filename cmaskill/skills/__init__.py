@@ -1,10 +1,10 @@
-"""Skills and hierarchy: per-skill step budgets, modality selection (from attention or measured importance), the skill
-selector, per-skill policy training (`train-skills`) and the hierarchical policy (`rollout --hierarchical`).
+"""Skills and hierarchy: per-skill step budgets, modality selection (from attention or from measured
+importance), the skill selector, per-skill policy training (`train-skills`) and the hierarchical policy
+(`rollout --hierarchical`).
 
 Modules: ``budget`` (split_budget), ``selection`` (SelectionRule, select_modalities,
-select_from_importance), ``switching``
-(SwitchRule, SkillSwitcher), ``selector`` (SelectorConfig, SkillSelector, train_selector),
-``hierarchical`` (HierarchicalPolicy, the runner's "hierarchical" kind), ``labels`` (expert or segment
+select_from_importance), ``switching`` (SwitchRule, SkillSwitcher), ``selector`` (SelectorConfig,
+SkillSelector, train_selector), ``hierarchical`` (HierarchicalPolicy, the runner's "hierarchical" kind), ``labels`` (expert or segment
 labels checked against a demo file), ``train_skills`` (TrainSkillsConfig, train_skills, plan_skills),
 ``compare`` (per-primitive validation loss against the whole-trajectory policy).
 
