@@ -11,7 +11,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from test_train_fakes import write_demo_file
+from test_train_fakes import tiny_run, write_demo_file
 from torch.utils.data import Subset
 
 from cli.main import run
@@ -31,10 +31,8 @@ from cmaskill.importance import (
 from cmaskill.policy import DiffusionPolicy
 from cmaskill.segment.io import dataset_fingerprint, save_labels
 from cmaskill.skills.compare import spaced_batches, window_losses
-from cmaskill.train import TrainConfig, train
 from cmaskill_sim import names
 
-TINY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
 PLAYERS = ["a", "b", "c", "d"]
 
 
@@ -87,30 +85,11 @@ def test_an_entry_from_losses_is_efficient() -> None:
 MODS = (names.WRIST_RGB, names.PROPRIO, names.TACTILE)
 
 
-def tiny_run(root: Path, dropout: float) -> Path:
-    data = root / "demo.h5"
-    if not data.exists():
-        write_demo_file(data, modalities=MODS)
-    out = root / f"run_{dropout}"
-    cfg = TrainConfig(
-        data=str(data),
-        modalities=MODS,
-        out=str(out),
-        steps=4,
-        batch_size=8,
-        eval_every=0,
-        policy=TINY,
-        modality_dropout=dropout,
-    )
-    train(cfg, progress=False)
-    return out
-
-
 @pytest.fixture(scope="module")
 def root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("importance")
-    tiny_run(root, 0.25)
-    tiny_run(root, 0.0)
+    tiny_run(root, MODS, 0.25)
+    tiny_run(root, MODS, 0.0)
     return root
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from test_skills_e2e import TINY as SKILL_OPTIONS
 from test_skills_plan import make_demo_file
-from test_train_fakes import write_demo_file
+from test_train_fakes import tiny_run
 
 from cli.main import run
 from cmaskill.checkpoint_policy import checkpoint_env_kwargs
@@ -20,38 +20,19 @@ from cmaskill.rollout import PolicySpec, evaluate, policy_spec_from_arg
 from cmaskill.skills.hierarchical import hierarchical_env_kwargs
 from cmaskill.skills.selector import SelectorConfig
 from cmaskill.skills.train_skills import TrainSkillsConfig, train_skills
-from cmaskill.train import TrainConfig, train
 from cmaskill_sim import names
 
-TINY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
 MODS = (names.WRIST_RGB, names.PROPRIO, names.TACTILE)
-
-
-def tiny_flat(root: Path, dropout: float) -> Path:
-    data = write_demo_file(root / "demo.h5", modalities=MODS)
-    out = root / "run"
-    cfg = TrainConfig(
-        data=str(data),
-        modalities=MODS,
-        out=str(out),
-        steps=2,
-        batch_size=4,
-        eval_every=0,
-        policy=TINY,
-        modality_dropout=dropout,
-    )
-    train(cfg, progress=False)
-    return out
 
 
 @pytest.fixture(scope="module")
 def dropout_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tiny_flat(tmp_path_factory.mktemp("drop"), 0.25)
+    return tiny_run(tmp_path_factory.mktemp("drop"), MODS, 0.25, steps=2)
 
 
 @pytest.fixture(scope="module")
 def plain_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return tiny_flat(tmp_path_factory.mktemp("plain"), 0.0)
+    return tiny_run(tmp_path_factory.mktemp("plain"), MODS, 0.0, steps=2)
 
 
 def test_parse_mask_reads_the_flat_and_the_per_skill_forms() -> None:

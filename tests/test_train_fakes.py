@@ -1,6 +1,7 @@
 """Test helpers (no tests here): a tiny demo file in the collect layout, an in-memory stand-in for
-WindowDataset that yields items in the agreed format, so policy/train tests need no simulator, and a
-WindowDataset that draws from every random generator and can kill the training process."""
+WindowDataset that yields items in the agreed format, so policy/train tests need no simulator, a
+WindowDataset that draws from every random generator and can kill the training process, and a tiny
+trained run (with or without modality dropout)."""
 
 from __future__ import annotations
 
@@ -18,9 +19,11 @@ import torch
 
 from cmaskill.data import schema
 from cmaskill.data.dataset import WindowDataset
+from cmaskill.train import TrainConfig, train
 from cmaskill_sim import names
 
 IMAGE_SIZE = 24  # small images keep the conv encoder cheap in tests
+TINY_POLICY = {"down_dims": [16, 32, 64], "token_dim": 32, "conv_width": 8, "step_embed_dim": 16}
 
 
 def write_demo_file(
@@ -184,3 +187,24 @@ class RandomisedWindows(WindowDataset):
         item = super().__getitem__(i)
         jitter = 1e-3 * (float(torch.rand(())) + float(np.random.rand()) + random.random())
         return {**item, "action": item["action"] + jitter}
+
+
+def tiny_run(root: Path, modalities: Sequence[str], dropout: float, steps: int = 4) -> Path:
+    """``root/run_<dropout>``: a tiny policy trained a few steps on ``root/demo.h5`` (written with
+    ``modalities`` unless it exists), with modality dropout ``dropout``."""
+    data = root / "demo.h5"
+    if not data.exists():
+        write_demo_file(data, modalities=modalities)
+    out = root / f"run_{dropout}"
+    cfg = TrainConfig(
+        data=str(data),
+        modalities=tuple(modalities),
+        out=str(out),
+        steps=steps,
+        batch_size=8,
+        eval_every=0,
+        policy=TINY_POLICY,
+        modality_dropout=dropout,
+    )
+    train(cfg, progress=False)
+    return out
