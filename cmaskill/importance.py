@@ -45,6 +45,7 @@ import numpy as np
 
 from cmaskill.errors import UserError
 from cmaskill.options import helped
+from cmaskill_sim import names
 
 ALL = "all"  # the entry over all frames, beside the skills
 MEASURES: tuple[str, ...] = ("shapley", "masked_loss", "attention")
@@ -63,7 +64,8 @@ class ImportanceConfig:
     """Settings of one ``cmaskill importance`` run (JSON-able)."""
 
     policy: str = helped(
-        help="Policy trained with --modality-dropout: a `cmaskill train --out` run dir or its policy/."
+        help="Policy trained with --modality-dropout: a `cmaskill train --out` run dir (or its policy/), "
+        "or a train-skills run whose skills were (each skill scored with its own policy)."
     )
     data: str = helped(help="Demo file (HDF5) whose validation windows (mask/valid) are scored.")
     labels: str = helped(
@@ -224,9 +226,13 @@ class _Skill:
     frames: int
 
 
-def _skill_windows(cfg: ImportanceConfig, policy: Any) -> tuple[list[_Skill], dict[str, Any]]:
+def _skill_windows(
+    cfg: ImportanceConfig, policies: Sequence[Any], run_skills: Sequence[str] | None = None
+) -> tuple[list[_Skill], dict[str, Any]]:
     """Per skill label: at most ``cfg.windows`` evenly spaced validation windows (label = the skill at
-    the window's step), batched; the skills without validation windows are listed apart."""
+    the window's step), batched, holding every modality one of ``policies`` reads; the skills without
+    validation windows are listed apart. ``run_skills``: the skills of a train-skills run, which the
+    labels must name."""
     from torch.utils.data import Subset  # torch: loaded only when losses are computed
 
     from cmaskill.data.dataset import WindowDataset
@@ -238,13 +244,24 @@ def _skill_windows(cfg: ImportanceConfig, policy: Any) -> tuple[list[_Skill], di
         raise UserError(f"--data {cfg.data}: file not found")
     with open_demo_file(cfg.data) as f:
         lab = resolve_labels(cfg.labels, f)  # UserError for labels of other data
-    skip = deliberate_skip_steps(policy)  # windows the policy was never trained to imitate
+    if run_skills is not None and list(run_skills) != list(lab.skill_names):
+        raise UserError(
+            f"--labels {cfg.labels} name the skills {lab.skill_names}, but {cfg.policy} was trained on "
+            f"{list(run_skills)}; pass the --labels the run was trained with"
+        )
+    if len({(p.config.obs_steps, p.config.horizon) for p in policies}) != 1:
+        raise UserError(
+            f"the skill policies of {cfg.policy} differ in obs_steps/horizon; cannot share windows"
+        )
+    first = policies[0].config
+    skip = deliberate_skip_steps(*policies)  # windows a policy was never trained to imitate
+    mods = [m for m in names.MODALITIES if any(m in p.config.modalities for p in policies)]
     ds = WindowDataset(
         path=cfg.data,
-        modalities=list(policy.config.modalities),
+        modalities=mods,
         mask="valid",
-        obs_steps=policy.config.obs_steps,
-        horizon=policy.config.horizon,
+        obs_steps=first.obs_steps,
+        horizon=first.horizon,
         labels=None if lab.is_expert else lab.labels,
         **({"skip_deliberate": skip} if skip else {}),
     )
@@ -272,21 +289,23 @@ def _skill_windows(cfg: ImportanceConfig, policy: Any) -> tuple[list[_Skill], di
 
 
 def _entries(
-    policy: Any, skills: Sequence[_Skill], draws: int
+    policies: Mapping[str, Any], skills: Sequence[_Skill], draws: int
 ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, float]], dict[str, dict[str, list[float]]]]:
-    """The measures of ``policy`` per skill and over all frames, its mean loss per coalition, and per
-    skill the 95 % interval of each single-modality mask's loss increase."""
+    """The measures per skill (each scored with ``policies[skill]``) and over all frames (when every
+    skill's policy has the same modalities), the mean loss per coalition, and per skill the 95 %
+    interval of each single-modality mask's loss increase."""
     from cmaskill.skills.compare import paired_difference  # scipy: loaded only when losses are computed
 
-    mods = list(policy.config.modalities)
-    groups = coalitions(mods)
-    names_ = [coalition_name(c) for c in groups]
-    full = groups.index(tuple(mods))
     per_skill, losses, intervals = {}, {}, {}
     weights = np.array([s.frames for s in skills], dtype=np.float64)
     weights /= weights.sum()
     loss_rows, att_rows = [], []
     for s in skills:
+        policy = policies[s.name]
+        mods = list(policy.config.modalities)
+        groups = coalitions(mods)
+        names_ = [coalition_name(c) for c in groups]
+        full = groups.index(tuple(mods))
         table = score_coalitions(policy, s.batches, s.seed, draws)  # (windows, coalitions)
         demo = np.concatenate([np.asarray(b["demo_index"]) for b in s.batches])
         loss = table.mean(axis=0)
@@ -300,6 +319,8 @@ def _entries(
             without = groups.index(tuple(x for x in mods if x != m))
             ci = paired_difference(table[:, without], table[:, full], demo)
             intervals[s.name][m] = [_finite(ci["diff_low"]), _finite(ci["diff_high"])]
+    if len({tuple(policies[s.name].config.modalities) for s in skills}) > 1:
+        return per_skill, losses, intervals  # no common coalitions: no entry over all frames
     # over all frames: each skill weighted by its share of the validation windows
     all_loss = weights @ np.stack(loss_rows)
     all_att = weights @ np.stack(att_rows)
@@ -317,28 +338,38 @@ def measure_importance(
 ) -> dict[str, Any]:
     """The importance document (see the module docstring) of a loaded ``policy`` on ``cfg.data``:
     {"skills": {name: entry}, "control": {name: entry}, "kendall_tau": {name: {pair: tau}},
-    "windows", "coalition_loss", "masked_increase_ci95", "settings"}, with entry = {shapley, masked_loss, attention,
-    loss_all, loss_none}; ``control`` (e.g. ``untrained_copy``) is scored the same way."""
+    "windows", "coalition_loss", "masked_increase_ci95", "settings"}, with entry = {shapley,
+    masked_loss, attention, loss_all, loss_none}. ``policy``: one policy for every skill, or {skill
+    name: policy} (a train-skills run: each skill scored with its own policy). ``control`` (e.g.
+    ``untrained_copy``), of the same form, is scored the same way."""
     t0 = time.perf_counter()
-    _check_policy(policy, cfg.policy)
-    skills, info = _skill_windows(cfg, policy)
+    per_skill = isinstance(policy, Mapping)
+    pool = list(policy.values()) if per_skill else [policy]
+    for p in pool:
+        _check_policy(p, cfg.policy)
+    skills, info = _skill_windows(cfg, pool, list(policy) if per_skill else None)
+
+    def each(p: Any) -> dict[str, Any]:
+        return dict(p) if isinstance(p, Mapping) else {s.name: p for s in skills}
+
     if progress:
         n = sum(len(b["action"]) for s in skills for b in s.batches)
         print(
-            f"importance: {len(skills)} skills, {n} windows, {2 ** len(policy.config.modalities)} coalitions"
+            f"importance: {len(skills)} skills, {n} windows, {2 ** len(pool[0].config.modalities)} coalitions"
         )
-    entries, losses, intervals = _entries(policy, skills, cfg.draws)
+    entries, losses, intervals = _entries(each(policy), skills, cfg.draws)
     control_entries, control_losses, _ = (
-        _entries(control, skills, cfg.draws) if control is not None else ({}, {}, {})
+        _entries(each(control), skills, cfg.draws) if control is not None else ({}, {}, {})
     )
-    train_cfg = policy.metadata.get("train_config", {})
+    train_cfg = pool[0].metadata.get("train_config", {})
+    mods = {s.name: list(each(policy)[s.name].config.modalities) for s in skills}
     doc = {
         "skills": entries,
         "control": control_entries,
         "kendall_tau": {name: rank_agreement(e, control_entries.get(name)) for name, e in entries.items()},
         "windows": {
             **{s.name: sum(len(b["action"]) for b in s.batches) for s in skills},
-            ALL: sum(len(b["action"]) for s in skills for b in s.batches),
+            **({ALL: sum(len(b["action"]) for s in skills for b in s.batches)} if ALL in entries else {}),
         },
         "coalition_loss": {"policy": losses, "control": control_losses},
         # per skill and modality: 95 % interval of masked_loss - loss_all (paired over windows, the
@@ -347,7 +378,9 @@ def measure_importance(
         "settings": {
             **cfg.to_dict(),
             **info,
-            "modalities": list(policy.config.modalities),
+            # the policy's modalities, or per skill where the skills' policies differ
+            "modalities": next(iter(mods.values())) if ALL in entries else mods,
+            "per_skill_policies": per_skill,
             "policy_modality_dropout": train_cfg.get("modality_dropout"),
             "validation_frames": {s.name: s.frames for s in skills},
             "all": "validation-frame-weighted mean over the skills",
@@ -362,10 +395,21 @@ def measure_importance(
 def run_importance(cfg: ImportanceConfig, progress: bool = True) -> dict[str, Any]:
     """``cmaskill importance``: load the policy, measure, write the JSON, the figure and the table."""
     from cmaskill.attention import load_policy, untrained_copy  # torch: loaded when a policy is
+    from cmaskill.skills.hierarchical import MANIFEST_FILE, read_manifest
 
-    policy = load_policy(cfg.policy, cfg.device)
-    _check_policy(policy, cfg.policy)  # before the (slower) data and the control
-    control = untrained_copy(policy, cfg.seed) if cfg.untrained_control else None
+    root = Path(cfg.policy)
+    if (root / MANIFEST_FILE).is_file():  # a train-skills run: each skill scored with its own policy
+        manifest = read_manifest(root)
+        policy: Any = {s["name"]: load_policy(root / s["dir"], cfg.device) for s in manifest["skills"]}
+        for name, p in policy.items():
+            _check_policy(p, f"{cfg.policy} (skill {name})")  # before the (slower) data and control
+        control = (
+            {n: untrained_copy(p, cfg.seed) for n, p in policy.items()} if cfg.untrained_control else None
+        )
+    else:
+        policy = load_policy(cfg.policy, cfg.device)
+        _check_policy(policy, cfg.policy)  # before the (slower) data and the control
+        control = untrained_copy(policy, cfg.seed) if cfg.untrained_control else None
     doc = measure_importance(policy, cfg, control, progress)
     out = Path(cfg.json_path)
     figures = Path(cfg.figures) if cfg.figures else out.parent
@@ -416,6 +460,11 @@ def _masked_pct(e: Mapping[str, Any]) -> dict[str, float]:
     return _percent_of({m: v - e["loss_all"] for m, v in e["masked_loss"].items()}, e["loss_all"])
 
 
+def _modalities(entries: Mapping[str, Any]) -> list[str]:
+    """Every modality of the entries, in canonical order (skills' policies may see different ones)."""
+    return [m for m in names.MODALITIES if any(m in e["attention"] for e in entries.values())]
+
+
 def _fmt(x: float | None, spec: str = "+.2f") -> str:
     return "–" if x is None or not math.isfinite(x) else format(x, spec)
 
@@ -426,7 +475,7 @@ def importance_table(doc: Mapping[str, Any]) -> str:
     with every modality), the rank agreement, and the untrained control: the section "attention vs
     measured importance per skill"."""
     skills = doc["skills"]
-    mods = list(next(iter(skills.values()))["attention"])
+    mods = _modalities(skills)
     control = doc.get("control") or {}
     taus = doc.get("kendall_tau") or {}
     lines = [
@@ -441,7 +490,10 @@ def importance_table(doc: Mapping[str, Any]) -> str:
     for name, e in skills.items():
         phi, masked = _shapley_pct(e), _masked_pct(e)
         cells = [
-            f"{e['attention'][m]:.2f} / {_fmt(phi[m], '+.1f')} / {_fmt(masked[m], '+.1f')} %" for m in mods
+            f"{e['attention'][m]:.2f} / {_fmt(phi[m], '+.1f')} / {_fmt(masked[m], '+.1f')} %"
+            if m in e["attention"]
+            else "–"
+            for m in mods
         ]
         tau = taus.get(name, {})
         lines.append(
@@ -464,7 +516,7 @@ def importance_table(doc: Mapping[str, Any]) -> str:
             phi = _shapley_pct(e)
             lines.append(
                 f"| {name} | "
-                + " | ".join(f"{_fmt(phi[m], '+.2f')} %" for m in mods)
+                + " | ".join(f"{_fmt(phi[m], '+.2f')} %" if m in phi else "–" for m in mods)
                 + f" | {_fmt(tau.get('shapley~control_shapley'))} | {_fmt(tau.get('attention~control_attention'))} |"
             )
     return "\n".join(lines)
@@ -568,10 +620,10 @@ def plot_importance(doc: Mapping[str, Any], path: Path) -> Path:
 
     skills = doc["skills"]
     names_ = list(skills)
-    mods = list(next(iter(skills.values()))["attention"])
+    mods = _modalities(skills)
 
     def grid(part: Mapping[str, Any], measure: Callable[[Mapping[str, Any]], Mapping[str, float]]) -> list:
-        return [[measure(part[s])[m] for m in mods] for s in names_]
+        return [[measure(part[s]).get(m, math.nan) for m in mods] for s in names_]
 
     panels = [
         ("CMA attention share", grid(skills, lambda e: e["attention"]), False),

@@ -356,3 +356,68 @@ def test_rank_agreement_with_retraining_per_group_and_pooled() -> None:
     assert agree["pooled"] == agree["per_group"]["cameras"] and len(agree["pairs"]) == 4
     with pytest.raises(UserError, match="not among the groups"):
         retraining_agreement(doc, {"touch": {"a": 0.1}}, {"cameras": cams})
+
+
+# ---- a train-skills run: each skill scored with its own policy ---------------------------------------
+
+
+@pytest.fixture(scope="module")
+def skills_run(root: Path) -> Path:
+    from test_train_fakes import TINY_POLICY
+
+    from cmaskill.skills.selector import SelectorConfig
+    from cmaskill.skills.train_skills import TrainSkillsConfig, train_skills
+
+    cfg = TrainSkillsConfig(
+        data=str(root / "demo.h5"),
+        out=str(root / "skills"),
+        total_steps=12,
+        batch_size=4,
+        device="cpu",
+        # "pad": the last primitive of these short demos lies within the dropped end windows
+        train_options={
+            "policy": TINY_POLICY,
+            "eval_every": 0,
+            "modality_dropout": 0.25,
+            "end_windows": "pad",
+        },
+        selector=SelectorConfig(epochs=2, hidden=(16,), batch_size=32),
+    )
+    train_skills(cfg, progress=False)
+    return root / "skills"
+
+
+def test_a_skills_run_is_scored_skill_by_skill(skills_run: Path, root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "imp.json"
+    args = ["importance", "--policy", str(skills_run), "--data", str(root / "demo.h5"), "--json", str(out)]
+    assert run([*args, "--windows", "4", "--draws", "2"]) == 0
+    doc = read_importance(out)
+    assert doc["settings"]["per_skill_policies"] is True
+    assert list(doc["skills"]) == list(doc["control"]) == [*names.PRIMITIVES, ALL]
+    # the insert skill's loss with every modality is its own policy's on its windows
+    insert = names.PRIMITIVES.index("insert")
+    policy = DiffusionPolicy.load(next(skills_run.glob(f"skill_{insert}_*")))
+    ds = WindowDataset(root / "demo.h5", list(MODS), mask="valid", obs_steps=2, horizon=16)
+    idx = np.flatnonzero(ds.window_labels() == insert).tolist()
+    batches = spaced_batches(Subset(ds, idx), 4)
+    # the skills before it took one batch of noise seeds each, two draws per batch
+    assert all(doc["windows"][n] <= 64 for n in names.PRIMITIVES[:insert])
+    plain = window_losses(policy, batches, 2 * insert, 2).mean()
+    assert doc["skills"]["insert"]["loss_all"] == pytest.approx(float(plain), rel=1e-6)
+
+
+def test_a_skills_run_with_other_labels_is_refused(
+    skills_run: Path, root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with h5py.File(root / "demo.h5", "r") as f:
+        lengths = {d: f["data"][d]["actions"].shape[0] for d in f["data"]}
+    seg = tmp_path / "seg.h5"
+    labels = {d: (np.arange(n) * 2 // n).astype(np.int64) for d, n in lengths.items()}
+    fp = dataset_fingerprint(root / "demo.h5")
+    save_labels(
+        seg, labels, source=str(root / "demo.h5"), source_fingerprint=fp, method="x", k=2, features="t"
+    )
+    args = ["importance", "--policy", str(skills_run), "--data", str(root / "demo.h5"), "--labels", str(seg)]
+    assert run([*args, "--json", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "pass the --labels the run was trained with" in err

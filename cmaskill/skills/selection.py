@@ -161,7 +161,6 @@ def select_from_importance(
     if not 0.0 < eps < 1.0:
         raise UserError(f"--tolerance {tolerance} must be in (0, 1): a fraction of the skill's loss")
     skills = doc["skills"]
-    mods = list(doc.get("settings", {}).get("modalities") or next(iter(skills.values()))["masked_loss"])
     table = doc.get("coalition_loss", {}).get("policy", {})
     missing = [n for n in skill_names if n not in skills]
     if missing:
@@ -172,6 +171,7 @@ def select_from_importance(
     out = []
     for i, name in enumerate(skill_names):
         e = skills[name]
+        mods = list(e["masked_loss"])  # the modalities of the policy that scored this skill
         base = float(e["loss_all"])
         if not base > 0:
             raise UserError(
