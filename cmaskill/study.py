@@ -95,12 +95,14 @@ BUDGETS: dict[str, StudyBudget] = {
         selector_epochs=2,
         select_ks=(2, 3, 4),
     ),
-    # The default: the `cpu` preset's model and steps on 50 demos, then half as many again per arm.
+    # The default: the `cpu` preset's model on 50 demos, a base of 8 000 steps, then half as many again
+    # per arm. The hand recipe's 22 000 + 11 000 steps take about 5 h on the slowest 2-core machine
+    # measured; this scale keeps the recipe's proportions and the whole study within about 3 h there.
     "cpu": StudyBudget(
         demos=50,
         image_size=96,
         preset="cpu",
-        base_steps=None,
+        base_steps=8000,
         extra_steps=None,
         concurrent_skills=True,
         train_threads=1,
