@@ -17,7 +17,7 @@ def train_cmd(
     ),
     preset: str = typer.Option(
         "cpu",
-        help="cpu (small, trains here in well under an hour) or paper (U-Net 256/512/1024, 1.2 M steps).",
+        help="cpu (small: 22 000 steps, one to two hours on a 2-core CPU) or paper (U-Net 256/512/1024, 1.2 M steps).",
     ),
     steps: int = typer.Option(None, help="Optimiser steps (default: the preset's)."),
     batch_size: int = typer.Option(None, help="Batch size per process (default: the preset's, 32)."),

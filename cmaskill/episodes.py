@@ -512,8 +512,8 @@ def run_episode(
 
 # ---- the env an episode runs in ---------------------------------------------------------------------
 
-# A fresh env per episode: an env reused after other episodes must replay a seed bit for bit
-# after reset(seed) before this may become True (then one env per process and settings is kept).
+# A fresh env per episode. A used env's reset(seed) replays the seed bit for bit too, but it rebuilds
+# the world, so keeping one env per process saved under 1 % of an episode (benchmarks/bench_sim.py).
 REUSE_ENV = False
 _ENVS: dict[str, Any] = {}
 

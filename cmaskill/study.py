@@ -795,6 +795,7 @@ def _findings_rows(study: Study) -> list[list[str]]:
 
 
 def _report_blocks(study: Study) -> list[Block]:
+    """The whole report: settings and seeds, the headline, the findings, then each stage's results."""
     st = study.state["stages"]
     b = study.config.sizes
     c = study.config
@@ -826,7 +827,31 @@ def _report_blocks(study: Study) -> list[Block]:
         )
     )
 
-    # ---- headline: closed-loop success, each hierarchy paired with the flat policy ---------------
+    blocks += _headline_blocks(study, rolls)
+    findings = _findings_rows(study)
+    if findings:
+        blocks += [
+            ("h", 2, "The paper's findings, side by side"),
+            _table(["finding", "the paper", "this study"], findings),
+        ]
+
+    blocks += _episode_end_blocks(rolls)
+    blocks += _stage_blocks(study)
+    blocks += _collect_and_training_blocks(study)
+    blocks += _attention_blocks(study)
+    blocks += _segment_blocks(study)
+    blocks += _skills_blocks(study)
+    if rolls:
+        blocks.append(
+            ("p", "Per-episode results (seeds, stages, skill sequences, switches): `rollouts/*.json`.")
+        )
+    return blocks
+
+
+def _headline_blocks(study: Study, rolls: list[tuple[str, dict[str, Any]]]) -> list[Block]:
+    """Closed-loop success of every policy, each hierarchy paired seed by seed with the flat policy."""
+    st = study.state["stages"]
+    blocks: list[Block] = []
     if rolls:
         pairs = paired_with_flat(study)
         rows = []
@@ -860,14 +885,12 @@ def _report_blocks(study: Study) -> list[Block]:
         skipped = [f"`{n}`: {st[n]['summary']['reason']}" for n, _ in STAGES if n in st and is_skipped(st[n])]
         if skipped:
             blocks.append(("p", "Not run: " + "; ".join(skipped) + "."))
+    return blocks
 
-    findings = _findings_rows(study)
-    if findings:
-        blocks += [
-            ("h", 2, "The paper's findings, side by side"),
-            _table(["finding", "the paper", "this study"], findings),
-        ]
 
+def _episode_end_blocks(rolls: list[tuple[str, dict[str, Any]]]) -> list[Block]:
+    """Where the episodes end, and where the insertions come down."""
+    blocks: list[Block] = []
     if rolls:
         stage_names = list(names.STAGES)
         blocks += [
@@ -917,8 +940,13 @@ def _report_blocks(study: Study) -> list[Block]:
                     ins_rows,
                 )
             )
+    return blocks
 
-    # ---- stages, wall time, provenance, versions ----------------------------------------------------
+
+def _stage_blocks(study: Study) -> list[Block]:
+    """Every stage's wall time, commit and provenance; the versions."""
+    st = study.state["stages"]
+    blocks: list[Block] = []
     rows = []
     for name in [n for n, _ in STAGES if n in st]:  # pipeline order, also for stages redone later
         v = st[name]
@@ -939,8 +967,13 @@ def _report_blocks(study: Study) -> list[Block]:
     ]
     ver = study.state.get("versions", {})
     blocks.append(("p", "Versions: " + ", ".join(f"{k} {v}" for k, v in ver.items())))
+    return blocks
 
-    # ---- the stages' own results ---------------------------------------------------------------------
+
+def _collect_and_training_blocks(study: Study) -> list[Block]:
+    """The demos and the whole-trajectory runs."""
+    st = study.state["stages"]
+    blocks: list[Block] = []
     if "collect" in st:
         col = st["collect"]["summary"]
         blocks += [
@@ -988,6 +1021,13 @@ def _report_blocks(study: Study) -> list[Block]:
                     ("img", _rel(study, run_dir / "loss.png"), f"training and validation loss ({caption})")
                 )
                 break
+    return blocks
+
+
+def _attention_blocks(study: Study) -> list[Block]:
+    """The base's attention per primitive, beside the untrained control."""
+    st = study.state["stages"]
+    blocks: list[Block] = []
     if "attend" in st:
         a = st["attend"]["summary"]
         cls = a.get("classification", {})
@@ -1027,6 +1067,13 @@ def _report_blocks(study: Study) -> list[Block]:
         heat = sorted(k for k in files if k.startswith("heatmap_"))
         if heat:
             blocks.append(("img", _rel(study, files[heat[0]]), f"attention over time ({heat[0][8:]})"))
+    return blocks
+
+
+def _segment_blocks(study: Study) -> list[Block]:
+    """The unsupervised segmentation's scores and figures."""
+    st = study.state["stages"]
+    blocks: list[Block] = []
     if "segment" in st:
         g = st["segment"]["summary"]
         files = g.get("files", {})
@@ -1037,6 +1084,13 @@ def _report_blocks(study: Study) -> list[Block]:
             blocks.append(("img", _rel(study, files["tsne"]), "t-SNE of CMA embeddings"))
         if files.get("ribbons"):
             blocks.append(("img", _rel(study, files["ribbons"]), "found segments vs expert labels"))
+    return blocks
+
+
+def _skills_blocks(study: Study) -> list[Block]:
+    """Each hierarchy's per-primitive losses, skills and selector."""
+    st = study.state["stages"]
+    blocks: list[Block] = []
     for variant, (labels, modalities) in HIERARCHIES.items():
         key = f"train_skills_{variant}"
         if key not in st or is_skipped(st[key]):
@@ -1059,10 +1113,6 @@ def _report_blocks(study: Study) -> list[Block]:
                 f"(after switching rule {_fmt(sm.get('valid_accuracy_switched', float('nan')))}, "
                 f"chance {_fmt(sm.get('chance_accuracy', float('nan')))}).",
             )
-        )
-    if rolls:
-        blocks.append(
-            ("p", "Per-episode results (seeds, stages, skill sequences, switches): `rollouts/*.json`.")
         )
     return blocks
 
@@ -1156,7 +1206,8 @@ def write_report(study: Study) -> Path:
 
 
 def copy_report(study_dir: str | Path, dest: str | Path) -> Path:
-    """Copy a study's report and the figures it shows into ``dest`` (e.g. docs/study-cpu for the repo)."""
+    """Copy a study's report, the figures it shows, its record and every rollout's per-episode JSON into
+    ``dest`` (e.g. docs/study-cpu for the repo); the report's relative paths stay true there."""
     src, dst = Path(study_dir), Path(dest)
     dst.mkdir(parents=True, exist_ok=True)
     text = (src / "report.md").read_text()
@@ -1166,6 +1217,9 @@ def copy_report(study_dir: str | Path, dest: str | Path) -> Path:
             if (src / rel).is_file():
                 (dst / rel).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(src / rel, dst / rel)
+    for rollout in sorted((src / "rollouts").glob("*.json")):
+        (dst / "rollouts").mkdir(exist_ok=True)
+        shutil.copy2(rollout, dst / "rollouts" / rollout.name)
     for name in ("report.md", "report.html", STATE_FILE):
         shutil.copy2(src / name, dst / name)
     return dst / "report.md"

@@ -56,7 +56,7 @@ RNG_FILE = "rng_state.safetensors"  # in checkpoint/: torch's generator states, 
 VAL_BATCH = 32
 METRIC_FIELDS: tuple[str, ...] = ("step", "train_loss", "lr", "val_loss", "action_mse", "steps_per_s")
 
-# Presets: "paper" = the paper's sizes; "cpu" = a budget a 2-core CPU trains in an hour or so.
+# Presets: "paper" = the paper's sizes; "cpu" = a budget a 2-core CPU trains in one to two hours.
 # Measured wall times and success rates of each value: docs/results/README.md.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
@@ -524,7 +524,7 @@ def plot_losses(metrics_csv: str | Path, png: str | Path, title: str = "") -> No
     import matplotlib  # heavy, and only needed for this figure
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"): no display here
 
     with Path(metrics_csv).open() as f:
         rows = list(csv.DictReader(f))

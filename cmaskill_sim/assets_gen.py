@@ -19,6 +19,8 @@ import shutil
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import pybullet_data
+
 # ---- geometry (REFERENCE.md, FurnitureBench one_leg) ---------------------------------------------
 TOP_SIZE = 0.1625  # footprint (square)
 TOP_HEIGHT = 0.03125
@@ -311,8 +313,6 @@ def panda(src: Path) -> ET.Element:
 
 def main(out: Path | None = None) -> Path:
     """Write every URDF under ``out`` (default: the repository's assets/urdf) and return the folder."""
-    import pybullet_data
-
     if out is None:
         out = Path(__file__).resolve().parent.parent / "assets" / "urdf"
     out.mkdir(parents=True, exist_ok=True)

@@ -141,16 +141,6 @@ def _local_imports_without_reason(module: str) -> list[int]:
     return sorted(set(missing))
 
 
-# Modules whose local imports other concurrent work owns (training, its resume, the R3M cache, the asset
-# generator); the entries go once those files are cleaned.
-NOT_YET_CLEANED = {
-    "cmaskill.train",
-    "cmaskill.skills.train_skills",
-    "cmaskill.models.r3m_cache",
-    "cmaskill_sim.assets_gen",
-}
-
-
-@pytest.mark.parametrize("module", sorted(set(MODULES) - NOT_YET_CLEANED))
+@pytest.mark.parametrize("module", sorted(MODULES))
 def test_function_local_imports_say_why(module: str) -> None:
     assert _local_imports_without_reason(module) == []

@@ -135,3 +135,17 @@ def test_a_stage_whose_output_is_complete_is_marked_reused(
     assert redo["output_wall_s"] == pytest.approx(trained["summary"]["wall_s"])
     assert redo["summary"] == trained["summary"]
     assert "output found complete and reused" in (smoke_study / "report.md").read_text()
+
+
+def test_copy_report_brings_everything_the_report_points_to(smoke_study: Path, tmp_path: Path) -> None:
+    dest = tmp_path / "docs" / "study"
+    report = study.copy_report(smoke_study, dest)
+    for line in report.read_text().splitlines():
+        if line.startswith("!["):
+            assert (dest / line.split("](", 1)[1].rstrip(")")).is_file(), line
+    assert (
+        json.loads((dest / "study.json").read_text())["stages"]
+        == json.loads((smoke_study / "study.json").read_text())["stages"]
+    )
+    names = sorted(p.name for p in (dest / "rollouts").glob("*.json"))
+    assert names == sorted(p.name for p in (smoke_study / "rollouts").glob("*.json")) and names

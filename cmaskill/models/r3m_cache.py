@@ -18,6 +18,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from cmaskill.data import schema
 from cmaskill.models.encoders import R3M_FEATURE_DIM, R3MFeatureExtractor
@@ -85,8 +86,6 @@ def build_feature_cache(
         demos = schema.sorted_demo_names(src[schema.DATA].keys())
         bar = None
         if progress:
-            from tqdm import tqdm
-
             total = sum(int(src[schema.DATA][d][schema.ACTIONS].shape[0]) for d in demos) * len(cameras)
             bar = tqdm(total=total, desc="R3M features", unit="frame")
         root = dst.create_group("features")

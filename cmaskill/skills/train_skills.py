@@ -18,7 +18,7 @@ import json
 import os
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -26,8 +26,10 @@ import numpy as np
 
 from cmaskill.errors import UserError
 from cmaskill.importance import read_importance
-from cmaskill.segment.io import dataset_fingerprint
+from cmaskill.policy import read_policy_config, resolve_policy_dir
+from cmaskill.segment.io import dataset_fingerprint, read_attention
 from cmaskill.skills.budget import BUDGET_MODES, matched_exposure, split_budget
+from cmaskill.skills.compare import compare_with_baseline
 from cmaskill.skills.hierarchical import MANIFEST_FILE, MANIFEST_VERSION
 from cmaskill.skills.labels import (
     EXPERT,
@@ -46,6 +48,7 @@ from cmaskill.skills.selection import (
     select_modalities,
 )
 from cmaskill.skills.selector import SelectorConfig, train_selector
+from cmaskill.train import PRESETS, TrainConfig, lr_at, preset_steps, train
 from cmaskill_sim import names
 
 MODALITY_MODES: tuple[str, ...] = ("all", "attention", "importance")
@@ -172,11 +175,7 @@ class TrainSkillsConfig:
         clash = sorted(owned & set(self.train_options))
         if clash:
             raise UserError(f"train_options may not set {clash}; train-skills sets them per skill")
-        from dataclasses import fields as _fields
-
-        from cmaskill.train import TrainConfig
-
-        unknown = sorted(set(self.train_options) - {f.name for f in _fields(TrainConfig)})
+        unknown = sorted(set(self.train_options) - {f.name for f in fields(TrainConfig)})
         if unknown:
             raise UserError(f"train_options has unknown TrainConfig fields {unknown}")
 
@@ -212,8 +211,6 @@ def _file_modalities(f) -> list[str]:
 
 def _check_baseline(cfg: TrainSkillsConfig) -> None:
     """The baseline must be a finished policy checkpoint; warn when it was trained on another file."""
-    from cmaskill.policy import read_policy_config
-
     doc = read_policy_config(cfg.baseline)
     trained_on = doc.get("metadata", {}).get("data")
     if trained_on and Path(trained_on).resolve() != Path(cfg.data).resolve():
@@ -221,8 +218,6 @@ def _check_baseline(cfg: TrainSkillsConfig) -> None:
 
 
 def _baseline_steps(baseline: str) -> int:
-    from cmaskill.policy import read_policy_config
-
     doc = read_policy_config(baseline)
     meta = doc.get("metadata", {})
     for key in ("steps_trained", "steps", "step"):
@@ -241,9 +236,6 @@ def _baseline_steps(baseline: str) -> int:
 def flat_primitive_balance(cfg: TrainSkillsConfig) -> float:
     """The whole-trajectory run's primitive balance (``--budget matched``): the --baseline run's, else
     the --init-from run's, else the preset's."""
-    from cmaskill.policy import resolve_policy_dir
-    from cmaskill.train import PRESETS
-
     for run in (cfg.baseline, cfg.init_from):
         if not run:
             continue
@@ -263,8 +255,6 @@ def init_run_steps(cfg: TrainSkillsConfig) -> int:
     """Steps the --init-from run was trained for (0 without one)."""
     if not cfg.init_from:
         return 0
-    from cmaskill.policy import read_policy_config
-
     steps = read_policy_config(cfg.init_from).get("metadata", {}).get("steps_trained")
     if not isinstance(steps, int) or steps < 1:
         raise UserError(
@@ -301,8 +291,6 @@ def _plan(
     elif init_steps:
         total = init_steps // 2  # the study's recipe: half the init run's steps again
     else:
-        from cmaskill.train import preset_steps
-
         total = preset_steps(cfg.preset)
     if cfg.budget == "matched":
         exposure = matched_exposure(
@@ -333,8 +321,6 @@ def _plan(
     else:
         per_skill = [[m for m in names.MODALITIES if m in cfg.modalities.split(",")]] * lab.k
     if cfg.init_from:
-        from cmaskill.policy import read_policy_config
-
         init_mods = read_policy_config(cfg.init_from)["policy"].get("modalities")
         # a skill may see a subset of the init run's modalities (the others' weights are dropped)
         other = [lab.skill_names[i] for i, mods in enumerate(per_skill) if not set(mods) <= set(init_mods)]
@@ -369,9 +355,6 @@ def continuing_lr(init_from: str, init_steps: int, total_steps: int) -> float:
     """The learning rate the --init-from run's schedule reaches at its last step when stretched to
     ``init_steps + total_steps``: what the flat run trained on to the same total (`train --steps
     TOTAL --resume`) continues at, so both arms of the study's comparison specialise at the same rate."""
-    from cmaskill.policy import resolve_policy_dir
-    from cmaskill.train import lr_at
-
     doc_path = resolve_policy_dir(init_from).parent / "config.json"
     try:
         resolved = json.loads(doc_path.read_text())["resolved"]
@@ -398,8 +381,6 @@ def _train_skill(
     cfg: TrainSkillsConfig, plan: SkillPlan, labels, out_dir: Path, progress: bool, lr: float | None
 ) -> dict:
     """One ``cmaskill train`` run on the skill's windows (label_subset = its id)."""
-    from cmaskill.train import TrainConfig, train
-
     options = dict(cfg.train_options)
     options["lr"] = lr
     # about 10 validation points per skill, so its curve can be drawn beside the baseline's
@@ -494,8 +475,6 @@ def format_report(manifest: Mapping[str, Any]) -> str:
 
 
 def _select_from_attention(cfg: TrainSkillsConfig, lab: SkillLabels) -> list[SkillSelection]:
-    from cmaskill.segment.io import read_attention
-
     att = read_attention(cfg.attention, fields=("modality_importance",), data_path=cfg.data)
     if "modality_importance" not in att.arrays:
         raise UserError(
@@ -596,8 +575,6 @@ def train_skills(cfg: TrainSkillsConfig, progress: bool = True) -> dict[str, Any
     # ---- the comparison with the whole-trajectory policy -------------------------------------------
     comparison = None
     if cfg.baseline:
-        from cmaskill.skills.compare import compare_with_baseline
-
         comparison = compare_with_baseline(
             cfg, plans, lab, out, progress=progress, init_steps=init_run_steps(cfg)
         )
