@@ -1,9 +1,9 @@
 """`cmaskill reproduce`: the study end to end on the tool's default recipe, with a report people can read.
 
-collect -> train the whole-trajectory base -> train the flat policy on to the total budget -> attend ->
-segment -> train-skills from the base (expert labels, unsupervised labels, and attention-selected
+collect -> train the whole-trajectory base -> attend -> segment -> train the flat policy on to the total
+budget, and train-skills from the base (expert labels, unsupervised labels, and attention-selected
 modalities when the selection rule drops any) -> rollouts on the same unseen seeds -> report.md +
-report.html.
+report.html. The `cpu` budget trains the arms after the base side by side, one thread each.
 
 Both arms get the same total budget: the flat policy is the base trained on to the total, and each
 hierarchy's skills start from the base and share the remaining steps (``train-skills --init-from``).
@@ -17,6 +17,7 @@ default: the `cpu` preset on a 2-core laptop), ``paper`` (the paper's network si
 
 from __future__ import annotations
 
+import dataclasses
 import html
 import json
 import multiprocessing
@@ -26,7 +27,7 @@ import shutil
 import subprocess
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,9 +69,9 @@ class StudyBudget:
     tsne_points: int = 1500
     selector_epochs: int = 30
     select_ks: tuple[int, ...] = tuple(range(2, 13))
-    # train the hierarchies' skills side by side, one process and one thread each: on a 2-core CPU two
-    # single-thread trainings make more steps per second together than one on two threads
-    concurrent_skills: bool = False
+    # train the flat arm and the hierarchies' skills side by side, one process and one thread each: on a
+    # 2-core CPU single-thread trainings make more steps per second together than one on two threads
+    concurrent_arms: bool = False
     # torch threads of the base and flat trainings (None = torch's default): one thread keeps its speed
     # when anything else runs on the machine, where two threads wait on each other (docs/results, q9)
     train_threads: int | None = None
@@ -104,7 +105,7 @@ BUDGETS: dict[str, StudyBudget] = {
         preset="cpu",
         base_steps=8000,
         extra_steps=None,
-        concurrent_skills=True,
+        concurrent_arms=True,
         train_threads=1,
     ),
     # The paper's network sizes and 1.2 M steps per arm (800 k base + 400 k): weeks on a CPU; use a GPU.
@@ -252,7 +253,7 @@ def _train_config(s: Study, out: Path, steps: int) -> Any:
         out=str(out),
         resume=out.exists(),
         policy=dict(b.policy),
-        threads=b.train_threads,
+        threads=s.threads or b.train_threads,
         **b.train_options,
     )
 
@@ -339,11 +340,17 @@ def _skills_config(s: Study, variant: str) -> Any:
     )
 
 
+def _skills_config_without_flat(s: Study, variant: str) -> Any:
+    """A hierarchy's train-skills settings before the flat arm exists: its steps given, no comparison."""
+    cfg = _skills_config(s, variant)
+    return dataclasses.replace(cfg, baseline=None, total_steps=s.total_steps() - s.base_steps())
+
+
 def attention_selection(s: Study) -> list[dict[str, Any]]:
     """What the attention selection rule keeps per expert-label skill (no training)."""
     from cmaskill.skills.train_skills import plan_skills  # torch: loaded only when a training stage runs
 
-    plans, _, _ = plan_skills(_skills_config(s, "attention"))
+    plans, _, _ = plan_skills(_skills_config_without_flat(s, "attention"))
     return [{"skill": p.name, "modalities": p.modalities} for p in plans]
 
 
@@ -370,17 +377,33 @@ def _train_skills(variant: str) -> Callable[[Study], dict[str, Any]]:
     return stage
 
 
-def _skills_in_worker(
-    config: dict[str, Any], root: str, state: dict[str, Any], variant: str, threads: int
+def _arm_in_worker(
+    config: dict[str, Any], root: str, state: dict[str, Any], name: str, threads: int
 ) -> tuple[dict[str, Any], float, bool]:
-    """One hierarchy's train-skills in a worker process: (summary, wall seconds, output reused)."""
+    """One arm's training in a worker process: (summary, wall seconds, output reused). A hierarchy's
+    skills and selector train here without the flat arm, which trains beside them; its comparison with
+    the flat arm comes after (``_compare_with_flat``)."""
     from cmaskill.skills.train_skills import train_skills  # torch: loaded only when a training stage runs
 
     study = Study(StudyConfig(**config), Path(root), state, threads=threads)
-    reused = _finished_output_present(study, f"train_skills_{variant}")
+    reused = _finished_output_present(study, name)
     t0 = time.perf_counter()
-    summary = train_skills(_skills_config(study, variant), progress=False)
+    if name == "train_flat":
+        summary = _train_flat(study)
+    else:
+        summary = train_skills(
+            _skills_config_without_flat(study, name.removeprefix("train_skills_")), progress=False
+        )
     return summary, time.perf_counter() - t0, reused
+
+
+def _compare_with_flat(study: Study, variant: str) -> dict[str, Any]:
+    """A hierarchy trained beside the flat arm, completed once that arm is done: `train-skills --resume`
+    with the flat arm as baseline finds every skill finished, re-trains the selector (the same, bit for
+    bit) and compares each skill with the flat arm."""
+    from cmaskill.skills.train_skills import train_skills  # torch: loaded only when a training stage runs
+
+    return train_skills(_skills_config(study, variant), progress=False)
 
 
 def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
@@ -415,9 +438,9 @@ def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
 STAGES: tuple[tuple[str, Callable[[Study], dict[str, Any]]], ...] = (
     ("collect", _collect),
     ("train_base", _train_base),
-    ("train_flat", _train_flat),
     ("attend", _attend),
     ("segment", _segment),
+    ("train_flat", _train_flat),
     *((f"train_skills_{v}", _train_skills(v)) for v in HIERARCHIES),
     ("rollout_flat", _rollout("flat")),
     *((f"rollout_hierarchical_{v}", _rollout(f"hierarchical_{v}")) for v in HIERARCHIES),
@@ -541,8 +564,8 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
             if progress:
                 print(f"[reproduce] {name}: done earlier, skipped")
             continue
-        if name.startswith("train_skills_") and config.sizes.concurrent_skills:
-            _train_skills_concurrently(study, progress)
+        if _is_arm(name) and config.sizes.concurrent_arms:
+            _train_arms_concurrently(study, progress)
             continue
         if progress:
             print(f"[reproduce] {name} ...", flush=True)
@@ -581,13 +604,19 @@ def _record(
         print(f"[reproduce] {name}: {wall_s:.1f} s", flush=True)
 
 
-def _train_skills_concurrently(study: Study, progress: bool) -> None:
-    """Every pending train-skills stage at once, one process and an equal share of the cores each."""
-    pending = [n for n, _ in STAGES if n.startswith("train_skills_") and n not in study.state["stages"]]
+def _is_arm(name: str) -> bool:
+    """The trainings after the base: the flat arm and each hierarchy's skills."""
+    return name == "train_flat" or name.startswith("train_skills_")
+
+
+def _train_arms_concurrently(study: Study, progress: bool) -> None:
+    """Every pending arm at once (the flat arm and each hierarchy's skills), one process and an equal
+    share of the cores each; then each hierarchy's comparison with the finished flat arm."""
+    t_group = time.perf_counter()
     runnable = []
-    for name in pending:
+    for name in [n for n, _ in STAGES if _is_arm(n) and n not in study.state["stages"]]:
         t0 = time.perf_counter()
-        skip = _skills_skip(study, name.removeprefix("train_skills_"))
+        skip = _skills_skip(study, name.removeprefix("train_skills_")) if name != "train_flat" else None
         if skip is not None:
             _record(study, name, skip, time.perf_counter() - t0, False, progress)
         else:
@@ -598,17 +627,24 @@ def _train_skills_concurrently(study: Study, progress: bool) -> None:
     if progress:
         print(f"[reproduce] {', '.join(runnable)} side by side, {threads} thread(s) each ...", flush=True)
     cfg, root = asdict(study.config), str(study.root)
+    done: dict[str, tuple[dict[str, Any], float, bool]] = {}
     with ProcessPoolExecutor(len(runnable), mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {
-            pool.submit(
-                _skills_in_worker, cfg, root, study.state, n.removeprefix("train_skills_"), threads
-            ): n
-            for n in runnable
-        }
-        for future in futures:  # recorded in stage order; each keeps its own wall time
-            summary, wall_s, reused = future.result()
-            others = [n for n in runnable if n != futures[future]]
-            _record(study, futures[future], summary, wall_s, reused, progress, concurrent_with=others)
+        futures = {pool.submit(_arm_in_worker, cfg, root, study.state, n, threads): n for n in runnable}
+        for future in as_completed(futures):
+            done[futures[future]] = future.result()
+            if progress:
+                print(f"[reproduce] {futures[future]}: trained", flush=True)
+    for name in runnable:  # recorded in stage order, the flat arm first: the comparisons read it
+        summary, wall_s, reused = done[name]
+        if name != "train_flat":
+            t0 = time.perf_counter()
+            summary = _compare_with_flat(study, name.removeprefix("train_skills_"))
+            wall_s += time.perf_counter() - t0
+        others = [n for n in runnable if n != name]
+        _record(study, name, summary, wall_s, reused, progress, concurrent_with=others)
+    for name in runnable:  # the group's wall time: the study's clock counts the group once
+        study.state["stages"][name]["group_wall_s"] = round(time.perf_counter() - t_group, 2)
+    study.save()
 
 
 def _study_wall_s(stages: dict[str, dict[str, Any]]) -> float:
@@ -619,7 +655,7 @@ def _study_wall_s(stages: dict[str, dict[str, Any]]) -> float:
             continue
         group = [name, *v.get("concurrent_with", [])]
         seen.update(group)
-        total += max(stages[n]["wall_s"] for n in group if n in stages)
+        total += max(stages[n].get("group_wall_s", stages[n]["wall_s"]) for n in group if n in stages)
     return total
 
 

@@ -17,9 +17,9 @@ from cmaskill.train import lr_at
 
 @pytest.fixture(scope="module")
 def smoke_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The smoke study with the hierarchies' skills trained side by side, as the `cpu` budget does."""
+    """The smoke study with the arms after the base trained side by side, as the `cpu` budget does."""
     out = tmp_path_factory.mktemp("study") / "smoke"
-    side_by_side = dataclasses.replace(study.BUDGETS["smoke"], concurrent_skills=True)
+    side_by_side = dataclasses.replace(study.BUDGETS["smoke"], concurrent_arms=True)
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(study.BUDGETS, "smoke", side_by_side)
         args = ["reproduce", "--budget", "smoke", "--out", str(out), "--workers", "2", "--device", "cpu"]
@@ -84,20 +84,28 @@ def test_both_arms_get_the_same_total_budget_from_one_base(smoke_study: Path) ->
     assert skills["skill_lr"] == pytest.approx(lr_at(20, base_cfg["lr"], base_cfg["warmup_steps"], 32))
 
 
-def test_the_hierarchies_trained_side_by_side_one_thread_each(smoke_study: Path) -> None:
+def test_the_arms_trained_side_by_side_one_thread_each(smoke_study: Path) -> None:
     stages = json.loads((smoke_study / "study.json").read_text())["stages"]
-    expert, unsupervised = stages["train_skills_expert"], stages["train_skills_unsupervised"]
-    assert expert["concurrent_with"] == ["train_skills_unsupervised"]
-    assert unsupervised["concurrent_with"] == ["train_skills_expert"]
+    arms = ["train_flat", "train_skills_expert", "train_skills_unsupervised"]
+    for name in arms:
+        assert stages[name]["concurrent_with"] == [n for n in arms if n != name]
     for variant in ("expert", "unsupervised"):
         skill_dir = next((smoke_study / "runs" / f"skills_{variant}").glob("skill_0_*"))
         assert json.loads((skill_dir / "config.json").read_text())["train"]["threads"] == 1
-    # the study's wall time counts the two once: the longer of them
+        # trained beside the flat arm, compared with it once it was done
+        manifest = json.loads((smoke_study / "runs" / f"skills_{variant}" / "skills.json").read_text())
+        assert manifest["baseline"] == str(smoke_study / "runs" / "flat") and manifest["comparison"]
+    assert json.loads((smoke_study / "runs" / "flat" / "config.json").read_text())["train"]["threads"] == 1
+    # the study's wall time counts the group once, by its own clock
+    group = {stages[n]["group_wall_s"] for n in arms}
+    assert len(group) == 1 and group.pop() >= max(stages[n]["wall_s"] for n in arms)
     total = study._study_wall_s(stages)
-    assert total == pytest.approx(
-        sum(v["wall_s"] for v in stages.values()) - min(expert["wall_s"], unsupervised["wall_s"])
+    others = sum(v["wall_s"] for n, v in stages.items() if n not in arms)
+    assert total == pytest.approx(others + stages["train_flat"]["group_wall_s"])
+    assert (
+        "ran side by side with train_skills_expert, train_skills_unsupervised"
+        in (smoke_study / "report.md").read_text()
     )
-    assert "ran side by side with train_skills_unsupervised" in (smoke_study / "report.md").read_text()
 
 
 def test_resume_skips_finished_stages(smoke_study: Path, capsys: pytest.CaptureFixture[str]) -> None:
