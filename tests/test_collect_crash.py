@@ -34,6 +34,8 @@ def _cfg(out: Path, n: int = N, **kw: object) -> CollectConfig:
 
 CHILD = f"""
 import sys
+import signal
+signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C as in a terminal, even when the tests run as a background job (which ignores SIGINT)
 sys.path.insert(0, {str(Path(__file__).parent)!r})
 from cmaskill.data.collect import CollectConfig, collect
 from fakes import FAKE_SOURCE

@@ -154,6 +154,8 @@ def test_a_failing_policy_adds_nothing(tiny: dict[str, Path], tmp_path: Path) ->
 
 CHILD = f"""
 import sys
+import signal
+signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C as in a terminal, even when the tests run as a background job (which ignores SIGINT)
 sys.path.insert(0, {str(ROOT)!r})
 from cli.main import run
 from cmaskill.episodes import ExpertPolicy
