@@ -84,7 +84,7 @@ BUDGETS: dict[str, StudyBudget] = {
         image_size=32,
         preset="cpu",
         base_steps=20,
-        extra_steps=12,
+        extra_steps=30,  # 5 per skill: a resumed skill can restart from a checkpoint part-way
         policy=_SMOKE_POLICY,
         # checkpoints part-way (not only at the end), so that a resumed smoke study resumes mid-run
         train_options={"val_items": 16, "mse_items": 4, "eval_every": 0, "checkpoint_every": 3},

@@ -71,17 +71,17 @@ def test_both_arms_get_the_same_total_budget_from_one_base(smoke_study: Path) ->
     rest, continuing at the learning rate the flat arm's stretched schedule continues at."""
     stages = json.loads((smoke_study / "study.json").read_text())["stages"]
     base, flat = stages["train_base"]["summary"], stages["train_flat"]["summary"]
-    assert (base["steps"], flat["steps"]) == (20, 32)
+    assert (base["steps"], flat["steps"]) == (20, 50)
     skills = json.loads((smoke_study / "runs" / "skills_expert" / "skills.json").read_text())
-    assert skills["init_steps"] == 20 and skills["total_steps"] == 12
-    assert sum(s["steps"] for s in skills["skills"]) == 12
+    assert skills["init_steps"] == 20 and skills["total_steps"] == 30
+    assert sum(s["steps"] for s in skills["skills"]) == 30
     steps_logged = [
         int(r.split(",")[0])
         for r in (smoke_study / "runs" / "flat" / "metrics.csv").read_text().splitlines()[1:]
     ]
-    assert min(steps_logged) <= 20 and max(steps_logged) == 32  # the base's rows, then the continuation
+    assert min(steps_logged) <= 20 and max(steps_logged) == 50  # the base's rows, then the continuation
     base_cfg = json.loads((smoke_study / "runs" / "base" / "config.json").read_text())["resolved"]
-    assert skills["skill_lr"] == pytest.approx(lr_at(20, base_cfg["lr"], base_cfg["warmup_steps"], 32))
+    assert skills["skill_lr"] == pytest.approx(lr_at(20, base_cfg["lr"], base_cfg["warmup_steps"], 50))
 
 
 def test_the_arms_trained_side_by_side_one_thread_each(smoke_study: Path) -> None:
