@@ -6,74 +6,36 @@ import os
 
 import typer
 
-from cli.app import app
+from cli.app import app, option
+from cmaskill.train_config import TrainConfig
 
 
 @app.command("train")
 def train_cmd(
-    data: str = typer.Option(..., "--data", help="Demo file (HDF5) from `cmaskill collect`."),
-    modalities: str = typer.Option(
-        "all", help="all, or a comma list of front_rgb,wrist_rgb,proprio,tactile."
-    ),
-    preset: str = typer.Option(
-        "cpu",
-        help="cpu (small: 22 000 steps, one to two hours on a 2-core CPU) or paper (U-Net 256/512/1024, 1.2 M steps).",
-    ),
-    steps: int = typer.Option(None, help="Optimiser steps (default: the preset's)."),
-    batch_size: int = typer.Option(None, help="Batch size per process (default: the preset's, 32)."),
-    image_encoder: str = typer.Option(
-        None,
-        help="conv (trainable CNN) or r3m (frozen R3M ResNet-18); default r3m when --r3m-weights is given, else conv.",
-    ),
-    r3m_weights: str = typer.Option(None, help="The official R3M ResNet-18 checkpoint file (model.pt)."),
-    device: str = typer.Option("auto", help="auto (CUDA when present), cpu or cuda."),
-    seed: int = typer.Option(0, help="Seed of initialisation, shuffling and noise."),
-    out: str = typer.Option(
-        "runs/train", help="Run directory (config.json, checkpoint/, metrics.csv, loss.png, policy/)."
-    ),
-    resume: bool = typer.Option(
-        False,
-        "--resume",
-        help="Continue the run in --out from its last checkpoint: the same run as uninterrupted, bit for bit on one machine (with more --steps, train it on further).",
-    ),
-    eval_every: int = typer.Option(
-        None, help="Steps between validation evaluations (default: the preset's)."
-    ),
-    lr: float = typer.Option(None, help="Peak learning rate (default: the preset's; cpu 5e-4)."),
-    init_from: str = typer.Option(
-        None,
-        help="Start from this finished run's policy (same preset; its modalities or a subset) instead of random weights.",
-    ),
-    primitive_balance: float = typer.Option(
-        None,
-        help="Window sampling by primitive label: 0 uniform, 1 every primitive equally often (default: the preset's; cpu 0.5, paper 0).",
-    ),
-    num_workers: int = typer.Option(0, help="DataLoader worker processes."),
-    threads: int = typer.Option(
-        None, help="Torch intra-op threads (1 is far faster on a busy shared machine)."
-    ),
-    end_windows: str = typer.Option(
-        "drop",
-        help="Last steps of each demo: pad (train on every step; actions past the end repeat the last) "
-        "or drop (no window whose executed actions run past the end, as Diffusion Policy).",
-    ),
-    deliberate: str = typer.Option(
-        "skip",
-        help="Steps of a deliberate mistake (collect --recovery): keep (imitate them like any step) or "
-        "skip (no training window whose executed actions include one: learn the recovery, not the miss).",
-    ),
-    modality_dropout: float = typer.Option(
-        0.0,
-        help="Drop each modality of each training window with this probability (never all), its tokens "
-        "replaced by a learned absent token, so the policy can run with modalities masked (rollout "
-        "--mask, importance). 0 = off.",
-    ),
+    data: str = option(TrainConfig, "data"),
+    modalities: str = option(TrainConfig, "modalities"),
+    preset: str = option(TrainConfig, "preset"),
+    steps: int = option(TrainConfig, "steps"),
+    batch_size: int = option(TrainConfig, "batch_size"),
+    image_encoder: str = option(TrainConfig, "image_encoder"),
+    r3m_weights: str = option(TrainConfig, "r3m_weights"),
+    device: str = option(TrainConfig, "device"),
+    seed: int = option(TrainConfig, "seed"),
+    out: str = option(TrainConfig, "out"),
+    resume: bool = option(TrainConfig, "resume", "--resume"),
+    eval_every: int = option(TrainConfig, "eval_every"),
+    lr: float = option(TrainConfig, "lr"),
+    init_from: str = option(TrainConfig, "init_from"),
+    primitive_balance: float = option(TrainConfig, "primitive_balance"),
+    num_workers: int = option(TrainConfig, "num_workers"),
+    threads: int = option(TrainConfig, "threads"),
+    end_windows: str = option(TrainConfig, "end_windows"),
+    deliberate: str = option(TrainConfig, "deliberate"),
+    modality_dropout: float = option(TrainConfig, "modality_dropout"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
 ) -> None:
     """Train the multi-modal CMA diffusion policy (works under `torchrun --nproc_per_node N` too)."""
-    # imported when the command runs: training loads torch (seconds), which no other command should
-    # pay for at start-up; so these options are this command's own, not TrainConfig fields' help
-    from cmaskill.train import TrainConfig, train
+    from cmaskill.train import train  # torch (seconds): loaded only when this command runs
 
     cfg = TrainConfig(
         data=data,

@@ -41,6 +41,7 @@ from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.errors import UserError
 from cmaskill.options import helped
 from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, RolloutConfig, run_rollout
+from cmaskill.train_config import TrainConfig
 from cmaskill_sim import names
 
 STATE_FILE = "study.json"
@@ -238,9 +239,7 @@ def _collect(s: Study) -> dict[str, Any]:
     return summary
 
 
-def _train_config(s: Study, out: Path, steps: int) -> Any:
-    from cmaskill.train import TrainConfig  # torch: loaded only when a training stage runs
-
+def _train_config(s: Study, out: Path, steps: int) -> TrainConfig:
     b = s.config.sizes
     return TrainConfig(
         data=str(s.data),
