@@ -41,6 +41,7 @@ from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.errors import UserError
 from cmaskill.options import helped
 from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, RolloutConfig, run_rollout
+from cmaskill.skills.config import SelectorConfig, TrainSkillsConfig
 from cmaskill.train_config import TrainConfig
 from cmaskill_sim import names
 
@@ -309,10 +310,7 @@ def _segment(s: Study) -> dict[str, Any]:
     return {k: v for k, v in asdict(res).items() if k != "rows"} | {"rows": res.rows}
 
 
-def _skills_config(s: Study, variant: str) -> Any:
-    from cmaskill.skills.selector import SelectorConfig  # torch: loaded only when a training stage runs
-    from cmaskill.skills.train_skills import TrainSkillsConfig
-
+def _skills_config(s: Study, variant: str) -> TrainSkillsConfig:
     b = s.config.sizes
     labels, modalities = HIERARCHIES[variant]
     out = s.skills(variant)
@@ -339,7 +337,7 @@ def _skills_config(s: Study, variant: str) -> Any:
     )
 
 
-def _skills_config_without_flat(s: Study, variant: str) -> Any:
+def _skills_config_without_flat(s: Study, variant: str) -> TrainSkillsConfig:
     """A hierarchy's train-skills settings before the flat arm exists: its steps given, no comparison."""
     cfg = _skills_config(s, variant)
     return dataclasses.replace(cfg, baseline=None, total_steps=s.total_steps() - s.base_steps())

@@ -51,10 +51,11 @@ from cmaskill.improve.policy_demos import PolicyDemoSettings, policy_source
 from cmaskill.options import helped
 from cmaskill.policy import read_policy_config
 from cmaskill.skills.budget import split_budget
+from cmaskill.skills.config import SelectorConfig
 from cmaskill.skills.hierarchical import MANIFEST_FILE, read_manifest
 from cmaskill.skills.labels import EXPERT, expert_labels, mask, read_arrays
 from cmaskill.skills.selector import CONFIG_FILE as SELECTOR_CONFIG
-from cmaskill.skills.selector import SelectorConfig, train_selector
+from cmaskill.skills.selector import train_selector
 from cmaskill.train import DONE_FILE, TrainConfig, lr_at, train
 
 STATE_FILE = "improve.json"

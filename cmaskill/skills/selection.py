@@ -29,32 +29,10 @@ import numpy as np
 
 from cmaskill.errors import UserError
 from cmaskill.importance import coalition_name
+from cmaskill.skills.config import SelectionRule
 from cmaskill_sim import names
 
 DEFAULT_TOLERANCE = 0.02  # the importance rule's eps: masking a modality costs < 2 % of the skill's loss
-
-
-def default_threshold(n_modalities: int) -> float:
-    """Half the uniform share: ``1 / (2 N)``."""
-    return 1.0 / (2.0 * n_modalities)
-
-
-@dataclass
-class SelectionRule:
-    """How modalities are selected per skill (saved as JSON in each skill's config).
-
-    threshold: keep modalities whose mean importance within the skill is >= threshold; ``None`` means
-        ``1 / (2 N)`` for the N modalities in the attention file.
-    """
-
-    threshold: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.threshold is not None and not (0.0 < float(self.threshold) <= 1.0):
-            raise UserError(f"threshold={self.threshold} must be in (0, 1] (importances sum to 1)")
-
-    def resolved(self, n_modalities: int) -> float:
-        return default_threshold(n_modalities) if self.threshold is None else float(self.threshold)
 
 
 @dataclass

@@ -18,7 +18,6 @@ import json
 import time
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,60 +26,14 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from cmaskill.errors import UserError
-from cmaskill.skills.switching import SwitchRule, apply_switching
+from cmaskill.skills.config import SelectorConfig
+from cmaskill.skills.switching import apply_switching
 from cmaskill_sim import names
 
 WEIGHTS_FILE = "selector.safetensors"
 CONFIG_FILE = "selector.json"
 # Down-sampled camera images are this many pixels on a side (grey-level means of area blocks).
 THUMB_SIZE = 8
-
-
-@dataclass
-class SelectorConfig:
-    """Selector architecture and training.
-
-    features: observation modalities used (names.MODALITIES; cameras enter as THUMB_SIZE² thumbnails).
-    obs_steps: steps of observation history (same as the policies, 2).
-    progress: append the progress prior t / mean demo length.
-    hidden: MLP hidden widths. epochs, batch_size, lr, weight_decay, seed: training.
-    switch: the switching rule used online (and to score validation demos offline).
-    """
-
-    features: tuple[str, ...] = (names.PROPRIO, names.TACTILE)
-    obs_steps: int = 2
-    progress: bool = False
-    hidden: tuple[int, ...] = (256, 256)
-    epochs: int = 30
-    batch_size: int = 256
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-    seed: int = 0
-    switch: SwitchRule = field(default_factory=SwitchRule)
-
-    def __post_init__(self) -> None:
-        self.features = tuple(self.features)
-        self.hidden = tuple(int(h) for h in self.hidden)
-        if isinstance(self.switch, Mapping):
-            self.switch = SwitchRule(**self.switch)
-        bad = [f for f in self.features if f not in names.MODALITIES]
-        if bad or not self.features:
-            raise UserError(
-                f"selector features={list(self.features)} invalid; choose from {list(names.MODALITIES)}"
-            )
-        for fld in ("obs_steps", "epochs", "batch_size"):
-            if int(getattr(self, fld)) < 1:
-                raise UserError(f"selector {fld}={getattr(self, fld)} must be >= 1")
-        if any(h < 1 for h in self.hidden):
-            raise UserError(f"selector hidden={list(self.hidden)} must be positive widths")
-        if not self.lr > 0:
-            raise UserError(f"selector lr={self.lr} must be > 0")
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["features"] = list(self.features)
-        d["hidden"] = list(self.hidden)
-        return d
 
 
 # ---- features -----------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from collections import Counter, deque
 from dataclasses import asdict, dataclass
 
 from cmaskill.errors import UserError
+from cmaskill.options import helped
 
 
 @dataclass
@@ -33,11 +34,14 @@ class SwitchRule:
     monotone (None = unlimited). regress_window: when set, the move back is a vote: ``regress_after``
     of the last ``regress_window`` predictions naming earlier skills (None = consecutive agreeing ones)."""
 
-    confirm_steps: int = 3
+    confirm_steps: int = helped(3, help="Selector hysteresis: agreeing predictions needed to switch.")
     monotone: bool = True
-    regress_after: int = 30
-    max_jump: int | None = 1
-    regress_window: int | None = None
+    regress_after: int = helped(30, help="Agreeing predictions needed to move back a skill.")
+    max_jump: int | None = helped(1, help="Most skills the selector may move ahead at once (0 = no limit).")
+    regress_window: int | None = helped(
+        None,
+        help="Move back by a vote: REGRESS_AFTER of the last REGRESS_WINDOW predictions (0 = consecutive).",
+    )
 
     def __post_init__(self) -> None:
         if int(self.confirm_steps) < 1:

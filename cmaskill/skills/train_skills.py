@@ -18,7 +18,7 @@ import json
 import os
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,11 +28,11 @@ from cmaskill.errors import UserError
 from cmaskill.importance import read_importance
 from cmaskill.policy import read_policy_config, resolve_policy_dir
 from cmaskill.segment.io import dataset_fingerprint, read_attention
-from cmaskill.skills.budget import BUDGET_MODES, matched_exposure, split_budget
+from cmaskill.skills.budget import matched_exposure, split_budget
 from cmaskill.skills.compare import compare_with_baseline
+from cmaskill.skills.config import TrainSkillsConfig
 from cmaskill.skills.hierarchical import MANIFEST_FILE, MANIFEST_VERSION
 from cmaskill.skills.labels import (
-    EXPERT,
     SkillLabels,
     demo_names,
     frames_per_skill,
@@ -47,11 +47,10 @@ from cmaskill.skills.selection import (
     select_from_importance,
     select_modalities,
 )
-from cmaskill.skills.selector import SelectorConfig, train_selector
+from cmaskill.skills.selector import train_selector
 from cmaskill.train import PRESETS, TrainConfig, lr_at, preset_steps, train
 from cmaskill_sim import names
 
-MODALITY_MODES: tuple[str, ...] = ("all", "attention", "importance")
 CONFIG_FILE = "train_skills.json"
 SKILL_FILE = "skill.json"  # in each skill dir: its plan (labels id, steps, modalities, selection)
 SELECTION_RULE = (
@@ -67,122 +66,6 @@ IMPORTANCE_RULE = (
 def selection_rule(mode: str) -> str:
     """The rule a ``--modalities`` mode selects with, as saved in the manifest and each skill's file."""
     return IMPORTANCE_RULE if mode == "importance" else SELECTION_RULE
-
-
-@dataclass
-class TrainSkillsConfig:
-    """Settings of one ``cmaskill train-skills`` run (JSON-able, validated).
-
-    data: demo file (HDF5). labels: ``expert`` or a segment-label file from ``cmaskill segment``.
-    total_steps: steps summed over all skill policies; None = the baseline run's steps minus the
-        --init-from run's (equal budget; from scratch as the paper: 6 x 200 k = 1.2 M), with
-        --init-from alone half its steps, else the preset's default.
-    budget: ``equal`` (paper) or ``matched`` to the share of updates the whole-trajectory run spends
-        on each skill's frames (its primitive balance read from --baseline, else --init-from, else the
-        preset; cmaskill.skills.budget).
-    modalities: ``all`` (every policy modality in the file), a comma list used for every skill,
-        ``attention`` (per-skill selection from ``attention``) or ``importance`` (per-skill selection
-        from ``importance``); the rules are in cmaskill.skills.selection.
-    attention: attention file from ``cmaskill attend`` (needed for ``modalities=attention``).
-    threshold: selection threshold (None = 1/(2N)).
-    importance: importance file from ``cmaskill importance`` (needed for ``modalities=importance``).
-    tolerance: the importance rule's eps, a fraction of each skill's loss (None = 0.02).
-    baseline: run dir of the whole-trajectory policy to compare against (optional).
-    init_from: a finished run every skill policy starts from instead of random weights ("pretrain,
-        then specialise"); its steps count in the budget, so by default the skills share the
-        baseline's steps minus the init run's; every skill uses the init run's modalities or a subset,
-        and (unless train_options sets lr) the learning rate the init run's schedule continues at.
-    out: run directory. preset, batch_size, device, seed, image_encoder, r3m_weights: passed to each
-        skill's ``cmaskill train``. train_options: further TrainConfig fields (JSON-able).
-    selector: selector architecture/training and its switching rule.
-    compare_windows: at most this many validation windows per primitive for the comparison.
-    compare_draws: noise draws per window in the comparison (both sides get the same ones).
-    resume: keep skill runs that already finished, continue an interrupted one from its checkpoint
-        (bit for bit, as ``cmaskill train --resume``) and train the selector again (it seeds itself,
-        so it comes out the same): the result equals an uninterrupted run's.
-    """
-
-    data: str
-    labels: str = EXPERT
-    total_steps: int | None = None
-    budget: str = "equal"
-    modalities: str = "all"
-    attention: str | None = None
-    threshold: float | None = None
-    importance: str | None = None
-    tolerance: float | None = None
-    baseline: str | None = None
-    init_from: str | None = None
-    out: str = "runs/skills"
-    preset: str = "cpu"
-    batch_size: int | None = None
-    device: str = "auto"
-    seed: int = 0
-    image_encoder: str | None = None
-    r3m_weights: str | None = None
-    train_options: dict[str, Any] = field(default_factory=dict)
-    selector: SelectorConfig = field(default_factory=SelectorConfig)
-    compare_windows: int = 256
-    compare_draws: int = 8
-    resume: bool = False
-
-    def __post_init__(self) -> None:
-        if isinstance(self.selector, Mapping):
-            self.selector = SelectorConfig(**self.selector)
-        if self.total_steps is not None and (
-            int(self.total_steps) != self.total_steps or self.total_steps < 1
-        ):
-            raise UserError(f"total_steps={self.total_steps} must be a positive integer")
-        if self.budget not in BUDGET_MODES:
-            raise UserError(f"budget={self.budget!r} must be one of {', '.join(BUDGET_MODES)}")
-        if self.modalities not in MODALITY_MODES:
-            mods = [m.strip() for m in self.modalities.split(",") if m.strip()]
-            bad = [m for m in mods if m not in names.MODALITIES]
-            if bad or not mods:
-                raise UserError(
-                    f"modalities={self.modalities!r}: use 'all', 'attention' or a comma list of "
-                    f"{', '.join(names.MODALITIES)}"
-                )
-        if self.modalities == "attention" and not self.attention:
-            raise UserError("modalities=attention needs --attention attention.h5 (from `cmaskill attend`)")
-        if self.modalities == "importance" and not self.importance:
-            raise UserError(
-                "modalities=importance needs --importance importance.json (from `cmaskill importance`)"
-            )
-        if self.tolerance is not None and not 0.0 < float(self.tolerance) < 1.0:
-            raise UserError(f"--tolerance {self.tolerance} must be in (0, 1): a fraction of the skill's loss")
-        SelectionRule(self.threshold)  # validates the threshold
-        if int(self.compare_windows) < 1:
-            raise UserError(f"compare_windows={self.compare_windows} must be >= 1")
-        if int(self.compare_draws) != self.compare_draws or self.compare_draws < 1:
-            raise UserError(f"compare_draws={self.compare_draws} must be a positive integer")
-        try:
-            json.dumps(self.train_options)
-        except TypeError:
-            raise UserError(f"train_options must be JSON-able, got {self.train_options!r}") from None
-        # fields train-skills sets itself per skill must not be overridden through train_options
-        owned = {
-            "data",
-            "modalities",
-            "steps",
-            "out",
-            "label_subset",
-            "labels",
-            "name",
-            "resume",
-            "init_from",
-        }
-        clash = sorted(owned & set(self.train_options))
-        if clash:
-            raise UserError(f"train_options may not set {clash}; train-skills sets them per skill")
-        unknown = sorted(set(self.train_options) - {f.name for f in fields(TrainConfig)})
-        if unknown:
-            raise UserError(f"train_options has unknown TrainConfig fields {unknown}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["selector"] = self.selector.to_dict()
-        return d
 
 
 @dataclass
