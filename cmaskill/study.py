@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import markdown
 import numpy
 import pybullet
 
@@ -1171,61 +1172,16 @@ def _render_md(blocks: list[Block]) -> str:
     return "\n".join(out)
 
 
-def _md_table_to_html(text: str) -> str:
-    """The Markdown tables the tools write (pipes) and plain lines, as HTML."""
-    parts, rows = [], []
-
-    def flush() -> None:
-        if rows:
-            head, body = rows[0], [r for r in rows[1:] if not set("".join(r)) <= set("-: ")]
-            parts.append(
-                "<table><tr>"
-                + "".join(f"<th>{html.escape(c)}</th>" for c in head)
-                + "</tr>"
-                + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
-                + "</table>"
-            )
-            rows.clear()
-
-    for line in text.splitlines():
-        if line.strip().startswith("|"):
-            rows.append([c.strip() for c in line.strip().strip("|").split("|")])
-        elif line.startswith("#"):
-            flush()
-            level = min(6, len(line) - len(line.lstrip("#")))
-            parts.append(f"<h{level}>{html.escape(line.lstrip('#').strip())}</h{level}>")
-        else:
-            flush()
-            if line.strip():
-                parts.append(f"<p>{html.escape(line)}</p>")
-    flush()
-    return "\n".join(parts)
-
-
-def _render_html(blocks: list[Block], title: str) -> str:
-    body: list[str] = []
-    for blk in blocks:
-        kind = blk[0]
-        if kind == "h":
-            body.append(f"<h{blk[1]}>{html.escape(blk[2])}</h{blk[1]}>")
-        elif kind == "p":
-            body.append(f"<p>{html.escape(blk[1]).replace('**', '')}</p>")
-        elif kind == "table":
-            body.append(_md_table_to_html(_render_md([blk])))
-        elif kind == "img":
-            body.append(
-                f'<figure><img src="{html.escape(blk[1])}" alt=""><figcaption>{html.escape(blk[2])}</figcaption></figure>'
-            )
-        elif kind == "md":
-            body.append(_md_table_to_html(blk[1]))
+def _render_html(markdown_text: str, title: str) -> str:
     style = (
         "body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
         "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;font-size:90%}"
-        "img{max-width:100%}figcaption{color:#555;font-size:90%}"
+        "img{max-width:100%}"
     )
+    body = markdown.markdown(markdown_text, extensions=["tables"])
     return (
         f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-        f"<style>{style}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n"
+        f"<style>{style}</style></head><body>\n{body}\n</body></html>\n"
     )
 
 
@@ -1233,8 +1189,9 @@ def write_report(study: Study) -> Path:
     """Write ``report.md`` and ``report.html`` in the study folder from what the stages recorded."""
     blocks = _report_blocks(study)
     md = study.root / "report.md"
-    md.write_text(_render_md(blocks))
-    md.with_suffix(".html").write_text(_render_html(blocks, "cmaskill study"))
+    text = _render_md(blocks)
+    md.write_text(text)
+    md.with_suffix(".html").write_text(_render_html(text, "cmaskill study"))
     return md
 
 
