@@ -39,7 +39,7 @@ from reference_unet import reference_train_step
 
 from cmaskill.models.unet import ConditionalUnet1D
 from cmaskill.policy import DiffusionPolicy, PolicyConfig
-from cmaskill.train import PRESETS
+from cmaskill.train_config import PRESETS
 from cmaskill_sim import names
 
 CONSENSUS_DRAWS = 8  # the cpu preset's plan_samples: the medoid of 8 chunks per plan

@@ -16,6 +16,7 @@ def reproduce(
     workers: str = option(StudyConfig, "workers"),
     device: str = option(StudyConfig, "device"),
     randomness: str = option(StudyConfig, "randomness"),
+    base_steps: int = option(StudyConfig, "base_steps"),
 ) -> None:
     """Re-run the paper's study end to end and write OUT/report.md (and report.html)."""
     run_study(
@@ -27,5 +28,6 @@ def reproduce(
             workers=workers,
             device=device,
             randomness=randomness,
+            base_steps=base_steps,
         )
     )

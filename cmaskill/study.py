@@ -43,7 +43,7 @@ from cmaskill.errors import UserError
 from cmaskill.options import helped
 from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, RolloutConfig, run_rollout
 from cmaskill.skills.config import SelectorConfig, TrainSkillsConfig
-from cmaskill.train_config import TrainConfig
+from cmaskill.train_config import TrainConfig, preset_steps
 from cmaskill_sim import names
 
 STATE_FILE = "study.json"
@@ -115,6 +115,8 @@ BUDGETS: dict[str, StudyBudget] = {
     "paper": StudyBudget(demos=50, image_size=96, preset="paper", base_steps=800_000, extra_steps=400_000),
 }
 
+MIN_BASE_STEPS = 12  # half of it again per arm leaves every one of six skills a step
+
 # The hierarchies the study trains: (labels, skill modalities).
 HIERARCHIES: dict[str, tuple[str, str]] = {
     "expert": ("expert", "all"),
@@ -137,10 +139,20 @@ class StudyConfig:
     workers: int | str = helped("auto", help="Collect/rollout worker processes ('auto' = CPU count).")
     device: str = helped("auto", help="Torch device for training: auto, cpu or cuda.")
     randomness: str = helped("low", help="Initial-state randomness: low or med.")
+    base_steps: int | None = helped(
+        None,
+        help="Steps of the base run both arms start from; each arm then trains half as many again "
+        "(default: the budget's, cpu 8 000; the hand-run recipe whose hierarchy led used 22 000).",
+    )
 
     def __post_init__(self) -> None:
         if self.budget not in BUDGETS:
             raise UserError(f"budget {self.budget!r} is unknown; choose one of {', '.join(BUDGETS)}")
+        if self.base_steps is not None and self.base_steps < MIN_BASE_STEPS:
+            raise UserError(
+                f"--base-steps {self.base_steps} is too small: each arm trains half as many again, split "
+                f"over six skills; give at least {MIN_BASE_STEPS}"
+            )
         if self.randomness not in names.RANDOMNESS_LEVELS:
             raise UserError(
                 f"randomness must be one of {', '.join(names.RANDOMNESS_LEVELS)}, got {self.randomness!r}"
@@ -148,7 +160,9 @@ class StudyConfig:
 
     @property
     def sizes(self) -> StudyBudget:
-        return BUDGETS[self.budget]
+        if self.base_steps is None:
+            return BUDGETS[self.budget]
+        return dataclasses.replace(BUDGETS[self.budget], base_steps=self.base_steps, extra_steps=None)
 
     def resolved_workers(self) -> int:
         return (os.cpu_count() or 1) if self.workers == "auto" else int(self.workers)
@@ -194,8 +208,6 @@ class Study:
         return self.root / "figures"
 
     def base_steps(self) -> int:
-        from cmaskill.train import preset_steps  # torch: loaded only when a training stage runs
-
         b = self.config.sizes
         return b.base_steps if b.base_steps is not None else preset_steps(b.preset)
 
@@ -551,8 +563,14 @@ def reproduce(config: StudyConfig, progress: bool = True) -> Path:
         raise UserError(f"{root} exists and is not empty; choose another --out (or --resume a study there)")
     else:
         state = {"budget": config.budget, "recipe": RECIPE, "config": asdict(config), "stages": {}}
-    root.mkdir(parents=True, exist_ok=True)
     study = Study(config, root, state)
+    stored = state.get("steps", {}).get("base")
+    if stored is not None and stored != study.base_steps():
+        raise UserError(
+            f"{root} holds a study with a {stored}-step base, not {study.base_steps()}; "
+            f"resume it with --base-steps {stored}, or choose another --out"
+        )
+    root.mkdir(parents=True, exist_ok=True)
     state["budget_sizes"] = asdict(config.sizes)
     state["steps"] = {"base": study.base_steps(), "per_arm": study.total_steps()}
     state["versions"] = _versions()

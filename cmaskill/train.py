@@ -46,7 +46,7 @@ from cmaskill.policy import (
     state_dict_for_modalities,
 )
 from cmaskill.resume import BatchStream, EpochSampler, ItemSeeded, capture_rng, restore_rng, seed_rng
-from cmaskill.train_config import PRESETS, TrainConfig
+from cmaskill.train_config import TrainConfig
 from cmaskill_sim import names
 
 DONE_FILE = "done.json"
@@ -1035,11 +1035,3 @@ def train(
             log.write()
         _finish_run(out, cfg, policy, data.meta, log, result)
     return result
-
-
-# ---- entry points for other stages ----------------------------------------------------------------
-def preset_steps(preset: str) -> int:
-    """Default optimiser steps of a preset (UserError for an unknown preset)."""
-    if preset not in PRESETS:
-        raise UserError(f"preset {preset!r} invalid; choose one of {list(PRESETS)}")
-    return int(PRESETS[preset]["steps"])

@@ -47,6 +47,13 @@ END_WINDOWS: tuple[str, ...] = ("pad", "drop")
 DELIBERATE: tuple[str, ...] = ("keep", "skip")
 
 
+def preset_steps(preset: str) -> int:
+    """Default optimiser steps of a preset (UserError for an unknown preset)."""
+    if preset not in PRESETS:
+        raise UserError(f"preset {preset!r} invalid; choose one of {list(PRESETS)}")
+    return int(PRESETS[preset]["steps"])
+
+
 @dataclass
 class TrainConfig:
     """Everything that determines a training run (JSON-able; saved to ``<out>/config.json``). The fields

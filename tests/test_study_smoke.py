@@ -122,6 +122,25 @@ def test_an_existing_study_needs_resume(smoke_study: Path, capsys: pytest.Captur
     assert run(["reproduce", "--budget", "cpu", "--out", str(smoke_study), "--resume"]) == 2
 
 
+def test_a_study_resumes_only_with_its_own_base_steps(
+    smoke_study: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    before = (smoke_study / "study.json").read_text()
+    args = ["reproduce", "--budget", "smoke", "--out", str(smoke_study), "--resume", "--base-steps", "40"]
+    assert run(args) == 2
+    err = capsys.readouterr().err
+    assert "20-step base, not 40" in err and "--base-steps 20" in err and "Traceback" not in err
+    assert (smoke_study / "study.json").read_text() == before
+
+
+def test_base_steps_sets_both_arms(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    sized = study.Study(study.StudyConfig(budget="smoke", base_steps=40), tmp_path, {})
+    assert (sized.base_steps(), sized.total_steps()) == (40, 60)
+    assert run(["reproduce", "--budget", "smoke", "--base-steps", "5", "--out", str(tmp_path / "x")]) == 2
+    assert "at least 12" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
 def test_unknown_budget_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert run(["reproduce", "--budget", "huge", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err

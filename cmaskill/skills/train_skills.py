@@ -48,7 +48,8 @@ from cmaskill.skills.selection import (
     select_modalities,
 )
 from cmaskill.skills.selector import train_selector
-from cmaskill.train import PRESETS, TrainConfig, lr_at, preset_steps, train
+from cmaskill.train import TrainConfig, lr_at, train
+from cmaskill.train_config import PRESETS, preset_steps
 from cmaskill_sim import names
 
 CONFIG_FILE = "train_skills.json"
