@@ -1227,7 +1227,9 @@ def copy_report(study_dir: str | Path, dest: str | Path) -> Path:
                 shutil.copy2(src / rel, dst / rel)
     for rollout in sorted((src / "rollouts").glob("*.json")):
         (dst / "rollouts").mkdir(exist_ok=True)
-        shutil.copy2(rollout, dst / "rollouts" / rollout.name)
+        # the policy paths in it relative to the study folder, as in the report and the record
+        doc = _relative(json.loads(rollout.read_text()), src)
+        (dst / "rollouts" / rollout.name).write_text(json.dumps(doc, indent=2) + "\n")
     for name in ("report.md", "report.html", STATE_FILE):
         shutil.copy2(src / name, dst / name)
     return dst / "report.md"

@@ -176,3 +176,6 @@ def test_copy_report_brings_everything_the_report_points_to(smoke_study: Path, t
     )
     names = sorted(p.name for p in (dest / "rollouts").glob("*.json"))
     assert names == sorted(p.name for p in (smoke_study / "rollouts").glob("*.json")) and names
+    flat = json.loads((dest / "rollouts" / "flat.json").read_text())
+    assert str(smoke_study) not in json.dumps(flat)  # the policy paths are the study folder's
+    assert flat["episodes"] == json.loads((smoke_study / "rollouts" / "flat.json").read_text())["episodes"]
