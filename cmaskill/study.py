@@ -440,6 +440,8 @@ def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
                 env_options={} if b.rollout_max_steps is None else {"max_steps": b.rollout_max_steps},
             )
         )
+        # the policy's path relative to the study folder, as in the study's record: the folder can move
+        path.write_text(json.dumps(_relative(result, s.root), indent=2) + "\n")
         return {k: v for k, v in result.items() if k != "per_episode"}
 
     return stage
@@ -658,8 +660,9 @@ def _train_arms_concurrently(study: Study, progress: bool) -> None:
             wall_s += time.perf_counter() - t0
         others = [n for n in runnable if n != name]
         _record(study, name, summary, wall_s, reused, progress, concurrent_with=others)
-    for name in runnable:  # the group's wall time: the study's clock counts the group once
-        study.state["stages"][name]["group_wall_s"] = round(time.perf_counter() - t_group, 2)
+    group_wall_s = round(time.perf_counter() - t_group, 2)  # the study's clock counts the group once
+    for name in runnable:
+        study.state["stages"][name]["group_wall_s"] = group_wall_s
     study.save()
 
 
@@ -1227,9 +1230,7 @@ def copy_report(study_dir: str | Path, dest: str | Path) -> Path:
                 shutil.copy2(src / rel, dst / rel)
     for rollout in sorted((src / "rollouts").glob("*.json")):
         (dst / "rollouts").mkdir(exist_ok=True)
-        # the policy paths in it relative to the study folder, as in the report and the record
-        doc = _relative(json.loads(rollout.read_text()), src)
-        (dst / "rollouts" / rollout.name).write_text(json.dumps(doc, indent=2) + "\n")
+        shutil.copy2(rollout, dst / "rollouts" / rollout.name)
     for name in ("report.md", "report.html", STATE_FILE):
         shutil.copy2(src / name, dst / name)
     return dst / "report.md"

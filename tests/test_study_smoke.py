@@ -59,6 +59,7 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
     # paths in the report and the study record are relative to the study folder (it can be moved)
     assert str(smoke_study) not in report
     assert str(smoke_study) not in (smoke_study / "study.json").read_text()
+    assert str(smoke_study) not in (smoke_study / "rollouts" / "flat.json").read_text()
     html = (smoke_study / "report.html").read_text()
     assert "<table>" in html and "<img" in html
     for name in ("flat", "hierarchical_expert", "hierarchical_unsupervised"):
