@@ -2,8 +2,10 @@
 
 collect -> train the whole-trajectory base -> attend -> segment -> train the flat policy on to the total
 budget, and train-skills from the base (expert labels, unsupervised labels, and attention-selected
-modalities when the selection rule drops any) -> rollouts on the same unseen seeds -> report.md +
-report.html. The `cpu` budget trains the arms after the base side by side, one thread each.
+modalities when the selection rule drops any), beside them a modality-dropout copy of the base trained
+for the same extra steps -> importance (which modalities each skill needs, measured by masking them in
+that copy) -> skills fed only the modalities importance keeps -> rollouts on the same unseen seeds ->
+report.md + report.html. The `cpu` budget trains the arms after the base side by side, one thread each.
 
 Both arms get the same total budget: the flat policy is the base trained on to the total, and each
 hierarchy's skills start from the base and share the remaining steps (``train-skills --init-from``).
@@ -40,6 +42,7 @@ import cmaskill
 from cmaskill.attention import AttendConfig, run_attend
 from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.errors import UserError
+from cmaskill.importance import ImportanceConfig, run_importance
 from cmaskill.options import helped
 from cmaskill.rollout import UNSEEN_SEED_BASE, PolicySpec, RolloutConfig, run_rollout
 from cmaskill.skills.config import SelectorConfig, TrainSkillsConfig
@@ -117,12 +120,18 @@ BUDGETS: dict[str, StudyBudget] = {
 
 MIN_BASE_STEPS = 12  # half of it again per arm leaves every one of six skills a step
 
-# The hierarchies the study trains: (labels, skill modalities).
+# The hierarchies the study trains: (labels, skill modalities); a selected one is trained only when its
+# rule drops a modality somewhere (else it is the expert-label hierarchy).
 HIERARCHIES: dict[str, tuple[str, str]] = {
     "expert": ("expert", "all"),
     "unsupervised": ("segments", "all"),
-    "attention": ("expert", "attention"),  # trained only when the selection rule drops a modality
+    "attention": ("expert", "attention"),
+    "importance": ("expert", "importance"),
 }
+# Modality dropout of the copy of the base whose masked losses measure importance: the value measured
+# (docs/results, "Modality dropout"); it costs that copy closed-loop success, so no arm that is rolled
+# out is trained with it.
+IMPORTANCE_DROPOUT = 0.25
 
 
 @dataclass
@@ -196,6 +205,14 @@ class Study:
     @property
     def segments(self) -> Path:
         return self.root / "analysis" / "segments.h5"
+
+    @property
+    def dropout(self) -> Path:
+        return self.root / "runs" / "dropout"
+
+    @property
+    def importance(self) -> Path:
+        return self.root / "analysis" / "importance.json"
 
     def skills(self, variant: str) -> Path:
         return self.root / "runs" / f"skills_{variant}"
@@ -292,6 +309,42 @@ def _train_flat(s: Study) -> dict[str, Any]:
     return train(_train_config(s, s.flat, s.total_steps())).to_dict()
 
 
+def _train_dropout(s: Study) -> dict[str, Any]:
+    """The base trained on for the arms' extra steps with modality dropout, at the rate the skills
+    continue at: the policy whose masked losses say which modalities each skill needs."""
+    from cmaskill.skills.train_skills import continuing_lr  # torch: loaded only when a training stage runs
+    from cmaskill.train import train
+
+    extra = s.total_steps() - s.base_steps()
+    cfg = dataclasses.replace(
+        _train_config(s, s.dropout, extra),
+        init_from=str(s.base),
+        lr=continuing_lr(str(s.base), s.base_steps(), extra),
+        modality_dropout=IMPORTANCE_DROPOUT,
+    )
+    return train(cfg).to_dict()
+
+
+def _importance(s: Study) -> dict[str, Any]:
+    doc = run_importance(
+        ImportanceConfig(
+            policy=str(s.dropout),
+            data=str(s.data),
+            labels="expert",
+            json_path=str(s.importance),
+            figures=str(s.figures / "importance"),
+            seed=s.config.seed,
+        ),
+        progress=False,
+    )
+    return {
+        "json": str(s.importance),
+        "files": doc["files"],
+        "seconds": doc["settings"]["seconds"],
+        "windows": doc["windows"],
+    }
+
+
 def _attend(s: Study) -> dict[str, Any]:
     res = run_attend(
         AttendConfig(
@@ -333,6 +386,7 @@ def _skills_config(s: Study, variant: str) -> TrainSkillsConfig:
         total_steps=None,  # = the flat arm's steps minus the base's: equal total budget
         modalities=modalities,
         attention=str(s.attention),
+        importance=str(s.importance) if modalities == "importance" else None,
         baseline=str(s.flat),
         init_from=str(s.base),
         out=str(out),
@@ -356,23 +410,24 @@ def _skills_config_without_flat(s: Study, variant: str) -> TrainSkillsConfig:
     return dataclasses.replace(cfg, baseline=None, total_steps=s.total_steps() - s.base_steps())
 
 
-def attention_selection(s: Study) -> list[dict[str, Any]]:
-    """What the attention selection rule keeps per expert-label skill (no training)."""
+def modality_selection(s: Study, variant: str) -> list[dict[str, Any]]:
+    """What a selected hierarchy's rule (attention or importance) keeps per expert-label skill (no
+    training)."""
     from cmaskill.skills.train_skills import plan_skills  # torch: loaded only when a training stage runs
 
-    plans, _, _ = plan_skills(_skills_config_without_flat(s, "attention"))
+    plans, _, _ = plan_skills(_skills_config_without_flat(s, variant))
     return [{"skill": p.name, "modalities": p.modalities} for p in plans]
 
 
 def _skills_skip(s: Study, variant: str) -> dict[str, Any] | None:
     """The skipped-stage record of a hierarchy that needs no training of its own, else None."""
-    if variant != "attention":
+    if HIERARCHIES[variant][1] == "all":
         return None
-    selection = attention_selection(s)
+    selection = modality_selection(s, variant)
     if all(set(sel["modalities"]) == set(names.MODALITIES) for sel in selection):
         return _skipped(
-            "the attention selection rule keeps all four modalities for every skill, so the "
-            "attention-selected hierarchy is the expert-label hierarchy",
+            f"the {variant} selection rule keeps all four modalities for every skill, so the "
+            f"{variant}-selected hierarchy is the expert-label hierarchy",
             selection=selection,
         )
     return None
@@ -400,6 +455,8 @@ def _arm_in_worker(
     t0 = time.perf_counter()
     if name == "train_flat":
         summary = _train_flat(study)
+    elif name == "train_dropout":
+        summary = _train_dropout(study)
     else:
         summary = train_skills(
             _skills_config_without_flat(study, name.removeprefix("train_skills_")), progress=False
@@ -447,13 +504,26 @@ def _rollout(name: str) -> Callable[[Study], dict[str, Any]]:
     return stage
 
 
+# The trainings after the base that need nothing but it (and the segments), run side by side; the
+# importance-selected skills wait for the importance that the dropout run gives.
+ARMS: tuple[str, ...] = (
+    "train_flat",
+    "train_skills_expert",
+    "train_skills_unsupervised",
+    "train_skills_attention",
+    "train_dropout",
+)
+
 STAGES: tuple[tuple[str, Callable[[Study], dict[str, Any]]], ...] = (
     ("collect", _collect),
     ("train_base", _train_base),
     ("attend", _attend),
     ("segment", _segment),
     ("train_flat", _train_flat),
-    *((f"train_skills_{v}", _train_skills(v)) for v in HIERARCHIES),
+    *((f"train_skills_{v}", _train_skills(v)) for v in HIERARCHIES if v != "importance"),
+    ("train_dropout", _train_dropout),
+    ("importance", _importance),
+    ("train_skills_importance", _train_skills("importance")),
     ("rollout_flat", _rollout("flat")),
     *((f"rollout_hierarchical_{v}", _rollout(f"hierarchical_{v}")) for v in HIERARCHIES),
 )
@@ -505,6 +575,8 @@ def _finished_output_present(study: Study, name: str) -> bool:
         return finished_run(study.base, study.base_steps()) is not None
     if name == "train_flat":
         return finished_run(study.flat, study.total_steps()) is not None
+    if name == "train_dropout":
+        return finished_run(study.dropout, study.total_steps() - study.base_steps()) is not None
     if name.startswith("train_skills_"):
         from cmaskill.skills.hierarchical import read_manifest  # torch (via the checkpoint loader)
 
@@ -623,18 +695,22 @@ def _record(
 
 
 def _is_arm(name: str) -> bool:
-    """The trainings after the base: the flat arm and each hierarchy's skills."""
-    return name == "train_flat" or name.startswith("train_skills_")
+    """The trainings after the base that run side by side (``ARMS``)."""
+    return name in ARMS
+
+
+def _is_hierarchy(name: str) -> bool:
+    return name.startswith("train_skills_")
 
 
 def _train_arms_concurrently(study: Study, progress: bool) -> None:
-    """Every pending arm at once (the flat arm and each hierarchy's skills), one process and an equal
-    share of the cores each; then each hierarchy's comparison with the finished flat arm."""
+    """Every pending arm at once (``ARMS``), one process and an equal share of the cores each; then each
+    hierarchy's comparison with the finished flat arm."""
     t_group = time.perf_counter()
     runnable = []
     for name in [n for n, _ in STAGES if _is_arm(n) and n not in study.state["stages"]]:
         t0 = time.perf_counter()
-        skip = _skills_skip(study, name.removeprefix("train_skills_")) if name != "train_flat" else None
+        skip = _skills_skip(study, name.removeprefix("train_skills_")) if _is_hierarchy(name) else None
         if skip is not None:
             _record(study, name, skip, time.perf_counter() - t0, False, progress)
         else:
@@ -654,7 +730,7 @@ def _train_arms_concurrently(study: Study, progress: bool) -> None:
                 print(f"[reproduce] {futures[future]}: trained", flush=True)
     for name in runnable:  # recorded in stage order, the flat arm first: the comparisons read it
         summary, wall_s, reused = done[name]
-        if name != "train_flat":
+        if _is_hierarchy(name):
             t0 = time.perf_counter()
             summary = _compare_with_flat(study, name.removeprefix("train_skills_"))
             wall_s += time.perf_counter() - t0
@@ -694,6 +770,7 @@ PAPER_FINDINGS: dict[str, str] = {
     "equal budget (6 x 200 k vs 1.2 M steps), except Screw (ambiguous labels)",
     "segments": "t-SNE of CMA embeddings separates the primitives; Screw splits into two clusters "
     "(screwing vs re-positioning the gripper)",
+    "selection": "each skill's modalities read off its attention (the paper's proposal; not evaluated)",
     "hierarchy": "future work: a skill selector with per-skill policies, each on the modalities its "
     "attention selects (not evaluated)",
 }
@@ -779,7 +856,10 @@ def _recipe_text(study: Study) -> str:
         f"{total} steps (`--steps {total} --resume` on a copy); each hierarchy: `cmaskill train-skills "
         f"--init-from runs/base --baseline runs/flat` (the {total - base} remaining steps split equally "
         f"over the skills, learning rate continuing the base's schedule), with expert labels or the "
-        f"labels of `cmaskill segment --k {len(names.PRIMITIVES)}`; every policy rolled out on the same "
+        f"labels of `cmaskill segment --k {len(names.PRIMITIVES)}`; a copy of the base trained the same "
+        f"{total - base} steps with `--modality-dropout {IMPORTANCE_DROPOUT}`, scored by `cmaskill "
+        "importance`, and skills trained on the modalities it keeps (`train-skills --modalities importance`); "
+        "every policy rolled out on the same "
         f"{b.episodes} unseen seeds (`cmaskill rollout --episodes {b.episodes} --seed {_unseen_seed(c)}`)."
     )
 
@@ -839,14 +919,37 @@ def _findings_rows(study: Study) -> list[list[str]]:
         parts = [f"flat {flat['successes']}/{flat['episodes']}"]
         for name, pr in pairs.items():
             mine = dict(_rollouts(study))[name]
+            variant = name.removeprefix("hierarchical_")
+            what = f"{variant} labels" if HIERARCHIES[variant][1] == "all" else f"{variant}-selected"
             parts.append(
-                f"{name.removeprefix('hierarchical_')} labels {mine['successes']}/{mine['episodes']} "
+                f"{what} {mine['successes']}/{mine['episodes']} "
                 f"({pr['difference_points']:+.1f} points, McNemar p {_p(pr['mcnemar_p'])})"
             )
         rows.append(
             ["hierarchy (skill selector + skill policies)", PAPER_FINDINGS["hierarchy"], "; ".join(parts)]
         )
+    if "train_skills_importance" in st:
+        rows.append(["modality selection", PAPER_FINDINGS["selection"], _selection_finding(study)])
     return rows
+
+
+def _selection_finding(study: Study) -> str:
+    st = study.state["stages"]
+    parts = []
+    for v in ("attention", "importance"):
+        rec = st.get(f"train_skills_{v}")
+        if rec is None:
+            continue
+        rows = rec["summary"].get("selection") if is_skipped(rec) else rec["summary"].get("skills", [])
+        dropped = sum(len(names.MODALITIES) - len(r["modalities"]) for r in rows or [])
+        skills = sum(len(r["modalities"]) < len(names.MODALITIES) for r in rows or [])
+        parts.append(f"{v} drops {dropped} modality-skill pairs ({skills} skills)")
+    for v, pr in paired_selected(study).items():
+        parts.append(
+            f"{v}-selected hierarchy vs all modalities {pr['difference_points']:+.1f} points "
+            f"(McNemar p {_p(pr['mcnemar_p'])})"
+        )
+    return "; ".join(parts)
 
 
 def _report_blocks(study: Study) -> list[Block]:
@@ -894,6 +997,7 @@ def _report_blocks(study: Study) -> list[Block]:
     blocks += _stage_blocks(study)
     blocks += _collect_and_training_blocks(study)
     blocks += _attention_blocks(study)
+    blocks += _importance_blocks(study)
     blocks += _segment_blocks(study)
     blocks += _skills_blocks(study)
     if rolls:
@@ -1122,6 +1226,94 @@ def _attention_blocks(study: Study) -> list[Block]:
         heat = sorted(k for k in files if k.startswith("heatmap_"))
         if heat:
             blocks.append(("img", _rel(study, files[heat[0]]), f"attention over time ({heat[0][8:]})"))
+    return blocks
+
+
+def paired_selected(study: Study) -> dict[str, dict[str, Any]]:
+    """Each selected hierarchy's rollout paired seed by seed with the all-modality (expert-label) one."""
+    from cmaskill.rollout_compare import load_group, paired  # scipy: needed only for the report
+
+    rolled = dict(_rollouts(study))
+    if "hierarchical_expert" not in rolled:
+        return {}
+    ref = load_group([study.rollout_json("hierarchical_expert")], "hierarchical_expert")
+    return {
+        v: paired(ref, load_group([study.rollout_json(f"hierarchical_{v}")], v))
+        for v, (_, mods) in HIERARCHIES.items()
+        if mods != "all" and f"hierarchical_{v}" in rolled
+    }
+
+
+def _importance_blocks(study: Study) -> list[Block]:
+    """Attention against measured importance per skill, what each rule keeps, and what the selected
+    hierarchy does against the all-modality one."""
+    st = study.state["stages"]
+    if "importance" not in st:
+        return []
+    blocks: list[Block] = [
+        ("h", 2, "Which modalities each skill needs: attention vs measured importance"),
+        (
+            "p",
+            f"The base trained on for the arms' extra steps with modality dropout {IMPORTANCE_DROPOUT} "
+            "(`runs/dropout`, validation loss "
+            f"{_fmt(st.get('train_dropout', {}).get('summary', {}).get('val_loss', float('nan')))}) can run "
+            "with any modalities masked; `cmaskill importance` scores each skill's validation windows with "
+            f"every subset masked ({st['importance']['summary'].get('seconds', 'n/a')} s). The untrained "
+            "control tells a measure that reads what the policy learned (near zero there) from one that "
+            "reads the input.",
+        ),
+    ]
+    files = st["importance"]["summary"].get("files", {})
+    if (blk := _md_table_file(study, files.get("table"))) is not None:
+        blocks.append(blk)
+    if files.get("figure"):
+        blocks.append(("img", _rel(study, files["figure"]), "attention vs measured importance per skill"))
+    kept: dict[str, dict[str, str]] = {}
+    for v, (_, mods) in HIERARCHIES.items():
+        rec = st.get(f"train_skills_{v}", {}).get("summary", {})
+        if mods == "all" or not rec:
+            continue
+        rows = rec.get("selection") if is_skipped(st[f"train_skills_{v}"]) else rec.get("skills", [])
+        for r in rows or []:
+            kept.setdefault(r.get("skill", r.get("name")), {})[v] = ",".join(r["modalities"])
+    if kept:
+        variants = [v for v, (_, m) in HIERARCHIES.items() if m != "all" and f"train_skills_{v}" in st]
+        blocks.append(
+            _table(
+                ["skill", *[f"kept by {v}" for v in variants]],
+                [[k, *[sel.get(v, "-") for v in variants]] for k, sel in kept.items()],
+            )
+        )
+    pairs = paired_selected(study)
+    if pairs:
+        nan = float("nan")
+        rolled = dict(_rollouts(study))
+        ref = rolled["hierarchical_expert"]
+        rows = [
+            [
+                f"{v}-selected",
+                f"{rolled[f'hierarchical_{v}']['successes']}/{rolled[f'hierarchical_{v}']['episodes']}",
+                f"{ref['successes']}/{ref['episodes']}",
+                f"{pr['difference_points']:+.1f}",
+                _p(pr["mcnemar_p"]),
+                f"{rolled[f'hierarchical_{v}'].get('policy_ms_per_step', nan):.1f} vs "
+                f"{ref.get('policy_ms_per_step', nan):.1f}",
+            ]
+            for v, pr in pairs.items()
+        ]
+        blocks.append(
+            _table(
+                [
+                    "hierarchy",
+                    "successes",
+                    "all modalities (expert labels)",
+                    "difference (points)",
+                    "exact McNemar p",
+                    "policy ms per env step (selected vs all)",
+                ],
+                rows,
+            )
+        )
     return blocks
 
 

@@ -46,6 +46,8 @@ def test_every_stage_ran_and_the_report_shows_it(smoke_study: Path) -> None:
         "Unsupervised skill segmentation",
         "Skill policies vs the flat policy (expert labels",
         "Skill policies vs the flat policy (unsupervised labels",
+        "Which modalities each skill needs: attention vs measured importance",
+        "Untrained control",
     ):
         assert heading in report, heading
     assert "| policy ms/step | episodes/min |" in report
@@ -87,7 +89,7 @@ def test_both_arms_get_the_same_total_budget_from_one_base(smoke_study: Path) ->
 
 def test_the_arms_trained_side_by_side_one_thread_each(smoke_study: Path) -> None:
     stages = json.loads((smoke_study / "study.json").read_text())["stages"]
-    arms = ["train_flat", "train_skills_expert", "train_skills_unsupervised"]
+    arms = ["train_flat", "train_skills_expert", "train_skills_unsupervised", "train_dropout"]
     for name in arms:
         assert stages[name]["concurrent_with"] == [n for n in arms if n != name]
     for variant in ("expert", "unsupervised"):
@@ -104,7 +106,7 @@ def test_the_arms_trained_side_by_side_one_thread_each(smoke_study: Path) -> Non
     others = sum(v["wall_s"] for n, v in stages.items() if n not in arms)
     assert total == pytest.approx(others + stages["train_flat"]["group_wall_s"])
     assert (
-        "ran side by side with train_skills_expert, train_skills_unsupervised"
+        "ran side by side with train_skills_expert, train_skills_unsupervised, train_dropout"
         in (smoke_study / "report.md").read_text()
     )
 
