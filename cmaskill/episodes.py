@@ -552,13 +552,19 @@ DEAD_WORKER = (
 )
 
 
-def _worker_start(initializer: Callable[..., None] | None, initargs: tuple[Any, ...]) -> None:
-    # Ctrl-C goes to the whole process group: only the parent handles it and stops the pool.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:  # Linux: die with the parent, so a SIGKILLed parent leaves no orphan simulators running
+def die_with_parent() -> None:
+    """Linux: this process is killed when its parent dies, so a killed parent leaves no orphan workers
+    running (simulating, or training into a folder a resumed run will write); elsewhere nothing."""
+    try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):
         pass
+
+
+def _worker_start(initializer: Callable[..., None] | None, initargs: tuple[Any, ...]) -> None:
+    # Ctrl-C goes to the whole process group: only the parent handles it and stops the pool.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    die_with_parent()
     if initializer is not None:
         initializer(*initargs)
 

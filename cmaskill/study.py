@@ -41,6 +41,7 @@ import pybullet
 import cmaskill
 from cmaskill.attention import AttendConfig, run_attend
 from cmaskill.data.collect import CollectConfig, collect
+from cmaskill.episodes import die_with_parent
 from cmaskill.errors import UserError
 from cmaskill.importance import ImportanceConfig, run_importance
 from cmaskill.options import helped
@@ -450,6 +451,7 @@ def _arm_in_worker(
     the flat arm comes after (``_compare_with_flat``)."""
     from cmaskill.skills.train_skills import train_skills  # torch: loaded only when a training stage runs
 
+    die_with_parent()  # a killed study stops its arms too (Ctrl-C reaches them through the process group)
     study = Study(StudyConfig(**config), Path(root), state, threads=threads)
     reused = _finished_output_present(study, name)
     t0 = time.perf_counter()
