@@ -28,7 +28,10 @@ def fake_episode(
     if env_kwargs.get("fake_raise_at") is not None and seed == int(env_kwargs["fake_raise_at"]):
         raise RuntimeError(f"fake episode source: seed {seed} fails on purpose")
     if env_kwargs.get("fake_exit_at") is not None and seed == int(env_kwargs["fake_exit_at"]):
-        os._exit(3)  # a worker dying hard, as a simulator segfault would
+        # a worker dying hard, as a simulator segfault would, after the earlier seeds' results have had
+        # time to reach the parent (else on a loaded machine it may die before any is committed)
+        time.sleep(1.0)
+        os._exit(3)
     rng = np.random.default_rng(seed)
     n = int(env_kwargs.get("fake_steps") or rng.integers(20, 41))
     size = int(env_kwargs.get("image_size", 96))
