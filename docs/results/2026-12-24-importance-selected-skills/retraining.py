@@ -15,7 +15,9 @@ here = Path(__file__).parent
 doc = read_importance(here.parent / "2026-12-23-modality-dropout-importance" / "importance.json")
 draws = {"seed 0": ("all_s0", "imp_s0"), "seed 1": ("all_s1", "imp_s1")}
 cost = {d: retrained_cost(here / full, here / ablated) for d, (full, ablated) in draws.items()}
-kept = {s["name"]: s["modalities"] for s in json.loads((here / "imp_s0" / "skills.json").read_text())["skills"]}
+kept = {
+    s["name"]: s["modalities"] for s in json.loads((here / "imp_s0" / "skills.json").read_text())["skills"]
+}
 rows = []
 for skill, mods in kept.items():
     dropped = [m for m in names.MODALITIES if m not in mods]
