@@ -229,10 +229,14 @@ class Study:
         b = self.config.sizes
         return b.base_steps if b.base_steps is not None else preset_steps(b.preset)
 
-    def total_steps(self) -> int:
-        """Steps per arm: the base's plus the extra steps both arms train after it."""
+    def extra_steps(self) -> int:
+        """Steps every arm trains after the base."""
         extra = self.config.sizes.extra_steps
-        return self.base_steps() + (extra if extra is not None else self.base_steps() // 2)
+        return extra if extra is not None else self.base_steps() // 2
+
+    def total_steps(self) -> int:
+        """Steps per arm: the base's plus the extra steps."""
+        return self.base_steps() + self.extra_steps()
 
     def save(self) -> None:
         tmp = self.root / (STATE_FILE + ".tmp")
@@ -316,7 +320,7 @@ def _train_dropout(s: Study) -> dict[str, Any]:
     from cmaskill.skills.train_skills import continuing_lr  # torch: loaded only when a training stage runs
     from cmaskill.train import train
 
-    extra = s.total_steps() - s.base_steps()
+    extra = s.extra_steps()
     cfg = dataclasses.replace(
         _train_config(s, s.dropout, extra),
         init_from=str(s.base),
@@ -408,7 +412,7 @@ def _skills_config(s: Study, variant: str) -> TrainSkillsConfig:
 def _skills_config_without_flat(s: Study, variant: str) -> TrainSkillsConfig:
     """A hierarchy's train-skills settings before the flat arm exists: its steps given, no comparison."""
     cfg = _skills_config(s, variant)
-    return dataclasses.replace(cfg, baseline=None, total_steps=s.total_steps() - s.base_steps())
+    return dataclasses.replace(cfg, baseline=None, total_steps=s.extra_steps())
 
 
 def modality_selection(s: Study, variant: str) -> list[dict[str, Any]]:
@@ -578,7 +582,7 @@ def _finished_output_present(study: Study, name: str) -> bool:
     if name == "train_flat":
         return finished_run(study.flat, study.total_steps()) is not None
     if name == "train_dropout":
-        return finished_run(study.dropout, study.total_steps() - study.base_steps()) is not None
+        return finished_run(study.dropout, study.extra_steps()) is not None
     if name.startswith("train_skills_"):
         from cmaskill.skills.hierarchical import read_manifest  # torch (via the checkpoint loader)
 
@@ -837,15 +841,21 @@ def _rollouts(study: Study) -> list[tuple[str, dict[str, Any]]]:
     ]
 
 
-def paired_with_flat(study: Study) -> dict[str, dict[str, Any]]:
-    """Each hierarchy's rollout paired seed by seed with the flat policy's (exact McNemar test)."""
+def _paired(study: Study, reference: str, others: list[str]) -> dict[str, dict[str, Any]]:
+    """Each of the rollouts ``others`` that ran, paired seed by seed with ``reference`` (exact McNemar
+    test); {} when the reference did not run."""
     from cmaskill.rollout_compare import load_group, paired  # scipy: needed only for the report
 
-    names_ = [n for n, _ in _rollouts(study)]
-    if "flat" not in names_:
+    ran = [n for n, _ in _rollouts(study)]
+    if reference not in ran:
         return {}
-    flat = load_group([study.rollout_json("flat")], "flat")
-    return {n: paired(flat, load_group([study.rollout_json(n)], n)) for n in names_ if n != "flat"}
+    ref = load_group([study.rollout_json(reference)], reference)
+    return {n: paired(ref, load_group([study.rollout_json(n)], n)) for n in others if n in ran}
+
+
+def paired_with_flat(study: Study) -> dict[str, dict[str, Any]]:
+    """Each hierarchy's rollout paired seed by seed with the flat policy's."""
+    return _paired(study, "flat", [n for n, _ in _rollouts(study) if n != "flat"])
 
 
 def _recipe_text(study: Study) -> str:
@@ -936,15 +946,13 @@ def _findings_rows(study: Study) -> list[list[str]]:
 
 
 def _selection_finding(study: Study) -> str:
-    st = study.state["stages"]
     parts = []
-    for v in ("attention", "importance"):
-        rec = st.get(f"train_skills_{v}")
-        if rec is None:
+    for v in _selected_variants():
+        kept = _kept_modalities(study, v)
+        if kept is None:
             continue
-        rows = rec["summary"].get("selection") if is_skipped(rec) else rec["summary"].get("skills", [])
-        dropped = sum(len(names.MODALITIES) - len(r["modalities"]) for r in rows or [])
-        skills = sum(len(r["modalities"]) < len(names.MODALITIES) for r in rows or [])
+        dropped = sum(len(names.MODALITIES) - len(m) for m in kept.values())
+        skills = sum(len(m) < len(names.MODALITIES) for m in kept.values())
         parts.append(f"{v} drops {dropped} modality-skill pairs ({skills} skills)")
     for v, pr in paired_selected(study).items():
         parts.append(
@@ -1231,19 +1239,27 @@ def _attention_blocks(study: Study) -> list[Block]:
     return blocks
 
 
-def paired_selected(study: Study) -> dict[str, dict[str, Any]]:
-    """Each selected hierarchy's rollout paired seed by seed with the all-modality (expert-label) one."""
-    from cmaskill.rollout_compare import load_group, paired  # scipy: needed only for the report
+def _selected_variants() -> list[str]:
+    """The hierarchies whose skills get the modalities a selection rule keeps."""
+    return [v for v, (_, mods) in HIERARCHIES.items() if mods != "all"]
 
-    rolled = dict(_rollouts(study))
-    if "hierarchical_expert" not in rolled:
-        return {}
-    ref = load_group([study.rollout_json("hierarchical_expert")], "hierarchical_expert")
-    return {
-        v: paired(ref, load_group([study.rollout_json(f"hierarchical_{v}")], v))
-        for v, (_, mods) in HIERARCHIES.items()
-        if mods != "all" and f"hierarchical_{v}" in rolled
-    }
+
+def paired_selected(study: Study) -> dict[str, dict[str, Any]]:
+    """Each selected hierarchy's rollout (keyed by variant) paired seed by seed with the all-modality
+    (expert-label) one."""
+    pairs = _paired(study, "hierarchical_expert", [f"hierarchical_{v}" for v in _selected_variants()])
+    return {n.removeprefix("hierarchical_"): pr for n, pr in pairs.items()}
+
+
+def _kept_modalities(study: Study, variant: str) -> dict[str, list[str]] | None:
+    """{skill: modalities} a selected hierarchy's rule kept (from its skills, or from the selection its
+    skipped stage recorded), or None when its stage has not run."""
+    rec = study.state["stages"].get(f"train_skills_{variant}")
+    if rec is None:
+        return None
+    if is_skipped(rec):
+        return {r["skill"]: r["modalities"] for r in rec["summary"].get("selection", [])}
+    return {r["name"]: r["modalities"] for r in rec["summary"].get("skills", [])}
 
 
 def _importance_blocks(study: Study) -> list[Block]:
@@ -1270,20 +1286,13 @@ def _importance_blocks(study: Study) -> list[Block]:
         blocks.append(blk)
     if files.get("figure"):
         blocks.append(("img", _rel(study, files["figure"]), "attention vs measured importance per skill"))
-    kept: dict[str, dict[str, str]] = {}
-    for v, (_, mods) in HIERARCHIES.items():
-        rec = st.get(f"train_skills_{v}", {}).get("summary", {})
-        if mods == "all" or not rec:
-            continue
-        rows = rec.get("selection") if is_skipped(st[f"train_skills_{v}"]) else rec.get("skills", [])
-        for r in rows or []:
-            kept.setdefault(r.get("skill", r.get("name")), {})[v] = ",".join(r["modalities"])
+    kept = {v: k for v in _selected_variants() if (k := _kept_modalities(study, v)) is not None}
     if kept:
-        variants = [v for v, (_, m) in HIERARCHIES.items() if m != "all" and f"train_skills_{v}" in st]
+        skills = list(dict.fromkeys(skill for k in kept.values() for skill in k))
         blocks.append(
             _table(
-                ["skill", *[f"kept by {v}" for v in variants]],
-                [[k, *[sel.get(v, "-") for v in variants]] for k, sel in kept.items()],
+                ["skill", *[f"kept by {v}" for v in kept]],
+                [[skill, *[",".join(k.get(skill, ["-"])) for k in kept.values()]] for skill in skills],
             )
         )
     pairs = paired_selected(study)
@@ -1291,18 +1300,19 @@ def _importance_blocks(study: Study) -> list[Block]:
         nan = float("nan")
         rolled = dict(_rollouts(study))
         ref = rolled["hierarchical_expert"]
-        rows = [
-            [
-                f"{v}-selected",
-                f"{rolled[f'hierarchical_{v}']['successes']}/{rolled[f'hierarchical_{v}']['episodes']}",
-                f"{ref['successes']}/{ref['episodes']}",
-                f"{pr['difference_points']:+.1f}",
-                _p(pr["mcnemar_p"]),
-                f"{rolled[f'hierarchical_{v}'].get('policy_ms_per_step', nan):.1f} vs "
-                f"{ref.get('policy_ms_per_step', nan):.1f}",
-            ]
-            for v, pr in pairs.items()
-        ]
+        rows = []
+        for v, pr in pairs.items():
+            mine = rolled[f"hierarchical_{v}"]
+            rows.append(
+                [
+                    f"{v}-selected",
+                    f"{mine['successes']}/{mine['episodes']}",
+                    f"{ref['successes']}/{ref['episodes']}",
+                    f"{pr['difference_points']:+.1f}",
+                    _p(pr["mcnemar_p"]),
+                    f"{mine.get('policy_ms_per_step', nan):.1f} vs {ref.get('policy_ms_per_step', nan):.1f}",
+                ]
+            )
         blocks.append(
             _table(
                 [
