@@ -18,10 +18,12 @@ from cmaskill.data.info import describe
 from cmaskill.data.merge import merge_demo_files
 from cmaskill.improve.labels import stud_offsets
 from cmaskill.improve.snippets import SnippetSettings, snippet_source
+from cmaskill.train import end_window_margin
 from cmaskill_sim import names
 from cmaskill_sim.screw import ENGAGE_OFFSET
 
 INSERT = names.PRIMITIVES.index("insert")
+SCREW = names.PRIMITIVES.index("screw")
 IN_SLEEVE = names.STAGES.index("leg_in_sleeve")
 
 
@@ -47,7 +49,10 @@ def test_snippets_start_off_the_axis_and_end_inserted(snippets: Path) -> None:
             marked = grp[schema.DELIBERATE][()]
             p = settings.perturb_steps
             assert marked[:p].all() and not marked[p:].any()  # the push is never imitated
-            assert (grp[schema.PRIMITIVE][()] == INSERT).all()
+            labels = grp[schema.PRIMITIVE][()]
+            assert (labels[: p + 1] == INSERT).all()  # the push and the correction are insert...
+            assert set(labels[p:].tolist()) <= {INSERT, SCREW}  # ...then the expert screws, never back
+            assert (np.diff(labels) >= 0).all()
             n = grp[schema.ACTIONS].shape[0]
             assert p < n <= p + settings.max_steps + settings.after_steps
             offsets = 1000.0 * stud_offsets(grp[schema.OBS][names.PARTS_POSES][()])
@@ -77,6 +82,14 @@ def test_snippets_train_beside_the_demos(snippets: Path, tmp_path: Path) -> None
     assert 0 < len(skip) < len(keep)
     item = skip[len(skip) - 1]
     assert item["obs"][names.FRONT_RGB].shape == (2, 32, 32, 3)
+    # the recipe's training filters (the push skipped, the end windows dropped) keep the correction's
+    # windows: each snippet contributes several, the first from the step the expert corrects
+    n_action_steps = 8
+    recipe = dict(skip_deliberate=n_action_steps, end_margin=end_window_margin("drop", n_action_steps))
+    only_snippets = WindowDataset(snippets, [names.PROPRIO], mask="train", **recipe)
+    with h5py.File(snippets, "r") as f:
+        n_train = len(f["mask"]["train"][()])
+    assert len(only_snippets) >= 5 * n_train
 
 
 def test_snippet_settings_are_checked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -13,11 +13,11 @@ lowered into the sleeve) and the snippet ends ``after_steps`` steps after the th
 
 The demo written is the perturbation (labelled ``insert``, marked ``deliberate``: with
 `train --deliberate skip` its actions are never imitated; its frames give the first windows their
-observation history) and the expert's correction (labelled by the expert, ``insert``): about 10
-steps (at most ``perturb_steps + max_steps + after_steps``), with ``source`` "snippet" and
-``info["snippet"]`` saying where it branched and how far off the axis the correction started. A snippet whose correction does not insert within ``max_steps``, whose
-thread catches during the perturbation, or whose expert episode never reaches the insertion, is a
-failed attempt.
+observation history), the expert's correction and the first steps of its screwing (labelled by the
+expert): about 20 steps (at most ``perturb_steps + max_steps + after_steps``), with ``source``
+"snippet" and ``info["snippet"]`` saying where it branched and how far off the axis the correction
+started. A snippet whose correction does not insert within ``max_steps``, whose thread catches during
+the perturbation, or whose expert episode never reaches the insertion, is a failed attempt.
 
 Attempt j makes snippet ``j % K`` of the expert episode at seed ``first_seed + j // K`` (the
 collection's seed): with the seed of a demo file, the snippets branch off the very episodes of its
@@ -81,7 +81,9 @@ class SnippetSettings:
     height_mm: tuple[float, float] = (2.0, 30.0)  # stud tip over the rim at the branch point
     perturb_steps: int = 3
     max_steps: int = 30  # correction steps allowed until the thread catches the leg
-    after_steps: int = 2  # steps kept after it caught
+    # steps kept after it caught: more than a chunk of executed actions (8 at the presets), so that the
+    # windows of the correction itself survive `train --end-windows drop`
+    after_steps: int = 12
 
     def __post_init__(self) -> None:
         if not isinstance(self.per_demo, int) or not 1 <= self.per_demo <= 100:
@@ -246,7 +248,7 @@ class _Snippet(Recorder):
             self.caught_step = step.t
         if self.caught_step is not None and step.t >= self.caught_step + self.settings.after_steps:
             return "inserted"
-        if step.t - self.takeover_step >= self.settings.max_steps:
+        if self.caught_step is None and step.t - self.takeover_step >= self.settings.max_steps:
             return f"the correction did not insert in {self.settings.max_steps} steps"
         return None
 
