@@ -14,10 +14,12 @@ from cli.main import run
 from cmaskill.data import schema
 from cmaskill.data.collect import CollectConfig, collect
 from cmaskill.data.dataset import WindowDataset
+from cmaskill.data.files import mask_demos
 from cmaskill.data.info import describe
 from cmaskill.data.merge import merge_demo_files
 from cmaskill.improve.labels import stud_offsets
 from cmaskill.improve.snippets import SnippetSettings, snippet_source
+from cmaskill.policy import PolicyConfig
 from cmaskill.train import end_window_margin
 from cmaskill_sim import names
 from cmaskill_sim.screw import ENGAGE_OFFSET
@@ -83,12 +85,12 @@ def test_snippets_train_beside_the_demos(snippets: Path, tmp_path: Path) -> None
     item = skip[len(skip) - 1]
     assert item["obs"][names.FRONT_RGB].shape == (2, 32, 32, 3)
     # the recipe's training filters (the push skipped, the end windows dropped) keep the correction's
-    # windows: each snippet contributes several, the first from the step the expert corrects
-    n_action_steps = 8
+    # windows: each snippet contributes several
+    n_action_steps = PolicyConfig().n_action_steps
     recipe = dict(skip_deliberate=n_action_steps, end_margin=end_window_margin("drop", n_action_steps))
     only_snippets = WindowDataset(snippets, [names.PROPRIO], mask="train", **recipe)
     with h5py.File(snippets, "r") as f:
-        n_train = len(f["mask"]["train"][()])
+        n_train = len(mask_demos(f, "train"))
     assert len(only_snippets) >= 5 * n_train
 
 
